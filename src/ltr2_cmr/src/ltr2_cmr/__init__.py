@@ -1,0 +1,1 @@
+"""LTR2 cross-modal registration."""

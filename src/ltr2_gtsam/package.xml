@@ -1,0 +1,11 @@
+<?xml version="1.0"?>
+<package format="2">
+  <name>ltr2_gtsam</name>
+  <version>0.1.0</version>
+  <description>LTR2 factor graphs: SE(3) helpers, teach graph, node selection, repeat graph and smoothing, route database, metrics and drift analysis.</description>
+  <maintainer email="ltr2@example.com">LTR2 maintainers</maintainer>
+  <license>BSD-3-Clause</license>
+
+  <buildtool_depend>catkin</buildtool_depend>
+  <test_depend>rostest</test_depend>
+</package>

@@ -1,0 +1,1 @@
+"""LTR2 factor graphs."""

@@ -1,0 +1,45 @@
+"""The ``ltr2`` command line: one entry point, a subcommand per job.
+
+Each subcommand is a thin wrapper over a library function of its package; known
+failures (bad scenario, unwritable path, interrupted recording, ...) end with a
+one-line ``ltr2: error: ...`` and a non-zero exit, never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from ltr2_sim.cli import KNOWN_ERRORS, add_demo_parser, add_sim_parser, report_error
+
+DESCRIPTION = """LTR² — LiDAR-teach / radar-repeat navigation.
+
+Subcommands:
+  sim scenarios   list the simulated campus scenarios
+  sim record      drive a scenario with the scripted pilot and write a ROS 1 bag
+  demo            the main job on the simulated campus, with a report under runs/
+"""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="ltr2", description=DESCRIPTION,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    add_sim_parser(sub)
+    add_demo_parser(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except KNOWN_ERRORS as exc:
+        return report_error(exc)
+    except KeyboardInterrupt:
+        print("ltr2: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

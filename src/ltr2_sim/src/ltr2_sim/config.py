@@ -1,0 +1,189 @@
+"""Configuration schema of the simulator, loaded from ``config/*.yaml``.
+
+One pydantic model per component; ``load_sim_config`` reads ``config/sim.yaml`` and the
+sensor files it names, and applies dotted-key overrides (``{"radar.fading_sigma_db": 6}``)
+from the CLI or launch arguments.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+from pydantic import BaseModel, ConfigDict, Field
+
+from ltr2_gtsam.se3 import from_xyz_rpy
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class LidarConfig(_Model):
+    name: str
+    topic: str = "/rslidar_points"
+    frame_id: str = "rslidar"
+    layout: str = "XYZIRT"
+    width_is_rings: bool = True
+    rate_hz: float = 10.0
+    columns: int = 1800
+    min_range_m: float = 0.4
+    max_range_m: float = 150.0
+    range_noise_m: float = 0.02
+    ring_elevations_deg: list[float]
+    intensity_scale: float = 2500.0
+    atmospheric_alpha_per_km: float = 0.03
+    dropout_probability: float = 0.01
+    min_detectable_intensity: float = 0.05
+    smoke_extinction_per_m: float = 0.6
+    smoke_early_return_probability: float = 0.7
+    smoke_return_intensity: float = 4.0
+
+
+class RadarConfig(_Model):
+    name: str
+    topic: str = "/radar_enhanced_pcl"
+    topic_pcl2: str = "/radar_enhanced_pcl2"
+    frame_id: str = "oculii"
+    rate_hz: float = 14.0
+    doppler_sign: float = 1.0
+    fov_azimuth_deg: float = 113.0
+    fov_elevation_deg: float = 45.0
+    max_range_m: float = 120.0
+    min_range_m: float = 1.0
+    range_resolution_m: float = 0.86
+    azimuth_resolution_deg: float = 0.5
+    elevation_resolution_deg: float = 1.0
+    ray_azimuth_step_deg: float = 0.6
+    ray_elevation_step_deg: float = 1.2
+    points_budget: int = 320
+    antenna_rolloff_db: float = 10.0
+    power_constant_db: float = 95.0
+    detection_threshold_db: float = 8.0
+    fading_sigma_db: float = 4.0
+    doppler_noise_mps: float = 0.03
+    doppler_resolution_mps: float = 0.05
+    position_noise_fraction: float = 0.3
+    ground_ghost_probability: float = 0.12
+    ground_ghost_loss_db: float = 6.0
+    wall_ghost_probability: float = 0.25
+    wall_ghost_loss_db: float = 8.0
+    clutter_points_mean: float = 12.0
+    pedestrian_transmission: float = 0.5
+
+
+class MountConfig(_Model):
+    xyz: list[float] = Field(min_length=3, max_length=3)
+    rpy_deg: list[float] = Field(min_length=3, max_length=3)
+
+    def matrix(self) -> np.ndarray:
+        return from_xyz_rpy(self.xyz, np.deg2rad(self.rpy_deg))
+
+
+class ExtrinsicsConfig(_Model):
+    lidar: MountConfig
+    radar: MountConfig
+
+
+class BaseConfig(_Model):
+    name: str
+    cmd_vel_topic: str = "/cmd_vel"
+    odom_topic: str = "/odom"
+    odom_rate_hz: float = 50.0
+    base_frame: str = "base_link"
+    odom_frame: str = "odom"
+    max_linear_mps: float = 1.5
+    max_angular_radps: float = 0.5235
+    max_linear_accel_mps2: float = 1.0
+    max_angular_accel_radps2: float = 1.5
+    wheel_base_m: float = 0.498
+    body_height_m: float = 0.35
+    yaw_slip_fraction: float = 0.04
+    yaw_slip_noise: float = 0.02
+    linear_slip_fraction: float = 0.01
+    linear_noise_mps: float = 0.01
+    cmd_timeout_s: float = 0.5
+    extrinsics: ExtrinsicsConfig
+
+
+class PilotConfig(_Model):
+    cruise_speed_mps: float = 1.2
+    speed_variation_mps: float = 0.15
+    lateral_wobble_m: float = 0.12
+    wobble_wavelength_m: float = 14.0
+    lookahead_m: float = 1.6
+    max_lateral_accel_mps2: float = 0.6
+    stops_per_100m: float = 0.6
+    stop_duration_s: tuple[float, float] = (1.5, 4.0)
+    end_tolerance_m: float = 0.5
+
+
+class WorldConfig(_Model):
+    terrain_cell_m: float = 2.0
+    terrain_margin_m: float = 60.0
+    path_clearance_m: float = 1.4
+
+
+class SimConfig(_Model):
+    physics_dt_s: float = 0.01
+    ground_truth_rate_hz: float = 50.0
+    lidar: LidarConfig
+    radar: RadarConfig
+    base: BaseConfig
+    pilot: PilotConfig = PilotConfig()
+    world: WorldConfig = WorldConfig()
+
+
+def default_config_dir() -> Path:
+    """The repository's ``config/`` (or ``$LTR2_CONFIG_DIR``)."""
+    env = os.environ.get("LTR2_CONFIG_DIR")
+    if env:
+        return Path(env)
+    return Path(__file__).resolve().parents[4] / "config"
+
+
+def _read_yaml(path: Path) -> dict[str, Any]:
+    try:
+        with open(path) as f:
+            data = yaml.safe_load(f) or {}
+    except FileNotFoundError as exc:
+        raise FileNotFoundError(f"config file not found: {path}") from exc
+    if not isinstance(data, dict):
+        raise ValueError(f"config file {path} does not hold a mapping")
+    return data
+
+
+def _apply_override(tree: dict[str, Any], dotted: str, value: Any) -> None:
+    keys = dotted.split(".")
+    node = tree
+    for key in keys[:-1]:
+        if key not in node or not isinstance(node[key], dict):
+            raise KeyError(f"unknown config key '{dotted}'")
+        node = node[key]
+    if keys[-1] not in node:
+        raise KeyError(f"unknown config key '{dotted}'")
+    node[keys[-1]] = value
+
+
+def load_sim_config(
+    config_dir: Path | str | None = None, overrides: dict[str, Any] | None = None
+) -> SimConfig:
+    """Load ``sim.yaml`` plus the sensor files it names; apply dotted overrides."""
+    root = Path(config_dir) if config_dir else default_config_dir()
+    raw = _read_yaml(root / "sim.yaml")
+    tree: dict[str, Any] = {
+        "physics_dt_s": raw.get("physics_dt_s", 0.01),
+        "ground_truth_rate_hz": raw.get("ground_truth_rate_hz", 50.0),
+        "lidar": _read_yaml(root / raw.get("lidar_config", "sensors/helios32.yaml")),
+        "radar": _read_yaml(root / raw.get("radar_config", "sensors/oculii_eagle.yaml")),
+        "base": _read_yaml(root / raw.get("base_config", "sensors/scout2.yaml")),
+        "pilot": raw.get("pilot", {}),
+        "world": raw.get("world", {}),
+    }
+    defaults = SimConfig(**tree).model_dump()
+    for key, value in (overrides or {}).items():
+        _apply_override(defaults, key, value)
+    return SimConfig(**defaults)

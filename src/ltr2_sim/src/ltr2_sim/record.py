@@ -1,0 +1,144 @@
+"""Record a scripted drive through a scenario into a ROS 1 bag (``ltr2 sim record``).
+
+The bag holds the real drivers' topics; a ``<bag>.meta.json`` beside it keeps the
+scenario, seed, phase, effective config, git revision and the recording summary, so
+every bag says how it was made. SIGINT/SIGTERM close the bag cleanly (indexed);
+a SIGKILL leaves finished chunks on disk that ``rosbag reindex`` recovers.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+from tqdm import tqdm
+
+from ltr2_sim.bagwriter import SimBagWriter
+from ltr2_sim.config import SimConfig, load_sim_config
+from ltr2_sim.scenarios import validate
+from ltr2_sim.simulator import Simulator
+from ltr2_sim.types import RecordingSummary, SimEvent
+
+
+class RecordError(RuntimeError):
+    """The recording cannot start or was interrupted (message is one line for the CLI)."""
+
+
+class RecordingInterrupted(RecordError):
+    def __init__(self, path: Path, summary: RecordingSummary):
+        super().__init__(f"recording interrupted after {summary.sim_seconds:.1f} s of simulation; "
+                         f"{path} was closed and stays readable")
+        self.path = path
+        self.summary = summary
+
+
+def git_revision() -> str:
+    """Short git revision of the workspace, or 'unknown' outside a checkout."""
+    try:
+        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=Path(__file__).resolve().parent,
+                             capture_output=True, text=True, timeout=5)
+        return out.stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def check_writable(out: Path) -> None:
+    """Fail early, with one line, if the bag cannot be written where asked."""
+    parent = out.parent if str(out.parent) else Path(".")
+    if out.exists() and out.is_dir():
+        raise RecordError(f"output path {out} is a directory")
+    if not parent.exists():
+        try:
+            parent.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise RecordError(f"cannot create output directory {parent}: {exc.strerror}") from None
+    if not os.access(parent, os.W_OK):
+        raise RecordError(f"output directory {parent} is not writable")
+
+
+def record(
+    scenario: str,
+    seed: int,
+    out: Path | str,
+    phase: str = "teach",
+    length_m: float | None = None,
+    config: SimConfig | None = None,
+    compression: str | None = None,
+    progress: bool = True,
+    on_event: Callable[[SimEvent, Simulator], None] | None = None,
+    time_limit_s: float | None = None,
+) -> RecordingSummary:
+    """Drive the scenario with the scripted pilot and write every stream to ``out``."""
+    out = Path(out)
+    spec, length = validate(scenario, length_m, phase)
+    check_writable(out)
+    cfg = config or load_sim_config()
+    sim = Simulator(scenario, seed, length, phase, driver="pilot", config=cfg)
+    limit = time_limit_s if time_limit_s is not None else length / 0.3 + 60.0
+    summary = RecordingSummary()
+    interrupted = False
+
+    def _on_term(signum, frame):  # SIGTERM behaves like Ctrl-C: close the bag cleanly
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, _on_term)
+    start = time.perf_counter()
+    try:
+        with SimBagWriter(out, sim.extrinsics, compression=compression, overwrite=True) as writer, tqdm(
+            total=round(sim.path.length, 1), unit="m", desc=f"{scenario} {phase}", disable=not progress,
+            leave=False,
+        ) as bar:
+            try:
+                while not sim.finished and sim.time < limit:
+                    for event in sim.advance(0.1):
+                        writer.write(event)
+                        if on_event is not None:
+                            on_event(event, sim)
+                    bar.n = round(min(sim.progress_m, sim.path.length), 1)
+                    bar.refresh()
+            except KeyboardInterrupt:
+                interrupted = True
+            summary.counts = dict(writer.counts)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    summary.wall_seconds = time.perf_counter() - start
+    summary.sim_seconds = sim.time
+    summary.distance_m = sim.distance_m
+    summary.reached_end = sim.finished
+    _write_meta(out, scenario, seed, phase, length, cfg, sim, summary, interrupted)
+    if interrupted:
+        raise RecordingInterrupted(out, summary)
+    if not sim.finished:
+        raise RecordError(f"the pilot did not reach the end of {scenario} within {limit:.0f} s "
+                          f"(at {sim.progress_m:.1f} of {sim.path.length:.1f} m); {out} holds what was driven")
+    return summary
+
+
+def _write_meta(out: Path, scenario: str, seed: int, phase: str, length: float, cfg: SimConfig,
+                sim: Simulator, summary: RecordingSummary, interrupted: bool) -> None:
+    meta = {
+        "scenario": scenario,
+        "seed": seed,
+        "phase": phase,
+        "length_m": length,
+        "world": sim.world.description,
+        "changes": sim.scenario.changes,
+        "git_revision": git_revision(),
+        "interrupted": interrupted,
+        "summary": {
+            "sim_seconds": summary.sim_seconds,
+            "wall_seconds": summary.wall_seconds,
+            "realtime_factor": summary.realtime_factor,
+            "distance_m": summary.distance_m,
+            "reached_end": summary.reached_end,
+            "messages": summary.counts,
+        },
+        "T_world_odom": sim.T_world_odom.tolist(),
+        "config": cfg.model_dump(mode="json"),
+    }
+    out.with_name(out.name + ".meta.json").write_text(json.dumps(meta, indent=1))
