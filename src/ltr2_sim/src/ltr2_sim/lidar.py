@@ -74,7 +74,7 @@ class LidarModel:
 
         valid &= intensity >= cfg.min_detectable_intensity
         d = d + rng.normal(0.0, cfg.range_noise_m, size=d.shape)
-        local = self.directions.reshape(-1, 3) * d[:, None]
+        local = self.directions.reshape(-1, 3) * np.where(valid, d, 0.0)[:, None]
         local[~valid] = np.nan
         intensity = np.where(valid, np.clip(intensity, 0.0, 255.0), 0.0)  # driver: 0 for NaN points
         return LidarScan(

@@ -9,9 +9,9 @@ a SIGKILL leaves finished chunks on disk that ``rosbag reindex`` recovers.
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
+import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -48,17 +48,21 @@ def git_revision() -> str:
 
 
 def check_writable(out: Path) -> None:
-    """Fail early, with one line, if the bag cannot be written where asked."""
+    """Fail early, with one line, if the bag cannot be written where asked.
+
+    Probes with a real temporary file: permission bits alone say nothing for root.
+    """
     parent = out.parent if str(out.parent) else Path(".")
     if out.exists() and out.is_dir():
         raise RecordError(f"output path {out} is a directory")
-    if not parent.exists():
-        try:
-            parent.mkdir(parents=True, exist_ok=True)
-        except OSError as exc:
-            raise RecordError(f"cannot create output directory {parent}: {exc.strerror}") from None
-    if not os.access(parent, os.W_OK):
-        raise RecordError(f"output directory {parent} is not writable")
+    if parent.exists() and not parent.is_dir():
+        raise RecordError(f"cannot write {out}: {parent} is not a directory")
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=parent, prefix=".ltr2-probe-"):
+            pass
+    except OSError as exc:
+        raise RecordError(f"cannot write {out}: {exc.strerror or exc}") from None
 
 
 def record(

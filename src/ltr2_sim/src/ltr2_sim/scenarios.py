@@ -294,12 +294,12 @@ SCENARIOS: dict[str, ScenarioSpec] = {
     s.name: s
     for s in [
         ScenarioSpec("campus-long", "A", 1325.8, "long mixed campus route: buildings, trees, poles, cars",
-                     PathStyle(), CAMPUS, (3.0, 9.0), {"elevation": 9.6, "bump": 0.25}),
+                     PathStyle(), CAMPUS, (2.0, 6.0), {"elevation": 9.6, "bump": 0.25}),
         ScenarioSpec("parked-cars", "B", 516.7, "rows of parked cars that move between teach and repeat",
                      PathStyle(), {"car": 8, "tree": 1, "pole": 1, "building": 1.5}, (1.0, 4.0),
                      {"elevation": 7.6, "bump": 0.2}, car_changes=(0.35, 0.3, 0.25)),
         ScenarioSpec("pedestrians", "C", 293.4, "crowds of moving pedestrians in the repeat",
-                     PathStyle(), CAMPUS, (3.0, 9.0), {"elevation": 1.0, "bump": 0.1},
+                     PathStyle(), CAMPUS, (2.0, 6.0), {"elevation": 1.0, "bump": 0.1},
                      pedestrians_per_100m=(1.5, 14.0)),
         ScenarioSpec("riverbank", "D", 353.7, "open riverbank: water on one side, little structure",
                      PathStyle(radius_m=(6, 20), turn_deg=(15, 60)),
@@ -314,9 +314,9 @@ SCENARIOS: dict[str, ScenarioSpec] = {
                      {"pillar": 1}, (18.0, 30.0), {"elevation": 4.2, "bump": 0.05},
                      clearance_m=2.0, curbs=False, corridor=True),
         ScenarioSpec("slopes", "G", 711.8, "large pitch oscillation on steep ramps",
-                     PathStyle(), CAMPUS, (3.0, 10.0), {"elevation": 0.9, "ramp": 0.45}),
+                     PathStyle(), CAMPUS, (2.0, 7.0), {"elevation": 0.9, "ramp": 0.45}),
         ScenarioSpec("smoke", "Smoke", 105.1, "a 20 m x 20 m smoke cloud over the route in the repeat",
-                     PathStyle(straight_m=(15, 40), radius_m=(3, 8)), CAMPUS, (3.0, 8.0),
+                     PathStyle(straight_m=(15, 40), radius_m=(3, 8)), CAMPUS, (2.0, 6.0),
                      {"elevation": 0.1, "bump": 0.05}, smoke=True),
         ScenarioSpec("change-1", "Finetune1", 246.6, "buildings demolished and built between teach and repeat",
                      PathStyle(), {**CAMPUS, "building": 6}, (3.0, 8.0), {"elevation": 0.2, "bump": 0.1},
@@ -325,7 +325,7 @@ SCENARIOS: dict[str, ScenarioSpec] = {
                      PathStyle(), {**CAMPUS, "building": 6}, (3.0, 8.0), {"elevation": 0.4, "bump": 0.15},
                      building_changes=(0.6, 0.5)),
         ScenarioSpec("large-scale", "Large-scale", 4627.0, "multi-kilometre campus route",
-                     PathStyle(straight_m=(20, 90)), CAMPUS, (3.5, 10.0), {"elevation": 26.0, "bump": 0.3}),
+                     PathStyle(straight_m=(20, 90)), CAMPUS, (2.5, 7.0), {"elevation": 26.0, "bump": 0.3}),
     ]
 }
 
