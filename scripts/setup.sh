@@ -9,6 +9,7 @@
 #
 # Environment knobs:
 #   LTR2_SKIP_APT=1     skip the apt step (machines where you are not root and have ROS)
+#   LTR2_WITH_RVIZ=1    also install Debian's rviz (for launch files with rviz:=true)
 #   LTR2_PYTHON=...     base interpreter for the venv (default /usr/bin/python3: it must be
 #                       Debian's python, which sees Debian's rospy)
 set -euo pipefail
@@ -33,6 +34,11 @@ APT_PACKAGES=(
     libusb-1.0-0 libgomp1 libgl1 libegl1 libx11-6
     cmake g++ make
 )
+
+# rviz is optional (Qt and OGRE are large; CI needs no display): LTR2_WITH_RVIZ=1 adds it.
+if [ "${LTR2_WITH_RVIZ:-0}" = 1 ]; then
+    APT_PACKAGES+=(rviz)
+fi
 
 now_ms() { local t=${EPOCHREALTIME/[.,]/}; echo $((t / 1000)); }
 T0=$(now_ms)

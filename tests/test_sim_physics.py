@@ -36,8 +36,7 @@ class Recording:
             if isinstance(event, RadarScan):
                 self.labels[round(event.stamp * 1e3)] = event
 
-        self.summary = record(scenario, seed, self.bag_path, phase, LENGTH, CFG, progress=False,
-                              on_event=keep)
+        self.summary = record(scenario, seed, self.bag_path, phase, LENGTH, CFG, progress=False, on_event=keep)
         self.world = build_world(scenario, seed, LENGTH, phase, CFG.world).world
         self.messages: dict[str, list] = {}
         with rosbag.Bag(str(self.bag_path)) as bag:
@@ -59,6 +58,7 @@ class Recording:
 
     def label(self, msg) -> RadarScan:
         from ltr2_sim.types import SIM_EPOCH
+
         return self.labels[round((msg.header.stamp.to_sec() - SIM_EPOCH) * 1e3)]
 
 
@@ -106,8 +106,15 @@ def test_lidar_has_32_rings_at_10_hz(bags):
     m = msgs[len(msgs) // 2]
     assert (m.width, m.height, m.point_step, m.is_dense) == (32, 1800, 26, False)
     assert [(f.name, f.offset, f.datatype) for f in m.fields] == [
-        ("x", 0, 7), ("y", 4, 7), ("z", 8, 7), ("intensity", 12, 7), ("ring", 16, 4), ("timestamp", 18, 8)]
+        ("x", 0, 7),
+        ("y", 4, 7),
+        ("z", 8, 7),
+        ("intensity", 12, 7),
+        ("ring", 16, 4),
+        ("timestamp", 18, 8),
+    ]
     from sensor_msgs import point_cloud2
+
     pts = np.array(list(point_cloud2.read_points(m, field_names=("x", "ring", "timestamp"))))
     assert set(pts[:, 1].astype(int)) == set(range(32))
     valid = np.isfinite(pts[:, 0])
@@ -241,6 +248,7 @@ def test_wheel_odometry_drifts_like_a_skid_steer(bags):
     T0, _, _ = rec.gt_at(odom[0].header.stamp.to_sec())
     T1, _, _ = rec.gt_at(odom[-1].header.stamp.to_sec())
     from ltr2_gtsam.se3 import invert
+
     gt_end_in_start = (invert(T0) @ T1)[:2, 3]
     error = np.linalg.norm(p_odom[-1] - gt_end_in_start)
     driven = rec.summary.distance_m
@@ -255,10 +263,15 @@ def test_rosbag_info_reads_a_recorded_bag(bags):
     rec = bags["smoke_repeat"]
     out = subprocess.run(["rosbag", "info", str(rec.bag_path)], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
-    for topic, kind in [("/rslidar_points", "sensor_msgs/PointCloud2"), ("/radar_enhanced_pcl", "sensor_msgs/PointCloud"),
-                        ("/radar_enhanced_pcl2", "sensor_msgs/PointCloud2"), ("/odom", "nav_msgs/Odometry"),
-                        ("/tf", "tf2_msgs/TFMessage"), ("/tf_static", "tf2_msgs/TFMessage"),
-                        ("/ground_truth/odom", "nav_msgs/Odometry")]:
+    for topic, kind in [
+        ("/rslidar_points", "sensor_msgs/PointCloud2"),
+        ("/radar_enhanced_pcl", "sensor_msgs/PointCloud"),
+        ("/radar_enhanced_pcl2", "sensor_msgs/PointCloud2"),
+        ("/odom", "nav_msgs/Odometry"),
+        ("/tf", "tf2_msgs/TFMessage"),
+        ("/tf_static", "tf2_msgs/TFMessage"),
+        ("/ground_truth/odom", "nav_msgs/Odometry"),
+    ]:
         line = next(ln for ln in out.stdout.splitlines() if topic + " " in ln)
         assert kind in line
         assert f"{len(rec.messages[topic])} msg" in line

@@ -23,7 +23,6 @@ power_constant_db: 85.0
 detection_threshold_db: 12.0
 fading_sigma_db: 4.0       # log-normal fading of each cell's power
 doppler_noise_mps: 0.03
-doppler_resolution_mps: 0.05
 position_noise_fraction: 0.3   # 1-sigma noise as a fraction of a resolution cell
 # Multipath: ground bounce mirrors a detection below the ground; wall bounce puts a
 # ghost behind a strong specular reflector at the total path length.

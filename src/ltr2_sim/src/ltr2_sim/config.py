@@ -65,7 +65,6 @@ class RadarConfig(_Model):
     detection_threshold_db: float = 8.0
     fading_sigma_db: float = 4.0
     doppler_noise_mps: float = 0.03
-    doppler_resolution_mps: float = 0.05
     position_noise_fraction: float = 0.3
     ground_ghost_probability: float = 0.12
     ground_ghost_loss_db: float = 6.0

@@ -93,7 +93,10 @@ def record(
     previous = signal.signal(signal.SIGTERM, _on_term)
     start = time.perf_counter()
     try:
-        with SimBagWriter(out, sim.extrinsics, compression=compression, overwrite=True) as writer, tqdm(
+        topics = {"lidar": cfg.lidar.topic, "radar_pcl": cfg.radar.topic, "radar_pcl2": cfg.radar.topic_pcl2,
+                  "odom": cfg.base.odom_topic}
+        with SimBagWriter(out, sim.extrinsics, topics, cfg.lidar.layout, lidar_width_is_rings=cfg.lidar.width_is_rings,
+                          compression=compression, overwrite=True) as writer, tqdm(
             total=round(sim.path.length, 1), unit="m", desc=f"{scenario} {phase}", disable=not progress,
             leave=False,
         ) as bar:

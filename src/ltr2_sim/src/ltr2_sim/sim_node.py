@@ -472,12 +472,12 @@ class SimNode:
 def main() -> None:
     """Entry point of ``rosrun ltr2_sim sim_node`` (remapping arguments from sys.argv)."""
     rospy.init_node("ltr2_sim")
-    try:
+    try:  # bad parameters (unknown scenario, bad length, ...) end the node with one line
         params = SimNodeParams.from_ros()
+        node = SimNode(params)
     except ValueError as exc:
         rospy.logfatal("ltr2 sim: %s", exc)
         raise SystemExit(2) from None
-    node = SimNode(params)
     try:
         node.run()
     except rospy.ROSInterruptException:
