@@ -23,3 +23,9 @@ min_detectable_intensity: 0.05   # below this (after attenuation) the return is 
 smoke_extinction_per_m: 0.6
 smoke_early_return_probability: 0.7   # else the scattered beam is lost
 smoke_return_intensity: 4.0
+# Driver adapter (ltr2_cmr.adapters; the simulator ignores these). Layout "generic" reads
+# any PointCloud2 through field_names (null: the message has no such field).
+field_names: {x: x, y: y, z: z, intensity: intensity, ring: ring, timestamp: timestamp}
+timestamp_mode: absolute  # per-point time: absolute (rslidar_sdk), relative (to header stamp) or auto
+timestamp_scale: 1.0      # multiply the timestamp field by this to get seconds (1e-9 for ns)
+check_frame_id: true      # reject clouds whose header.frame_id is not frame_id

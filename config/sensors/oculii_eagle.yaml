@@ -32,3 +32,8 @@ wall_ghost_probability: 0.25
 wall_ghost_loss_db: 8.0
 clutter_points_mean: 12.0
 pedestrian_transmission: 0.5   # chance a ray continues past a pedestrian
+# Driver adapter (ltr2_cmr.adapters; the simulator ignores these). Same names for the
+# PointCloud channels and the PointCloud2 fields; every other field goes to extras.
+field_names: {x: x, y: y, z: z, doppler: Doppler, power: Power}
+power_kind: snr_db         # snr_db (Oculii Power) or rcs_dbsm
+check_frame_id: true       # reject frames whose header.frame_id is not frame_id

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import yaml
@@ -20,6 +20,27 @@ from ltr2_gtsam.se3 import from_xyz_rpy
 
 class _Model(BaseModel):
     model_config = ConfigDict(extra="forbid")
+
+
+class LidarFieldNames(_Model):
+    """PointCloud2 field names the LiDAR adapter reads (``None``: the message has none)."""
+
+    x: str = "x"
+    y: str = "y"
+    z: str = "z"
+    intensity: str | None = "intensity"
+    ring: str | None = "ring"
+    timestamp: str | None = "timestamp"
+
+
+class RadarFieldNames(_Model):
+    """PointCloud2 field / PointCloud channel names the radar adapters read."""
+
+    x: str = "x"
+    y: str = "y"
+    z: str = "z"
+    doppler: str = "Doppler"
+    power: str | None = "Power"
 
 
 class LidarConfig(_Model):
@@ -41,6 +62,11 @@ class LidarConfig(_Model):
     smoke_extinction_per_m: float = 0.6
     smoke_early_return_probability: float = 0.7
     smoke_return_intensity: float = 4.0
+    # driver adapter (ltr2_cmr.adapters); the simulator does not read these
+    field_names: LidarFieldNames = LidarFieldNames()
+    timestamp_mode: Literal["absolute", "relative", "auto"] = "absolute"
+    timestamp_scale: float = 1.0
+    check_frame_id: bool = True
 
 
 class RadarConfig(_Model):
@@ -72,6 +98,10 @@ class RadarConfig(_Model):
     wall_ghost_loss_db: float = 8.0
     clutter_points_mean: float = 12.0
     pedestrian_transmission: float = 0.5
+    # driver adapter (ltr2_cmr.adapters); the simulator does not read these
+    field_names: RadarFieldNames = RadarFieldNames()
+    power_kind: Literal["snr_db", "rcs_dbsm"] = "snr_db"
+    check_frame_id: bool = True
 
 
 class MountConfig(_Model):

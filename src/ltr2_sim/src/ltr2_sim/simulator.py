@@ -185,12 +185,18 @@ class Simulator:
         )
 
     def _ground_truth(self, t: float, T: np.ndarray) -> GroundTruthSample:
-        s = self.base.state
+        """True pose and body-frame twist; the twist is the exact derivative of the pose
+        history (terrain pitch and roll rates and the lever arm of the body height included)."""
+        t_prev, T_prev = self._history[-2] if len(self._history) > 1 else (t, T)
+        dt = max(t - t_prev, 1e-9)
+        R = T[:3, :3]
+        linear = R.T @ (T[:3, 3] - T_prev[:3, 3]) / dt
+        angular = Rotation.from_matrix(T_prev[:3, :3].T @ R).as_rotvec() / dt
         return GroundTruthSample(
             stamp=t,
             T_world_base=T.copy(),
-            linear=np.array([s.v_true, 0.0, 0.0]),
-            angular=np.array([0.0, 0.0, s.w_true]),
+            linear=linear,
+            angular=angular,
             child_frame_id=self.cfg.base.base_frame,
         )
 

@@ -1,0 +1,68 @@
+# LTR2 system parameters. Defaults are the paper's "Parameters of the LTR2 system" table
+# (Tab. param); each section is read by one core's config schema. Override any key with
+# `--set section.key=value` on the CLI or a launch arg.
+
+doppler:               # Sec. III-D, eq. 10-11: RANSAC ego-velocity from radar Doppler
+  min_sample: 3                 # M
+  confidence: 0.99              # p
+  inlier_ratio: 0.7             # eta, expected
+  max_iterations: 120           # N_iter
+  inlier_threshold_mps: 0.10    # gamma_doppler
+  min_points: 5                 # below: no estimate
+  max_condition_number: 1.0e4   # reject ill-conditioned H^T H
+  zero_velocity_threshold_mps: 0.05   # median |doppler| below ...
+  zero_velocity_min_fraction: 0.5     # ... and this fraction within gamma of zero: the sensor stands still
+  min_range_m: 1.0              # nearer points are dropped
+  min_inlier_ratio: 0.3         # consensus below this fraction of the points: no estimate
+  refine_iterations: 2          # re-select the inliers with the refit, refit again
+  noise_floor_mps: 0.01         # lower bound of sigma in the covariance sigma^2 (H^T H)^-1
+  prior_gate_mps: 0.25          # with a velocity prior (last frame, odometry): hypotheses farther are skipped
+  seed: 0                       # RANSAC sampling seed (deterministic)
+
+preprocess:            # Sec. IV-A
+  theta_mask_deg: 135.0         # azimuth of the LiDAR mask around the prior (radar FOV widened)
+  elevation_mask_deg: [-30.0, 30.0]   # widened elevation band of the mask
+  max_range_m: 80.0
+  atmospheric_alpha_per_km: 0.03      # alpha of the pseudo radar intensity
+  image_rows: 32                # Helios-32 rings
+  image_cols: 675               # 360 deg / 675 columns
+  rows_by_ring: true            # non-uniform beams: one row per ring
+  min_range_m: 0.0              # range gate from the prior radar pose (LiDAR crop and radar points)
+  lidar_config: sensors/helios32.yaml   # ring elevations of the image rows (config dir relative)
+  ring_elevations_deg: null     # explicit ring table in ring order; overrides lidar_config
+  fov_up_deg: 15.0              # evenly spaced rows over [fov_down, fov_up] when there is no ring table
+  fov_down_deg: -55.0
+  row_margin_deg: 2.0           # points this far beyond the outermost rings are not projected
+  normalization:                # each modality separately, per frame, to [0, 1]
+    method: robust_max          # robust_max (x / p_high, keeps eq. 9's proportionality) | log_minmax | fixed
+    percentile_low: 1.0         # log_minmax only
+    percentile_high: 99.0
+    lidar_fixed_scale: 255.0    # fixed: x / scale (per-dataset statistics)
+    radar_fixed_scale: 500.0     # sqrt(linear SNR): 500 is a 54 dB return (about p99 in the simulator)
+
+registration:          # classical baselines; every method shares the interface
+  max_correspondence_m: 1.5
+  max_iterations: 50
+  voxel_m: 0.3                  # LiDAR target downsampling (the radar source never is)
+  min_radar_points: 8
+  min_target_points: 20         # LiDAR points left after downsampling
+  min_fitness: 0.3              # success needs this fraction of radar points matched
+  max_correction_m: 2.0         # larger jumps from the prior count as failures
+  max_correction_deg: 20.0
+  score_sigma_m: 0.3            # score = mean exp(-d^2 / 2 sigma^2) over radar points, d <= max_correspondence_m
+  num_threads: 1                # small_gicp; open3d follows OMP_NUM_THREADS
+  icp: {}
+  gicp: {covariance_neighbours: 20, source_covariance_neighbours: 10}
+  ndt:
+    resolution_m: 1.0
+    outlier_thresholds: [1.0e+5, 9.0]   # one open3d NDT run per gate (squared Mahalanobis), coarse to fine
+  gicp_sg: {covariance_neighbours: 20, source_covariance_neighbours: 10}
+  vgicp: {voxel_resolution_m: 1.0, covariance_neighbours: 20, source_covariance_neighbours: 10}
+  adpgicp:                      # GICP with the radar's measurement uncertainty as covariances
+    # A detection is uniform within its resolution cell: sigma = resolution / sqrt(12)
+    # (0.86 m, 0.5 deg, 1.0 deg from config/sensors/oculii_eagle.yaml).
+    range_sigma_m: 0.248
+    azimuth_sigma_deg: 0.144
+    elevation_sigma_deg: 0.289
+    covariance_neighbours: 20   # LiDAR neighbourhood covariances of the target
+    use_driver_accuracy: false  # true: per-point rangeAccu/aziAccu/eleAccu from the driver where present

@@ -1,0 +1,40 @@
+"""Motion compensation of a spinning-LiDAR sweep from per-point timestamps.
+
+A sweep's points are measured in the sensor frame at their own firing times; with a pose
+source ``T_world_lidar(t)`` every point is moved into the sensor frame at one reference
+time: ``p_ref = inv(T(t_ref)) @ T(t_i) @ p_i``. Teach frames are deskewed with the teach
+odometry (kiss-icp deskews the same way internally); benchmarks use ground truth.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+
+from ltr2_cmr.frames import LidarFrame
+from ltr2_gtsam.se3 import invert
+
+
+def deskew(frame: LidarFrame, pose_at: Callable[[np.ndarray], np.ndarray], t_ref: float | None = None,
+           time_bins: int = 64) -> LidarFrame:
+    """The frame with every point expressed at ``t_ref`` (default: the header stamp).
+
+    ``pose_at(times) -> (K, 4, 4)`` gives T_world_lidar. Points are grouped into
+    ``time_bins`` bins of firing time (a column group) so only K poses are evaluated.
+    """
+    if frame.timestamps is None or len(frame) == 0:
+        return frame
+    t_ref = frame.stamp if t_ref is None else t_ref
+    ts = frame.timestamps
+    edges = np.linspace(ts.min(), ts.max() + 1e-9, time_bins + 1)
+    bins = np.clip(np.digitize(ts, edges) - 1, 0, time_bins - 1)
+    centres = 0.5 * (edges[:-1] + edges[1:])
+    poses = pose_at(np.concatenate([[t_ref], centres]))
+    T_ref_inv = invert(poses[0])
+    rel = np.einsum("ij,kjl->kil", T_ref_inv, poses[1:])  # (K, 4, 4): T_ref_ti
+    R = rel[bins, :3, :3]
+    t = rel[bins, :3, 3]
+    pts = np.einsum("nij,nj->ni", R, frame.points) + t
+    return LidarFrame(stamp=t_ref, points=pts, intensity=frame.intensity, frame_id=frame.frame_id,
+                      ring=frame.ring, timestamps=np.full(len(pts), t_ref), num_rings=frame.num_rings)

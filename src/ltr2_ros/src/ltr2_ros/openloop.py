@@ -1,0 +1,316 @@
+"""Open-loop registration benchmark (``ltr2 bench openloop``).
+
+Records (or reuses) a teach and a repeat bag of a scenario, pairs each repeat radar frame
+with the teach LiDAR frame nearest *ahead* of it within 3 m (ground truth), gives every
+method the same prior — the true ``T_l_r`` perturbed by σ_t per horizontal axis and σ_yaw,
+plus an extra yaw noise level — and measures RTE, RYE, success rate and time per frame.
+It also measures the Doppler ego-speed error of every evaluated radar frame.
+
+Teach LiDAR frames are deskewed with ground truth to their header stamp (what a teach
+graph built with good odometry holds); repeat radar frames are used as recorded.
+Pure Python: bags through ``ltr2_cmr.bagio``, no ROS master.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ltr2_gtsam.metrics import percentile_summary, relative_pose_error, summarize_errors
+from ltr2_gtsam.se3 import from_xyz_yaw
+
+DEFAULT_METHODS = ("icp", "gicp", "ndt", "vgicp", "adpgicp")
+
+
+@dataclass
+class OpenLoopConfig:
+    scenario: str
+    seed: int = 100
+    length_m: float | None = None
+    methods: list[str] = field(default_factory=lambda: list(DEFAULT_METHODS))
+    yaw_noise_deg: list[float] = field(default_factory=lambda: [0.0, 5.0, 15.0, 30.0])
+    sigma_t_m: float = 0.25  #: prior noise per horizontal axis
+    sigma_yaw_deg: float = 2.0  #: nominal prior yaw noise
+    max_pair_distance_m: float = 3.0
+    stride: int = 5  #: evaluate every stride-th repeat radar frame
+    max_pairs: int | None = None
+    prior_seed: int = 0
+    bag_dir: str | None = None  #: where bags are recorded or reused (default OUT/bags)
+
+
+@dataclass
+class Pair:
+    radar_index: int  #: index among the evaluated repeat radar frames
+    lidar_index: int  #: index of the teach LiDAR message
+    T_true: np.ndarray  #: true T_l_r
+
+
+def perturb_prior(T_true: np.ndarray, rng: np.random.Generator, sigma_t: float, sigma_yaw_deg: float,
+                  extra_yaw_deg: float) -> np.ndarray:
+    """The prior: the truth moved in the LiDAR frame by N(0, σ_t) in x, y and N(0, σ) in yaw."""
+    dx, dy = rng.normal(0.0, sigma_t, 2)
+    dyaw_deg = rng.normal(0.0, sigma_yaw_deg) + (rng.normal(0.0, extra_yaw_deg) if extra_yaw_deg > 0 else 0.0)
+    dyaw = np.deg2rad(dyaw_deg)
+    return from_xyz_yaw(dx, dy, 0.0, dyaw) @ T_true
+
+
+def pair_ahead(radar_poses: np.ndarray, lidar_poses: np.ndarray, max_distance: float) -> list[tuple[int, int]]:
+    """(radar i, lidar j): the LiDAR pose nearest ahead of each radar pose within max_distance.
+
+    "Ahead" is along the radar's heading; poses facing the other way (a route passing
+    itself in the opposite direction) are ignored.
+    """
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(lidar_poses[:, :2, 3])
+    heading_l = lidar_poses[:, :2, 0]
+    out = []
+    for i, T in enumerate(radar_poses):
+        cand = tree.query_ball_point(T[:2, 3], max_distance)
+        if not cand:
+            continue
+        cand = np.asarray(cand)
+        d = lidar_poses[cand, :2, 3] - T[:2, 3]
+        ahead = (d @ T[:2, 0] > 0) & (heading_l[cand] @ T[:2, 0] > 0)
+        if not np.any(ahead):
+            continue
+        c, dd = cand[ahead], np.linalg.norm(d[ahead], axis=1)
+        out.append((i, int(c[np.argmin(dd)])))
+    return out
+
+
+def write_outputs(out: Path, result: dict) -> None:
+    """results.json, tables.md and errors.png."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    (out / "results.json").write_text(json.dumps({k: v for k, v in result.items() if k != "_raw"}, indent=1))
+    methods = result["methods"]
+    levels = [f"{x:g}" for x in result["config"]["openloop"]["yaw_noise_deg"]]
+    lines = [f"# Open-loop registration: {result['scenario']} (seed {result['seed']}, "
+             f"{result['length_m']:.0f} m, {result['pairs']} pairs)", ""]
+    for metric, unit in [("rte_m", "m"), ("rye_deg", "deg"), ("success_rate", ""), ("ms_per_frame_median", "ms")]:
+        lines += [f"## {metric}" + (f" [{unit}]" if unit else ""), "",
+                  "| method | " + " | ".join(f"yaw noise {lv}°" for lv in levels) + " |",
+                  "|---|" + "---|" * len(levels)]
+        for m in methods:
+            cells = []
+            for lv in levels:
+                r = result["results"][m][lv]
+                v = r[metric]
+                if metric in ("rte_m", "rye_deg"):
+                    std = r[metric.replace("_m", "_std_m").replace("_deg", "_std_deg")]
+                    cells.append(f"{v:.3f} ± {std:.3f}")
+                elif metric == "success_rate":
+                    cells.append(f"{v:.1%}")
+                else:
+                    cells.append(f"{v:.1f} (p95 {r['ms_per_frame_p95']:.1f})")
+            lines.append(f"| {m} | " + " | ".join(cells) + " |")
+        lines.append("")
+    dop = result["doppler"]
+    lines += ["## Doppler ego-speed error", "",
+              f"median {dop['speed_error_median_mps']:.3f} m/s, p95 {dop['speed_error_p95_mps']:.3f} m/s over "
+              f"{dop['frames']} frames ({dop['valid_fraction']:.1%} valid estimates)", ""]
+    (out / "tables.md").write_text("\n".join(lines))
+
+    raw = result["_raw"]
+    fig, axes = plt.subplots(2, len(levels), figsize=(4 * len(levels), 7), squeeze=False)
+    for k, lv in enumerate(levels):
+        for m in methods:
+            t = np.asarray(raw[m][lv]["trans"])
+            y = np.asarray(raw[m][lv]["yaw"])
+            axes[0, k].hist(np.clip(t, 0, 2.0), bins=40, range=(0, 2.0), histtype="step", label=m)
+            axes[1, k].hist(np.clip(y, 0, 20.0), bins=40, range=(0, 20.0), histtype="step", label=m)
+        axes[0, k].set_title(f"extra yaw noise {lv}°")
+        axes[0, k].set_xlabel("RTE [m] (clipped at 2)")
+        axes[1, k].set_xlabel("RYE [deg] (clipped at 20)")
+    axes[0, 0].legend(fontsize=7)
+    fig.suptitle(f"{result['scenario']}: error distributions over {result['pairs']} pairs")
+    fig.tight_layout()
+    fig.savefig(out / "errors.png", dpi=100)
+    plt.close(fig)
+
+
+def summarize(raw: dict, methods: list[str], levels: list[str]) -> dict:
+    out: dict = {}
+    for m in methods:
+        out[m] = {}
+        for lv in levels:
+            r = raw[m][lv]
+            s = summarize_errors(np.asarray(r["trans"]), np.asarray(r["yaw"]))
+            ms = percentile_summary(np.asarray(r["ms"]), (50, 95))
+            ok = np.asarray(r["success"], dtype=bool)
+            ok_s = summarize_errors(np.asarray(r["trans"])[ok], np.asarray(r["yaw"])[ok])
+            out[m][lv] = {
+                "rte_m": s.rte_m, "rte_std_m": s.rte_std_m, "rye_deg": s.rye_deg, "rye_std_deg": s.rye_std_deg,
+                "rte_median_m": s.rte_median_m, "rye_median_deg": s.rye_median_deg,
+                "success_rate": float(ok.mean()) if ok.size else float("nan"),
+                "rte_successful_m": ok_s.rte_m, "rye_successful_deg": ok_s.rye_deg,
+                "prior_rte_m": float(np.mean(r["prior_trans"])), "prior_rye_deg": float(np.mean(r["prior_yaw"])),
+                "ms_per_frame_median": ms["p50"], "ms_per_frame_p95": ms["p95"],
+                "prepare_ms_median": percentile_summary(np.asarray(raw[m]["_prepare_ms"]), (50,))["p50"],
+                "pairs": s.count,
+            }
+    return out
+
+
+def evaluate_pair(method, target, radar, T_true: np.ndarray, prior: np.ndarray, sink: dict) -> None:
+    res = method.register(target, radar, prior)
+    t_err, y_err = relative_pose_error(T_true, res.T_l_r)
+    pt, py = relative_pose_error(T_true, prior)
+    sink["trans"].append(t_err)
+    sink["yaw"].append(y_err)
+    sink["success"].append(bool(res.success))
+    sink["ms"].append(float(res.time_ms))
+    sink["prior_trans"].append(pt)
+    sink["prior_yaw"].append(py)
+
+
+
+
+# --------------------------------------------------------------------------- the run
+
+
+def _bag_paths(cfg: OpenLoopConfig, bag_dir: Path, length: float) -> dict[str, Path]:
+    stem = f"{cfg.scenario}_s{cfg.seed}_l{length:g}"
+    return {phase: bag_dir / f"{stem}_{phase}.bag" for phase in ("teach", "repeat")}
+
+
+def ensure_bags(cfg: OpenLoopConfig, bag_dir: Path, length: float, progress: bool = True) -> dict[str, Path]:
+    """Record the teach and repeat bags unless a complete recording of them exists."""
+    from ltr2_sim.record import record
+
+    paths = _bag_paths(cfg, bag_dir, length)
+    for phase, path in paths.items():
+        meta = path.with_name(path.name + ".meta.json")
+        if path.exists() and meta.exists():
+            m = json.loads(meta.read_text())
+            if (m.get("scenario"), m.get("seed"), m.get("phase"), m.get("interrupted"),
+                    m["summary"].get("reached_end")) == (cfg.scenario, cfg.seed, phase, False, True):
+                continue
+        record(cfg.scenario, cfg.seed, path, phase, length, progress=progress)
+    return paths
+
+
+def run_openloop(cfg: OpenLoopConfig, out: Path, progress: bool = True) -> dict:
+    """The whole benchmark; writes results.json, tables.md, errors.png under ``out``."""
+    from tqdm import tqdm
+
+    from ltr2_cmr import bagio
+    from ltr2_cmr.deskew import deskew
+    from ltr2_cmr.doppler import estimate_ego_velocity, load_doppler_config
+    from ltr2_cmr.registration import build_registration, load_registration_config
+    from ltr2_sim.config import load_sim_config
+    from ltr2_sim.record import git_revision
+    from ltr2_sim.scenarios import validate
+
+    _, length = validate(cfg.scenario, cfg.length_m, "teach")
+    out.mkdir(parents=True, exist_ok=True)
+    bag_dir = Path(cfg.bag_dir) if cfg.bag_dir else out / "bags"
+    bag_dir.mkdir(parents=True, exist_ok=True)
+    bags = ensure_bags(cfg, bag_dir, length, progress)
+    sensors = load_sim_config()
+    reg_cfg = load_registration_config()
+    dop_cfg = load_doppler_config()
+    methods = {name: build_registration(name, reg_cfg) for name in cfg.methods}
+    levels = [f"{x:g}" for x in cfg.yaw_noise_deg]
+
+    with bagio.Bag(bags["teach"]) as teach, bagio.Bag(bags["repeat"]) as repeat:
+        ext = bagio.read_extrinsics(teach)
+        T_bl, T_br = ext[sensors.lidar.frame_id], ext[sensors.radar.frame_id]
+        gt_t_teach, gt_T_teach, _ = bagio.read_odometry(teach, "/ground_truth/odom")
+        gt_t_rep, gt_T_rep, gt_tw_rep = bagio.read_odometry(repeat, "/ground_truth/odom")
+        lidar_stamps = bagio.topic_stamps(teach, sensors.lidar.topic, source="header")
+        radar_stamps = bagio.topic_stamps(repeat, sensors.radar.topic, source="header")
+        keep_l = (lidar_stamps >= gt_t_teach[0]) & (lidar_stamps <= gt_t_teach[-1])
+        keep_r = (radar_stamps >= gt_t_rep[0]) & (radar_stamps <= gt_t_rep[-1])
+        T_wl = np.full((len(lidar_stamps), 4, 4), np.nan)
+        T_wl[keep_l] = bagio.interpolate_pose(gt_t_teach, gt_T_teach, lidar_stamps[keep_l]) @ T_bl
+        r_idx = np.flatnonzero(keep_r)[:: max(cfg.stride, 1)]
+        T_wr = bagio.interpolate_pose(gt_t_rep, gt_T_rep, radar_stamps[r_idx]) @ T_br
+        valid_l = np.flatnonzero(keep_l)
+        pairs_local = pair_ahead(T_wr, T_wl[valid_l], cfg.max_pair_distance_m)
+        pairs = [Pair(i, int(valid_l[j]), np.linalg.inv(T_wl[valid_l[j]]) @ T_wr[i]) for i, j in pairs_local]
+        if cfg.max_pairs:
+            pairs = pairs[: cfg.max_pairs]
+        if not pairs:
+            raise RuntimeError(f"no radar frame of {bags['repeat']} has a teach LiDAR frame within "
+                               f"{cfg.max_pair_distance_m} m ahead")
+
+        # Radar frames of the evaluated pairs (small: ~300 points each), read in one pass.
+        wanted = {int(r_idx[p.radar_index]) for p in pairs}
+        radar: dict[int, object] = {}
+        for k, frame in enumerate(bagio.iter_radar(repeat, sensors.radar, "pcl")):
+            if k in wanted:
+                radar[k] = frame
+
+        # Doppler ego-speed against ground truth for every evaluated radar frame.
+        speed_err, vec_err, dop_valid = [], [], 0
+        for k in sorted(wanted):
+            est = estimate_ego_velocity(radar[k], dop_cfg)
+            t = radar[k].stamp
+            i = int(np.argmin(np.abs(gt_t_rep - t)))
+            v_b, w_b = gt_tw_rep[i, :3], gt_tw_rep[i, 3:]
+            v_true = T_br[:3, :3].T @ (v_b + np.cross(w_b, T_br[:3, 3]))
+            if est.valid:
+                dop_valid += 1
+                speed_err.append(abs(np.linalg.norm(est.velocity) - np.linalg.norm(v_true)))
+                vec_err.append(float(np.linalg.norm(est.velocity - v_true)))
+
+        # Same priors for every method: one seeded draw per pair and noise level.
+        rng = np.random.default_rng(cfg.prior_seed)
+        priors = {lv: [perturb_prior(p.T_true, rng, cfg.sigma_t_m, cfg.sigma_yaw_deg, float(lv)) for p in pairs]
+                  for lv in levels}
+        raw = {m: {lv: {k: [] for k in ("trans", "yaw", "success", "ms", "prior_trans", "prior_yaw")}
+                   for lv in levels} | {"_prepare_ms": []} for m in methods}
+
+        by_lidar: dict[int, list[int]] = {}
+        for n, p in enumerate(pairs):
+            by_lidar.setdefault(p.lidar_index, []).append(n)
+        pose_at = lambda ts: bagio.interpolate_pose(gt_t_teach, gt_T_teach, ts, clamp_s=0.2) @ T_bl  # noqa: E731
+        start = time.perf_counter()
+        bar = tqdm(total=len(pairs), desc=f"openloop {cfg.scenario}", unit="pair", disable=not progress)
+        for li in sorted(by_lidar):
+            lidar = deskew(bagio.lidar_at(teach, sensors.lidar, li), pose_at)
+            for name, method in methods.items():
+                target = method.prepare_target(lidar)
+                raw[name]["_prepare_ms"].append(float(getattr(target, "prepare_ms", float("nan"))))
+                for n in by_lidar[li]:
+                    frame = radar[int(r_idx[pairs[n].radar_index])]
+                    for lv in levels:
+                        evaluate_pair(method, target, frame, pairs[n].T_true, priors[lv][n], raw[name][lv])
+            bar.update(len(by_lidar[li]))
+        bar.close()
+        wall = time.perf_counter() - start
+
+    result = {
+        "benchmark": "openloop",
+        "scenario": cfg.scenario,
+        "seed": cfg.seed,
+        "length_m": length,
+        "pairs": len(pairs),
+        "teach_lidar_frames_used": len(by_lidar),
+        "methods": list(methods),
+        "results": summarize(raw, list(methods), levels),
+        "doppler": {
+            "frames": len(wanted),
+            "valid_fraction": dop_valid / max(len(wanted), 1),
+            "speed_error_median_mps": percentile_summary(np.asarray(speed_err), (50,))["p50"],
+            "speed_error_p95_mps": percentile_summary(np.asarray(speed_err), (95,))["p95"],
+            "velocity_error_median_mps": percentile_summary(np.asarray(vec_err), (50,))["p50"],
+        },
+        "wall_seconds": round(wall, 1),
+        "bags": {k: str(v) for k, v in bags.items()},
+        "git_revision": git_revision(),
+        "config": {"openloop": asdict(cfg), "registration": reg_cfg.model_dump(mode="json"),
+                   "doppler": dop_cfg.model_dump(mode="json")},
+        "_raw": raw,
+    }
+    write_outputs(out, result)
+    return result
