@@ -25,8 +25,12 @@ if [ -f "$LTR2_ROOT/devel/setup.bash" ]; then
     # catkin's setup files reference unset variables; relax nounset while sourcing.
     _ltr2_had_u=0
     case "$-" in *u*) _ltr2_had_u=1; set +u ;; esac
+    # catkin's setup.sh parses the positional parameters (--extend, --local): source it
+    # from a function with none, or it would read this script's command line.
+    _ltr2_source_devel() { set --; source "$LTR2_ROOT/devel/setup.bash"; }
     # shellcheck disable=SC1091
-    source "$LTR2_ROOT/devel/setup.bash"
+    _ltr2_source_devel
+    unset -f _ltr2_source_devel
     [ "$_ltr2_had_u" = 1 ] && set -u
     unset _ltr2_had_u
 fi

@@ -10,6 +10,8 @@ from __future__ import annotations
 import argparse
 import sys
 
+from ltr2_cmr.frames import FrameError
+from ltr2_ros.cli_tools import ToolError, add_bench_parser, add_viz_parser
 from ltr2_sim.cli import KNOWN_ERRORS, add_demo_parser, add_sim_parser, report_error
 
 DESCRIPTION = """LTR² — LiDAR-teach / radar-repeat navigation.
@@ -17,6 +19,8 @@ DESCRIPTION = """LTR² — LiDAR-teach / radar-repeat navigation.
 Subcommands:
   sim scenarios   list the simulated campus scenarios
   sim record      drive a scenario with the scripted pilot and write a ROS 1 bag
+  bench openloop  open-loop registration benchmark of the classical methods
+  viz frame       the paper's preprocessing figure for one LiDAR frame of a bag
   demo            the main job on the simulated campus, with a report under runs/
 """
 
@@ -26,6 +30,8 @@ def build_parser() -> argparse.ArgumentParser:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     add_sim_parser(sub)
+    add_bench_parser(sub)
+    add_viz_parser(sub)
     add_demo_parser(sub)
     return parser
 
@@ -34,7 +40,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except KNOWN_ERRORS as exc:
+    except (*KNOWN_ERRORS, ToolError, FrameError) as exc:
         return report_error(exc)
     except KeyboardInterrupt:
         print("ltr2: interrupted", file=sys.stderr)

@@ -51,11 +51,13 @@ class Pair:
 
 def perturb_prior(T_true: np.ndarray, rng: np.random.Generator, sigma_t: float, sigma_yaw_deg: float,
                   extra_yaw_deg: float) -> np.ndarray:
-    """The prior: the truth moved in the LiDAR frame by N(0, σ_t) in x, y and N(0, σ) in yaw."""
+    """The prior: the radar pose moved in its own (level) frame by N(0, σ_t) in x and y and
+    rotated about itself by N(0, σ_yaw) (+ N(0, extra)) in yaw: ``T_true @ Δ``, so the prior's
+    error is exactly the drawn perturbation, whatever the radar's distance from the LiDAR."""
     dx, dy = rng.normal(0.0, sigma_t, 2)
     dyaw_deg = rng.normal(0.0, sigma_yaw_deg) + (rng.normal(0.0, extra_yaw_deg) if extra_yaw_deg > 0 else 0.0)
     dyaw = np.deg2rad(dyaw_deg)
-    return from_xyz_yaw(dx, dy, 0.0, dyaw) @ T_true
+    return T_true @ from_xyz_yaw(dx, dy, 0.0, dyaw)
 
 
 def pair_ahead(radar_poses: np.ndarray, lidar_poses: np.ndarray, max_distance: float) -> list[tuple[int, int]]:
@@ -225,7 +227,7 @@ def run_openloop(cfg: OpenLoopConfig, out: Path, progress: bool = True) -> dict:
         ext = bagio.read_extrinsics(teach)
         T_bl, T_br = ext[sensors.lidar.frame_id], ext[sensors.radar.frame_id]
         gt_t_teach, gt_T_teach, _ = bagio.read_odometry(teach, "/ground_truth/odom")
-        gt_t_rep, gt_T_rep, gt_tw_rep = bagio.read_odometry(repeat, "/ground_truth/odom")
+        gt_t_rep, gt_T_rep, _ = bagio.read_odometry(repeat, "/ground_truth/odom")
         lidar_stamps = bagio.topic_stamps(teach, sensors.lidar.topic, source="header")
         radar_stamps = bagio.topic_stamps(repeat, sensors.radar.topic, source="header")
         keep_l = (lidar_stamps >= gt_t_teach[0]) & (lidar_stamps <= gt_t_teach[-1])
@@ -254,10 +256,11 @@ def run_openloop(cfg: OpenLoopConfig, out: Path, progress: bool = True) -> dict:
         speed_err, vec_err, dop_valid = [], [], 0
         for k in sorted(wanted):
             est = estimate_ego_velocity(radar[k], dop_cfg)
+            # True radar velocity from the derivative of the ground-truth radar pose (exact,
+            # whatever the recorded twist holds).
             t = radar[k].stamp
-            i = int(np.argmin(np.abs(gt_t_rep - t)))
-            v_b, w_b = gt_tw_rep[i, :3], gt_tw_rep[i, 3:]
-            v_true = T_br[:3, :3].T @ (v_b + np.cross(w_b, T_br[:3, 3]))
+            T_a, T_b = bagio.interpolate_pose(gt_t_rep, gt_T_rep, np.array([t - 0.01, t + 0.01]), clamp_s=0.05) @ T_br
+            v_true = T_a[:3, :3].T @ (T_b[:3, 3] - T_a[:3, 3]) / 0.02
             if est.valid:
                 dop_valid += 1
                 speed_err.append(abs(np.linalg.norm(est.velocity) - np.linalg.norm(v_true)))

@@ -1,0 +1,108 @@
+"""``ltr2 bench ...`` and ``ltr2 viz ...`` subcommands (thin wrappers over library functions)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+
+class ToolError(RuntimeError):
+    """A known failure of a tool subcommand (one-line message for the CLI)."""
+
+
+def _floats(text: str) -> list[float]:
+    try:
+        return [float(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got '{text}'") from None
+
+
+def add_bench_parser(sub: argparse._SubParsersAction) -> None:
+    from ltr2_ros.openloop import DEFAULT_METHODS
+
+    bench = sub.add_parser("bench", help="benchmarks (JSON + Markdown + PNG out)",
+                           description="Benchmarks that write their numbers as JSON, tables as Markdown and "
+                                       "plots as PNG, with the config and git revision they ran on.")
+    bench_sub = bench.add_subparsers(dest="bench_command", required=True)
+    ol = bench_sub.add_parser(
+        "openloop", help="open-loop LiDAR-radar registration of every method on one scenario",
+        description="Record (or reuse) a teach and a repeat bag, pair each repeat radar frame with the teach "
+                    "LiDAR frame nearest ahead within 3 m, give every method the same perturbed ground-truth "
+                    "prior and measure RTE, RYE, success rate and time per frame; plus the Doppler ego-speed "
+                    "error. Writes DIR/results.json, DIR/tables.md and DIR/errors.png.")
+    ol.add_argument("--scenario", required=True)
+    ol.add_argument("--seed", type=int, default=100, help="benchmark seed (default 100; training uses others)")
+    ol.add_argument("--length", type=float, default=None, help="route length in metres (default: scenario's)")
+    ol.add_argument("--methods", default=",".join(DEFAULT_METHODS),
+                    help="comma-separated registration methods (icp, gicp, ndt, gicp_sg, vgicp, adpgicp)")
+    ol.add_argument("--yaw-noise-deg", type=_floats, default=[0.0, 5.0, 15.0, 30.0],
+                    help="extra prior yaw noise levels, degrees (default 0,5,15,30)")
+    ol.add_argument("--stride", type=int, default=5, help="evaluate every N-th repeat radar frame (default 5)")
+    ol.add_argument("--max-pairs", type=int, default=None, help="stop after this many pairs")
+    ol.add_argument("--bag-dir", type=Path, default=None, help="where bags are recorded or reused (DIR/bags)")
+    ol.add_argument("--out", type=Path, required=True)
+    ol.add_argument("--quiet", action="store_true")
+    ol.set_defaults(func=cmd_bench_openloop)
+
+
+def cmd_bench_openloop(args: argparse.Namespace) -> int:
+    from ltr2_cmr.registration import METHODS
+    from ltr2_ros.openloop import OpenLoopConfig, run_openloop
+
+    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    unknown = [m for m in methods if m not in METHODS]
+    if unknown:
+        raise ToolError(f"unknown method(s) {', '.join(unknown)} (known: {', '.join(METHODS)})")
+    if args.stride < 1:
+        raise ToolError(f"--stride must be at least 1, got {args.stride}")
+    cfg = OpenLoopConfig(args.scenario, args.seed, args.length, methods, args.yaw_noise_deg, stride=args.stride,
+                         max_pairs=args.max_pairs, bag_dir=str(args.bag_dir) if args.bag_dir else None)
+    result = run_openloop(cfg, args.out, progress=not args.quiet)
+    print((args.out / "tables.md").read_text())
+    print(f"wrote {args.out / 'results.json'} ({result['pairs']} pairs, {result['wall_seconds']} s)")
+    return 0
+
+
+def add_viz_parser(sub: argparse._SubParsersAction) -> None:
+    viz = sub.add_parser("viz", help="figures of recorded data")
+    viz_sub = viz.add_subparsers(dest="viz_command", required=True)
+    fr = viz_sub.add_parser(
+        "frame", help="the paper's data-preprocessing figure for one LiDAR frame of a bag",
+        description="Take the K-th LiDAR frame of a bag and the radar frame nearest in time, project both "
+                    "cylindrically with the extrinsic prior from /tf_static, and draw the paper's 'Data "
+                    "preprocessing' figure (F.png) and the 'intensity vs distance' heatmaps (F_intensity.png).")
+    fr.add_argument("--bag", type=Path, required=True)
+    fr.add_argument("--index", type=int, default=0, help="LiDAR message index (negative: from the end)")
+    fr.add_argument("--out", type=Path, required=True)
+    fr.set_defaults(func=cmd_viz_frame)
+
+
+def cmd_viz_frame(args: argparse.Namespace) -> int:
+    from ltr2_cmr import bagio
+    from ltr2_cmr.viz import render_frame_figure
+    from ltr2_gtsam.se3 import invert
+    from ltr2_sim.config import load_sim_config
+
+    sensors = load_sim_config()
+    with bagio.Bag(args.bag) as bag:
+        index = bagio.bag_index(bag)
+        for topic in (sensors.lidar.topic, sensors.radar.topic):
+            if topic not in index or index[topic].count == 0:
+                raise ToolError(f"{args.bag} has no messages on {topic}")
+        n = index[sensors.lidar.topic].count
+        if not -n <= args.index < n:
+            raise ToolError(f"--index {args.index} is out of range: {args.bag} has {n} LiDAR frames")
+        lidar = bagio.lidar_at(bag, sensors.lidar, args.index)
+        radar_stamps = bagio.topic_stamps(bag, sensors.radar.topic, source="header")
+        k = int(np.argmin(np.abs(radar_stamps - lidar.stamp)))
+        radar = bagio.radar_at(bag, sensors.radar, k, "pcl")
+        ext = bagio.read_extrinsics(bag)
+    if sensors.lidar.frame_id not in ext or sensors.radar.frame_id not in ext:
+        raise ToolError(f"{args.bag} has no /tf_static for {sensors.lidar.frame_id} and {sensors.radar.frame_id}")
+    T_l_r = invert(ext[sensors.lidar.frame_id]) @ ext[sensors.radar.frame_id]
+    paths = render_frame_figure(lidar, radar, T_l_r, args.out)
+    print(f"wrote {', '.join(str(p) for p in paths)} (LiDAR frame {args.index}, radar frame {k}, "
+          f"dt {abs(radar.stamp - lidar.stamp) * 1e3:.0f} ms)")
+    return 0

@@ -1,0 +1,95 @@
+"""The open-loop benchmark: pairing and priors on analytic cases, then a short real run."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from ltr2_gtsam.metrics import relative_pose_error, summarize_errors
+from ltr2_gtsam.se3 import from_xyz_yaw
+from ltr2_ros.openloop import OpenLoopConfig, pair_ahead, perturb_prior, run_openloop
+
+
+def test_relative_pose_error_of_a_known_offset():
+    T = from_xyz_yaw(1.0, 2.0, 0.0, 0.3)
+    E = from_xyz_yaw(0.3, -0.4, 0.0, np.deg2rad(2.0))
+    t, y = relative_pose_error(T, T @ E)
+    assert t == pytest.approx(0.5) and y == pytest.approx(2.0)
+    s = summarize_errors(np.array([0.1, 0.3]), np.array([1.0, 3.0]))
+    assert (s.rte_m, s.rye_deg, s.count) == (pytest.approx(0.2), pytest.approx(2.0), 2)
+
+
+def test_pair_ahead_takes_the_nearest_frame_ahead_facing_the_same_way():
+    lidar = np.stack([from_xyz_yaw(x, 0.0, 0.0, 0.0) for x in np.arange(0.0, 20.0, 1.0)]
+                     + [from_xyz_yaw(5.5, 0.2, 0.0, np.pi)])  # a pass the other way
+    radar = np.stack([from_xyz_yaw(4.6, 0.1, 0.0, 0.0), from_xyz_yaw(30.0, 0.0, 0.0, 0.0)])
+    pairs = pair_ahead(radar, lidar, 3.0)
+    assert pairs == [(0, 5)]  # x = 5 is ahead and nearest; x = 4 is behind; 5.5 faces back
+
+
+def test_priors_have_the_configured_spread():
+    rng = np.random.default_rng(0)
+    T = from_xyz_yaw(2.0, 0.0, 0.0, 0.0)
+    errs = np.array([relative_pose_error(T, perturb_prior(T, rng, 0.25, 2.0, 15.0)) for _ in range(4000)])
+    # Horizontal error of two N(0, 0.25) axes is Rayleigh: mean 0.25 * sqrt(pi / 2) = 0.313.
+    assert errs[:, 0].mean() == pytest.approx(0.25 * np.sqrt(np.pi / 2), rel=0.05)
+    # |N(0, sqrt(2^2 + 15^2))| has mean sigma * sqrt(2 / pi).
+    assert errs[:, 1].mean() == pytest.approx(np.hypot(2.0, 15.0) * np.sqrt(2 / np.pi), rel=0.05)
+
+
+@pytest.fixture(scope="module")
+def short_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("openloop")
+    cfg = OpenLoopConfig("smoke", seed=7, length_m=30.0, methods=["icp", "vgicp"], yaw_noise_deg=[0.0, 15.0],
+                         stride=3, max_pairs=40)
+    return out, run_openloop(cfg, out, progress=False)
+
+
+def test_short_openloop_run_measures_what_it_says(short_run):
+    out, result = short_run
+    data = json.loads((out / "results.json").read_text())
+    assert (out / "tables.md").exists() and (out / "errors.png").stat().st_size > 10_000
+    assert data["pairs"] == 40
+    fields = {"rte_m", "rte_std_m", "rye_deg", "rye_std_deg", "success_rate", "ms_per_frame_median",
+              "ms_per_frame_p95"}
+    for method in ("icp", "vgicp"):
+        for level in ("0", "15"):
+            r = data["results"][method][level]
+            assert fields <= set(r)
+            assert all(np.isfinite(r[k]) for k in fields)
+            assert 0.0 <= r["success_rate"] <= 1.0
+            assert r["pairs"] == 40
+    # Every method saw the same priors.
+    assert data["results"]["icp"]["0"]["prior_rte_m"] == data["results"]["vgicp"]["0"]["prior_rte_m"]
+    # Registration improves on the nominal prior (mean 0.31 m horizontal error).
+    nominal = data["results"]["icp"]["0"]
+    assert nominal["rte_m"] < nominal["prior_rte_m"]
+    # More prior yaw noise cannot make the priors better.
+    assert data["results"]["icp"]["15"]["prior_rye_deg"] > data["results"]["icp"]["0"]["prior_rye_deg"]
+    dop = data["doppler"]
+    assert dop["valid_fraction"] > 0.9 and dop["speed_error_median_mps"] < 0.05
+    assert data["config"]["openloop"]["stride"] == 3 and data["git_revision"]
+
+
+def test_bench_cli_rejects_unknown_methods(tmp_path):
+    out = subprocess.run([sys.executable, "-m", "ltr2_ros.cli", "bench", "openloop", "--scenario", "smoke",
+                          "--methods", "icp,magic", "--out", str(tmp_path)], capture_output=True, text=True)
+    assert out.returncode == 2
+    assert out.stderr.strip().startswith("ltr2: error: unknown method(s) magic")
+
+
+def test_viz_frame_cli_draws_both_figures(short_run, tmp_path):
+    out, result = short_run
+    bag = result["bags"]["teach"]
+    proc = subprocess.run([sys.executable, "-m", "ltr2_ros.cli", "viz", "frame", "--bag", bag, "--index", "5",
+                           "--out", str(tmp_path / "f.png")], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert (tmp_path / "f.png").stat().st_size > 10_000
+    assert (tmp_path / "f_intensity.png").stat().st_size > 10_000
+    bad = subprocess.run([sys.executable, "-m", "ltr2_ros.cli", "viz", "frame", "--bag", bag, "--index", "100000",
+                          "--out", str(tmp_path / "g.png")], capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and "out of range" in bad.stderr
