@@ -12,14 +12,17 @@ import sys
 
 from ltr2_cmr.frames import FrameError
 from ltr2_ros.cli_tools import ToolError, add_bench_parser, add_viz_parser
-from ltr2_sim.cli import KNOWN_ERRORS, add_demo_parser, add_sim_parser, report_error
+from ltr2_ros.cli_train import add_train_parser
+from ltr2_ros.demo import add_demo_parser
+from ltr2_sim.cli import KNOWN_ERRORS, add_sim_parser, report_error
 
 DESCRIPTION = """LTR² — LiDAR-teach / radar-repeat navigation.
 
 Subcommands:
   sim scenarios   list the simulated campus scenarios
   sim record      drive a scenario with the scripted pilot and write a ROS 1 bag
-  bench openloop  open-loop registration benchmark of the classical methods
+  bench openloop  open-loop registration benchmark (classical methods and the CMR network)
+  train           train the CMR network on bags (CPU, CUDA, torchrun/DDP)
   viz frame       the paper's preprocessing figure for one LiDAR frame of a bag
   demo            the main job on the simulated campus, with a report under runs/
 """
@@ -31,6 +34,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     add_sim_parser(sub)
     add_bench_parser(sub)
+    add_train_parser(sub)
     add_viz_parser(sub)
     add_demo_parser(sub)
     return parser

@@ -179,7 +179,8 @@ def evaluate_pair(method, target, radar, T_true: np.ndarray, prior: np.ndarray, 
 # --------------------------------------------------------------------------- the run
 
 
-def _bag_paths(cfg: OpenLoopConfig, bag_dir: Path, length: float) -> dict[str, Path]:
+def bag_paths(cfg: OpenLoopConfig, bag_dir: Path, length: float) -> dict[str, Path]:
+    """Where the benchmark records or finds the teach and repeat bags of a configuration."""
     stem = f"{cfg.scenario}_s{cfg.seed}_l{length:g}"
     return {phase: bag_dir / f"{stem}_{phase}.bag" for phase in ("teach", "repeat")}
 
@@ -188,7 +189,7 @@ def ensure_bags(cfg: OpenLoopConfig, bag_dir: Path, length: float, progress: boo
     """Record the teach and repeat bags unless a complete recording of them exists."""
     from ltr2_sim.record import record
 
-    paths = _bag_paths(cfg, bag_dir, length)
+    paths = bag_paths(cfg, bag_dir, length)
     for phase, path in paths.items():
         meta = path.with_name(path.name + ".meta.json")
         if path.exists() and meta.exists():

@@ -1,0 +1,113 @@
+"""Configuration of the CMR network (``model:`` of ``config/cmr/<size>.yaml``).
+
+``load_cmr_config(path)`` returns ``(name, CMRModelConfig, train_dict)``; the ``train:``
+section belongs to the trainer and is passed through untouched.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+__all__ = ["CMRModelConfig", "load_cmr_config", "default_cmr_config_path"]
+
+
+class CMRModelConfig(BaseModel):
+    """Sizes and switches of the CMR network (paper Sec. IV-B, V-A).
+
+    Stage ``s`` of the Swin encoders works at ``image_size / (patch_size * 2**s)`` (rounded
+    up; every stage pads to whole windows and marks the padding blank). The pose levels
+    run coarse -> fine over the last ``n_scales`` stages: level 0 (Doppler-guided
+    association, pose ``(q0, t0)``) on the coarsest stage, the progressive refinements on
+    the finer ones.
+    """
+
+    model_config = ConfigDict(extra="forbid")
+
+    image_size: tuple[int, int] = (32, 675)  #: (H, W) of the cylindrical images; checked on input
+    patch_size: tuple[int, int] = (2, 4)  #: initial patch embedding (rows, cols) downsampling
+    channels: list[int] = Field(default_factory=lambda: [16, 32, 48, 64])  #: per Swin stage
+    depths: list[int] = Field(default_factory=lambda: [2, 2, 2, 2])  #: blocks per stage (W-MSA, SW-MSA, ...)
+    heads: list[int] = Field(default_factory=lambda: [1, 2, 2, 4])  #: attention heads per stage
+    window: int = Field(4, ge=1)  #: Swin window (paper: 4); clipped to a stage's height when taller
+    shift: int = Field(2, ge=0)  #: SW-MSA shift (paper: 2)
+    mlp_ratio: float = Field(2.0, gt=0.0)
+    xyz_scale: float = Field(10.0, gt=0.0)  #: metres; absolute xyz inputs are divided by it
+
+    use_intensity: bool = True  #: False: the paper's "w/o Intensity" ablation (no intensity branches)
+    use_doppler: bool = False  #: feed the radar Doppler image (m/s) as an extra radar geometry-branch channel
+
+    n_scales: int = Field(4, ge=1)  #: pose levels (association + refinements), <= len(channels)
+    pose_head: Literal["regress", "procrustes"] = "regress"
+    assoc_dim: list[int] | None = None  #: attention width per level (coarse->fine); None: stage channels
+    assoc_heads: int = Field(2, ge=1)
+    k_neighbours: int = Field(8, ge=1)  #: LiDAR pixels each radar point attends to (3-D nearest in the window)
+    search_window: tuple[int, int] = (3, 7)  #: (rows, cols) of the image search window around a radar pixel
+    radar_neighbours: int = Field(8, ge=1)  #: radar points each gathered LiDAR pixel attends to
+    patch_grid: tuple[int, int] = (2, 4)  #: (rows, cols) pixels of a refinement patch at its stage
+    cross_patch_heads: int = Field(2, ge=1)
+    detach_between_levels: bool = False  #: stop gradients through the pose used to warp the next level
+
+    @model_validator(mode="after")
+    def _check(self) -> CMRModelConfig:
+        n = len(self.channels)
+        if n == 0 or len(self.depths) != n or len(self.heads) != n:
+            raise ValueError("channels, depths and heads must have the same, non-zero length")
+        if self.n_scales > n:
+            raise ValueError(f"n_scales ({self.n_scales}) exceeds the number of Swin stages ({n})")
+        for c, h in zip(self.channels, self.heads):
+            if c % h:
+                raise ValueError(f"channels {c} not divisible by heads {h}")
+        if self.assoc_dim is not None:
+            if len(self.assoc_dim) != self.n_scales:
+                raise ValueError("assoc_dim needs one width per pose level")
+            if any(d % self.assoc_heads for d in self.assoc_dim):
+                raise ValueError("assoc_dim entries must be divisible by assoc_heads")
+        elif any(self.channels[i] % self.assoc_heads for i in range(n - self.n_scales, n)):
+            raise ValueError("stage channels used as assoc_dim must be divisible by assoc_heads")
+        if self.k_neighbours > self.search_window[0] * self.search_window[1]:
+            raise ValueError("k_neighbours exceeds the search window's pixel count")
+        if self.shift >= self.window and self.shift > 0:
+            raise ValueError("shift must be smaller than window")
+        return self
+
+    def level_dims(self) -> list[int]:
+        """Association width of each pose level, coarse -> fine."""
+        if self.assoc_dim is not None:
+            return list(self.assoc_dim)
+        n = len(self.channels)
+        return [self.channels[n - 1 - lvl] for lvl in range(self.n_scales)]
+
+    def level_stage(self, level: int) -> int:
+        """Swin stage index used by pose level ``level`` (0 = coarsest = last stage)."""
+        return len(self.channels) - 1 - level
+
+
+def default_cmr_config_path(size: str = "small") -> Path:
+    from ltr2_cmr.preprocess import default_config_dir
+
+    return default_config_dir() / "cmr" / f"{size}.yaml"
+
+
+def load_cmr_config(path: str | Path) -> tuple[str, CMRModelConfig, dict[str, Any]]:
+    """Read ``config/cmr/<size>.yaml``: ``(name, CMRModelConfig(model:), train: as a dict)``.
+
+    ``path`` may also be a bare size name (``small``, ``paper``) looked up in ``config/cmr``.
+    """
+    p = Path(path)
+    if not p.exists() and p.suffix == "" and len(p.parts) == 1:
+        p = default_cmr_config_path(str(path))
+    with open(p) as fh:
+        raw = yaml.safe_load(fh) or {}
+    if not isinstance(raw, dict):
+        raise ValueError(f"{p}: expected a mapping at the top level")
+    unknown = set(raw) - {"name", "model", "train"}
+    if unknown:
+        raise ValueError(f"{p}: unknown top-level keys {sorted(unknown)}")
+    name = str(raw.get("name") or p.stem)
+    model = CMRModelConfig(**(raw.get("model") or {}))
+    train = dict(raw.get("train") or {})
+    return name, model, train

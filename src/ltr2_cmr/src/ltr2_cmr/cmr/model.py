@@ -1,0 +1,773 @@
+"""The cross-modal registration (CMR) network of LTR2 (paper Sec. IV-B), torch only.
+
+Inputs (batch first, H x W cylindrical images in the LiDAR frame, radar mapped by the prior):
+``lidar_geometry`` (B,3,H,W), ``lidar_intensity`` (B,1,H,W), ``lidar_mask`` (B,1,H,W) bool,
+``radar_geometry``, ``radar_intensity``, ``radar_mask``, ``radar_doppler`` (same shapes),
+``radar_points`` (B,M,3), ``radar_point_values`` (B,M), ``radar_point_valid`` (B,M) bool,
+``T_prior`` (B,4,4). The output ``CMROutput.T`` is the correction: ``T_est = T @ T_prior``.
+
+Architecture (shapes for the small config, 32 x 675, patch 2 x 4, channels 16/32/48/64):
+
+1. **Encoders** (``SwinEncoder``), one per branch and modality: geometry (xyz / xyz_scale +
+   mask [+ Doppler for the radar]) and intensity (intensity + mask, no geometry). A patch
+   embedding (conv, stride = patch) gives stage 0 at 16 x 169; each stage is ``depth``
+   Swin blocks alternating W-MSA / SW-MSA (window 4, shift 2, relative position bias,
+   blank pixels masked out of the keys with a large negative, so an all-blank window stays
+   finite), then patch merging (2 x 2) to the next stage: 8 x 85, 4 x 43, 2 x 22. A stage
+   lower than the window uses a window clipped to its height and no vertical shift; every
+   block pads to whole windows, the padding counts as blank.
+2. **Pixel channel** (paper eq. F = [x, y, z] + f): at stage s the LiDAR pixel carries the
+   masked mean xyz of its footprint and the concatenated geometry / intensity features.
+   Everything on the LiDAR side depends only on the LiDAR images (``encode_lidar``,
+   cacheable per teach node; no prior involved).
+3. **Radar point features**: the radar is sparse (M ~ 300), so the network works on the
+   radar *points* (``radar_points``): each point is projected once at the prior into the
+   radar feature maps and takes the feature of its pixel at every stage.
+4. **Doppler-guided association** (level 0, coarsest stage): the radar points, already at
+   the Doppler-derived prior, are projected into the LiDAR image (columns by azimuth, rows
+   by the nearest LiDAR row elevation, measured from the LiDAR geometry image itself);
+   each gathers the ``k`` LiDAR pixels nearest in 3-D inside a ``search_window`` around its
+   pixel (RegFormer's projection-aware kNN). Attention radar -> LiDAR (query: radar point,
+   keys/values: its k LiDAR pixels with relative-position encodings) and LiDAR -> radar
+   (query: each gathered LiDAR pixel, keys/values: the ``radar_neighbours`` nearest radar
+   points) give pair embeddings, soft association weights over the k pixels, a soft
+   correspondence per radar point and a per-point embedding; the pose head turns them
+   into (q0, t0).
+5. **Progressive optimisation** (levels 1.., finer stages): warp the radar points by the
+   current pose, re-project into that stage's image, re-gather and re-associate (local,
+   PWC-style registration), group the points into ``patch_grid`` patches of the stage's
+   image, cross-patch self-attention over the patch tokens, concatenate local and
+   cross-patch features and pool into a residual (dq, dt) composed as ``q <- dq q``,
+   ``t <- dq t dq^-1 + dt``.
+6. **Pose heads**: ``regress`` (RegFormer-style: softmax point weights, weighted pooling,
+   FC layers to a quaternion offset from identity and a translation) or ``procrustes``
+   (weighted SVD Procrustes from the warped radar points to their soft correspondences,
+   learned sigmoid weights). No valid radar point (or none with a LiDAR neighbour): the
+   level returns the identity.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, fields, replace
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .config import CMRModelConfig
+from .geometry import (
+    compose_pose,
+    matrix_to_quat,
+    pose_to_matrix,
+    quat_identity,
+    quat_normalize,
+    transform_points,
+    weighted_procrustes,
+    window_partition,
+    window_reverse,
+)
+
+__all__ = ["CMRNet", "CMROutput", "LidarFeatures", "build_model", "NEG_INF", "masked_softmax"]
+
+#: additive attention mask for blank keys: large but finite, so an all-blank row stays finite
+NEG_INF = -1.0e4
+
+
+def build_model(cfg: CMRModelConfig) -> CMRNet:
+    """The only reader of ``CMRModelConfig``."""
+    return CMRNet(cfg)
+
+
+def masked_softmax(logits: torch.Tensor, mask: torch.Tensor, dim: int = -1) -> torch.Tensor:
+    """Softmax over ``dim`` with ``mask`` False entries excluded; all-False -> all zeros."""
+    logits = logits.masked_fill(~mask, NEG_INF)
+    w = torch.softmax(logits, dim=dim) * mask
+    return w / w.sum(dim=dim, keepdim=True).clamp_min(1e-12)
+
+
+def _init_linear(m: nn.Module) -> None:
+    if isinstance(m, nn.Linear):
+        nn.init.trunc_normal_(m.weight, std=0.02)
+        if m.bias is not None:
+            nn.init.zeros_(m.bias)
+    elif isinstance(m, nn.LayerNorm):
+        nn.init.ones_(m.weight)
+        nn.init.zeros_(m.bias)
+
+
+def _mlp(d_in: int, d_hidden: int, d_out: int) -> nn.Sequential:
+    return nn.Sequential(nn.Linear(d_in, d_hidden), nn.GELU(), nn.Linear(d_hidden, d_out))
+
+
+def _ceil_div(a: int, b: int) -> int:
+    return -(-a // b)
+
+
+# -- Swin encoder -------------------------------------------------------------------------
+
+
+class WindowAttention(nn.Module):
+    """Multi-head self-attention inside (wh x ww) windows with a relative position bias."""
+
+    def __init__(self, dim: int, heads: int, wh: int, ww: int):
+        super().__init__()
+        self.heads, self.wh, self.ww = heads, wh, ww
+        self.scale = (dim // heads) ** -0.5
+        self.qkv = nn.Linear(dim, 3 * dim)
+        self.proj = nn.Linear(dim, dim)
+        self.rel_bias = nn.Parameter(torch.zeros((2 * wh - 1) * (2 * ww - 1), heads))
+        nn.init.trunc_normal_(self.rel_bias, std=0.02)
+        coords = torch.stack(torch.meshgrid(torch.arange(wh), torch.arange(ww), indexing="ij")).flatten(1)
+        rel = coords[:, :, None] - coords[:, None, :]
+        index = (rel[0] + wh - 1) * (2 * ww - 1) + (rel[1] + ww - 1)
+        self.register_buffer("rel_index", index, persistent=False)
+
+    def forward(self, x: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+        """Dense windows: x (Bw, N, C); bias (Bw, N, N) additive (blank keys, shifted regions)."""
+        N = x.shape[1]
+        rel = self.rel_bias[self.rel_index.view(-1)].view(N, N, self.heads).permute(2, 0, 1)
+        return self.attend(x, rel[None] + bias[:, None])
+
+    def rel_bias_for(self, dr: torch.Tensor, dc: torch.Tensor) -> torch.Tensor:
+        """Relative position bias (..., heads) for row / column offsets (clamped to the window)."""
+        idx = (dr + self.wh - 1).clamp(0, 2 * self.wh - 2) * (2 * self.ww - 1) + (dc + self.ww - 1).clamp(0, 2 * self.ww - 2)
+        return self.rel_bias[idx]
+
+    def attend(self, x: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+        """x (Bw, N, C); bias (Bw, heads or 1, N, N) additive, relative position bias included."""
+        Bw, N, C = x.shape
+        qkv = self.qkv(x).view(Bw, N, 3, self.heads, C // self.heads).permute(2, 0, 3, 1, 4)
+        q, k, v = qkv[0], qkv[1], qkv[2]
+        attn = (q * self.scale) @ k.transpose(-2, -1) + bias
+        out = torch.softmax(attn, dim=-1) @ v
+        return self.proj(out.transpose(1, 2).reshape(Bw, N, C))
+
+
+class SwinBlock(nn.Module):
+    """LN -> (S)W-MSA -> residual, LN -> MLP -> residual (paper eq. of the feature block)."""
+
+    def __init__(self, dim: int, heads: int, hw: tuple[int, int], window: int, shift: int, mlp_ratio: float):
+        super().__init__()
+        H, W = hw
+        self.wh, self.ww = min(window, H), min(window, W)
+        self.sh = shift if (shift and H > window) else 0
+        self.sw = shift if (shift and W > window) else 0
+        self.Hp, self.Wp = _ceil_div(H, self.wh) * self.wh, _ceil_div(W, self.ww) * self.ww
+        self.norm1 = nn.LayerNorm(dim)
+        self.attn = WindowAttention(dim, heads, self.wh, self.ww)
+        self.norm2 = nn.LayerNorm(dim)
+        self.mlp = _mlp(dim, int(dim * mlp_ratio), dim)
+        region = torch.zeros(1, self.Hp, self.Wp, 1)
+        if self.sh or self.sw:  # Swin's shifted-window region mask: no attention across a wrap seam
+            hs = (slice(0, -self.wh), slice(-self.wh, -self.sh), slice(-self.sh, None)) if self.sh else (slice(None),)
+            ws = (slice(0, -self.ww), slice(-self.ww, -self.sw), slice(-self.sw, None)) if self.sw else (slice(None),)
+            cnt = 0
+            for h in hs:
+                for w in ws:
+                    region[:, h, w, :] = cnt
+                    cnt += 1
+        rw = window_partition(region, self.wh, self.ww).squeeze(-1)  # (nW, N)
+        shift_bias = (rw[:, None, :] != rw[:, :, None]).float() * NEG_INF
+        self.register_buffer("shift_bias", shift_bias, persistent=False)
+
+    def forward(self, x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+        """x (B, H, W, C), valid (B, H, W) bool -> (B, H, W, C)."""
+        B, H, W, C = x.shape
+        h = self.norm1(x)
+        if (self.Hp, self.Wp) != (H, W):
+            h = F.pad(h, (0, 0, 0, self.Wp - W, 0, self.Hp - H))
+            valid = F.pad(valid, (0, self.Wp - W, 0, self.Hp - H))
+        if self.sh or self.sw:
+            h = torch.roll(h, (-self.sh, -self.sw), (1, 2))
+            valid = torch.roll(valid, (-self.sh, -self.sw), (1, 2))
+        hw = window_partition(h, self.wh, self.ww)  # (B*nW, N, C)
+        vw = window_partition(valid[..., None], self.wh, self.ww).squeeze(-1)  # (B*nW, N)
+        nW, N = self.shift_bias.shape[0], self.wh * self.ww
+        key_bias = (~vw).float().mul(NEG_INF).view(B, nW, 1, N)
+        bias = (key_bias + self.shift_bias[None]).view(B * nW, N, N)
+        h = window_reverse(self.attn(hw, bias), self.wh, self.ww, self.Hp, self.Wp)
+        if self.sh or self.sw:
+            h = torch.roll(h, (self.sh, self.sw), (1, 2))
+        x = x + h[:, :H, :W]
+        return x + self.mlp(self.norm2(x))
+
+    def forward_sparse(self, x: torch.Tensor, coords: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+        """The same block on the valid pixels only: x (B, N, C) tokens, coords (B, N, 2) long
+        (row, col) at this stage, valid (B, N). Exactly the dense block's output at valid
+        pixels (blank keys are masked there, so only valid pixels interact): a token's window
+        is ``floor((row - shift) / wh), floor((col - shift) / ww)``, which is the rolled,
+        region-masked partition of the dense block."""
+        r, c = coords[..., 0], coords[..., 1]
+        wr = torch.div(r - self.sh, self.wh, rounding_mode="floor")
+        wc = torch.div(c - self.sw, self.ww, rounding_mode="floor")
+        same = (wr[:, :, None] == wr[:, None, :]) & (wc[:, :, None] == wc[:, None, :]) & valid[:, None, :]
+        rel = self.attn.rel_bias_for(r[:, :, None] - r[:, None, :], c[:, :, None] - c[:, None, :])  # (B,N,N,h)
+        bias = rel.permute(0, 3, 1, 2) + (~same).to(x.dtype)[:, None] * NEG_INF
+        x = x + self.attn.attend(self.norm1(x), bias)
+        return x + self.mlp(self.norm2(x))
+
+
+class PatchMerging(nn.Module):
+    """2 x 2 neighbourhood -> LN -> Linear; a merged pixel is valid if any of its four is."""
+
+    def __init__(self, dim: int, dim_out: int):
+        super().__init__()
+        self.norm = nn.LayerNorm(4 * dim)
+        self.reduce = nn.Linear(4 * dim, dim_out, bias=False)
+
+    def forward(self, x: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        B, H, W, C = x.shape
+        if H % 2 or W % 2:
+            x = F.pad(x, (0, 0, 0, W % 2, 0, H % 2))
+            valid = F.pad(valid, (0, W % 2, 0, H % 2))
+        x = torch.cat([x[:, 0::2, 0::2], x[:, 1::2, 0::2], x[:, 0::2, 1::2], x[:, 1::2, 1::2]], -1)
+        v = valid[:, 0::2, 0::2] | valid[:, 1::2, 0::2] | valid[:, 0::2, 1::2] | valid[:, 1::2, 1::2]
+        return self.reduce(self.norm(x)), v
+
+
+class SwinEncoder(nn.Module):
+    """Patch embedding + Swin stages; returns per-stage features (B, Hs, Ws, Cs) and masks."""
+
+    def __init__(self, in_ch: int, cfg: CMRModelConfig):
+        super().__init__()
+        ph, pw = cfg.patch_size
+        self.patch = (ph, pw)
+        self.embed = nn.Conv2d(in_ch + 1, cfg.channels[0], kernel_size=(ph, pw), stride=(ph, pw))
+        self.embed_norm = nn.LayerNorm(cfg.channels[0])
+        H, W = _ceil_div(cfg.image_size[0], ph), _ceil_div(cfg.image_size[1], pw)
+        self.stages = nn.ModuleList()
+        self.merges = nn.ModuleList()
+        for s, (c, d, nh) in enumerate(zip(cfg.channels, cfg.depths, cfg.heads)):
+            blocks = nn.ModuleList([
+                SwinBlock(c, nh, (H, W), cfg.window, cfg.shift if i % 2 else 0, cfg.mlp_ratio) for i in range(d)
+            ])
+            self.stages.append(blocks)
+            if s + 1 < len(cfg.channels):
+                self.merges.append(PatchMerging(c, cfg.channels[s + 1]))
+                H, W = _ceil_div(H, 2), _ceil_div(W, 2)
+
+    def forward(self, x: torch.Tensor, mask: torch.Tensor) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+        """Dense: x (B, C, H, W) (zeroed where blank here), mask (B, 1, H, W) bool ->
+        per stage features (B, Hs, Ws, Cs), zero at blank pixels, and masks (B, Hs, Ws)."""
+        ph, pw = self.patch
+        B, _, H, W = x.shape
+        pad = (0, (-W) % pw, 0, (-H) % ph)
+        m = mask.to(x.dtype)
+        inp = F.pad(torch.cat([x * m, m], 1), pad)
+        valid = F.max_pool2d(F.pad(m, pad), (ph, pw)).squeeze(1) > 0
+        f = self.embed_norm(self.embed(inp).permute(0, 2, 3, 1)) * valid[..., None]
+        feats, masks = [], []
+        for s, blocks in enumerate(self.stages):
+            for blk in blocks:
+                f = blk(f, valid) * valid[..., None]
+            feats.append(f)
+            masks.append(valid)
+            if s < len(self.merges):
+                f, valid = self.merges[s](f, valid)
+                f = f * valid[..., None]
+        return feats, masks
+
+    def forward_sparse(self, x: torch.Tensor, mask: torch.Tensor) -> list[SparseStage]:
+        """The same encoder evaluated on the valid pixels only (for the sparse radar images):
+        equal to ``forward`` at every valid pixel of every stage, at a cost that scales
+        with the number of valid pixels instead of the image size."""
+        ph, pw = self.patch
+        B, cin, H, W = x.shape
+        H0, W0 = _ceil_div(H, ph), _ceil_div(W, pw)
+        pix, pix_ok = _compact(mask.view(B, H * W).bool())  # (B, P)
+        pr, pc = pix // W, pix % W
+        vals = torch.gather(x.reshape(B, cin, H * W), 2, pix[:, None].expand(-1, cin, -1)).transpose(1, 2)
+        vals = torch.cat([vals, torch.ones_like(vals[..., :1])], -1) * pix_ok[..., None].to(x.dtype)
+        wt = self.embed.weight.permute(2, 3, 0, 1).reshape(ph * pw, -1, cin + 1)  # (ph*pw, C0, cin+1)
+        sub = (pr % ph) * pw + (pc % pw)
+        contrib = torch.einsum("bpi,bpoi->bpo", vals, wt[sub])  # (B, P, C0)
+        parent = (pr // ph) * W0 + pc // pw
+        st = _SparseGrid.from_children(parent, pix_ok, H0, W0)
+        c0 = contrib.shape[-1]
+        tok = x.new_zeros(B, st.n, c0).scatter_add_(1, st.child_token[..., None].expand(-1, -1, c0), contrib)
+        f = self.embed_norm(tok + self.embed.bias) * st.valid[..., None]
+        out: list[SparseStage] = []
+        for s, blocks in enumerate(self.stages):
+            for blk in blocks:
+                f = blk.forward_sparse(f, st.coords, st.valid) * st.valid[..., None]
+            out.append(SparseStage(f, st.coords, st.valid, st.idmap, (st.H, st.W)))
+            if s < len(self.merges):
+                r, c = st.coords[..., 0], st.coords[..., 1]
+                Hn, Wn = _ceil_div(st.H, 2), _ceil_div(st.W, 2)
+                nxt = _SparseGrid.from_children((r // 2) * Wn + c // 2, st.valid, Hn, Wn)
+                slot = (r % 2) + 2 * (c % 2)  # PatchMerging's concatenation order
+                C = f.shape[-1]
+                cat = f.new_zeros(B, nxt.n * 4, C).scatter_add_(
+                    1, (nxt.child_token * 4 + slot)[..., None].expand(-1, -1, C), f * st.valid[..., None])
+                merge = self.merges[s]
+                f = merge.reduce(merge.norm(cat.view(B, nxt.n, 4 * C))) * nxt.valid[..., None]
+                st = nxt
+        return out
+
+
+def _compact(occ: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """occ (B, L) bool -> (indices (B, N), valid (B, N)): the occupied positions first (in
+    increasing order), N = the largest count in the batch (at least 1)."""
+    n = max(int(occ.sum(-1).max().item()) if occ.numel() else 0, 1)
+    order = torch.argsort((~occ).to(torch.int8), dim=1, stable=True)[:, :n]
+    return order, torch.gather(occ, 1, order)
+
+
+@dataclass
+class _SparseGrid:
+    """Occupied cells of an (H, W) grid as a compact token list."""
+
+    coords: torch.Tensor  #: (B, N, 2) long (row, col)
+    valid: torch.Tensor  #: (B, N) bool
+    idmap: torch.Tensor  #: (B, H * W) long token index per cell, -1 where empty
+    child_token: torch.Tensor  #: (B, P) token index of each child (0 for invalid children)
+    H: int
+    W: int
+
+    @property
+    def n(self) -> int:
+        return self.coords.shape[1]
+
+    @staticmethod
+    def from_children(parent: torch.Tensor, child_ok: torch.Tensor, H: int, W: int) -> _SparseGrid:
+        B = parent.shape[0]
+        parent = torch.where(child_ok, parent, torch.zeros_like(parent))
+        occ = torch.zeros(B, H * W, dtype=torch.long, device=parent.device)
+        occ = occ.scatter_add_(1, parent, child_ok.long()) > 0
+        order, valid = _compact(occ)
+        ids = torch.arange(order.shape[1], device=parent.device).expand_as(order)
+        idmap = torch.full((B, H * W), -1, dtype=torch.long, device=parent.device)
+        idmap.scatter_(1, order, torch.where(valid, ids, torch.full_like(ids, -1)))
+        child = torch.gather(idmap, 1, parent).clamp_min(0)
+        coords = torch.stack([order // W, order % W], -1)
+        return _SparseGrid(coords, valid, idmap, child, H, W)
+
+
+@dataclass
+class SparseStage:
+    """One stage of a sparse (valid-pixels-only) encoding."""
+
+    feats: torch.Tensor  #: (B, N, C), zero for invalid tokens
+    coords: torch.Tensor  #: (B, N, 2) long (row, col) at this stage
+    valid: torch.Tensor  #: (B, N) bool
+    idmap: torch.Tensor  #: (B, Hs * Ws) token per pixel, -1 where blank
+    grid: tuple[int, int]
+
+    def lookup(self, pix: torch.Tensor) -> torch.Tensor:
+        """Features at stage pixels pix (B, M, 2) long; zero where the pixel is blank."""
+        Hs, Ws = self.grid
+        flat = pix[..., 0].clamp(0, Hs - 1) * Ws + pix[..., 1].clamp(0, Ws - 1)
+        tok = torch.gather(self.idmap, 1, flat)
+        f = torch.gather(self.feats, 1, tok.clamp_min(0)[..., None].expand(-1, -1, self.feats.shape[-1]))
+        return f * (tok >= 0)[..., None].to(f.dtype)
+
+
+# -- data holders -------------------------------------------------------------------------
+
+
+@dataclass
+class LidarFeatures:
+    """Everything that depends only on the LiDAR images (cache it per teach node).
+
+    Per stage s: ``geometry[s]`` (B, Hs, Ws, Cg), ``intensity[s]`` (B, Hs, Ws, Ci) or None,
+    ``xyz[s]`` (B, Hs, Ws, 3) masked-mean xyz of the pixel footprint (metres),
+    ``valid[s]`` (B, Hs, Ws) bool; ``row_elevation`` (B, H) radians per full-resolution row.
+    """
+
+    geometry: list[torch.Tensor]
+    intensity: list[torch.Tensor] | None
+    xyz: list[torch.Tensor]
+    valid: list[torch.Tensor]
+    row_elevation: torch.Tensor
+    image_size: tuple[int, int] = field(default=(0, 0))
+
+    @property
+    def batch_size(self) -> int:
+        return self.row_elevation.shape[0]
+
+    def _map(self, fn) -> LidarFeatures:
+        out = {}
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, torch.Tensor):
+                out[f.name] = fn(v)
+            elif isinstance(v, list):
+                out[f.name] = [fn(t) for t in v]
+            else:
+                out[f.name] = v
+        return replace(self, **out)
+
+    def to(self, *args, **kwargs) -> LidarFeatures:
+        return self._map(lambda t: t.to(*args, **kwargs))
+
+    def detach(self) -> LidarFeatures:
+        return self._map(lambda t: t.detach())
+
+    def index(self, idx) -> LidarFeatures:
+        """Select batch elements (``idx``: int, slice, list or tensor); an int keeps the batch axis."""
+        if isinstance(idx, int):
+            idx = slice(idx, idx + 1)
+        return self._map(lambda t: t[idx])
+
+    def expand(self, batch: int) -> LidarFeatures:
+        """Repeat a batch-1 cache for ``batch`` radar frames / priors (no copy)."""
+        if self.batch_size != 1:
+            raise ValueError("expand needs a batch-1 LidarFeatures")
+        return self._map(lambda t: t.expand((batch,) + t.shape[1:]))
+
+
+@dataclass
+class CMROutput:
+    """``poses``: (q (B,4) unit wxyz, t (B,3)) per level, coarse -> fine; ``T`` (B,4,4) final
+    correction (``T_est = T @ T_prior``). ``residual`` (B,): weighted mean distance (m) of
+    the finally warped radar points to their soft correspondences at the finest level;
+    ``valid_points`` (B,): radar points with at least one LiDAR neighbour there."""
+
+    poses: list[tuple[torch.Tensor, torch.Tensor]]
+    T: torch.Tensor
+    residual: torch.Tensor
+    valid_points: torch.Tensor
+    weights: torch.Tensor | None = None  #: (B, M) finest-level point weights (sum 1 over valid)
+
+
+# -- association / refinement level ---------------------------------------------------------
+
+
+def _mha(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, mask: torch.Tensor, heads: int) -> torch.Tensor:
+    """Masked attention of one query over its own key set: q (..., d), k/v (..., n, d), mask (..., n)."""
+    d = q.shape[-1]
+    dh = d // heads
+    qh = q.reshape(q.shape[:-1] + (heads, 1, dh))
+    kh = k.reshape(k.shape[:-1] + (heads, dh)).movedim(-2, -3)  # (..., heads, n, dh)
+    vh = v.reshape(v.shape[:-1] + (heads, dh)).movedim(-2, -3)
+    logits = (qh @ kh.transpose(-1, -2)) * dh ** -0.5  # (..., heads, 1, n)
+    logits = logits.masked_fill(~mask[..., None, None, :], NEG_INF)
+    out = torch.softmax(logits, -1) @ vh  # (..., heads, 1, dh)
+    return out.reshape(q.shape)
+
+
+class AssociationLevel(nn.Module):
+    """One pose level: projection-aware kNN, two-way cross-modal attention, (cross-patch), pose head."""
+
+    def __init__(self, cfg: CMRModelConfig, level: int, lidar_dim: int, radar_dim: int, cross_patch: bool):
+        super().__init__()
+        d = cfg.level_dims()[level]
+        self.cfg, self.d, self.heads = cfg, d, cfg.assoc_heads
+        self.k, self.kr = cfg.k_neighbours, cfg.radar_neighbours
+        self.cross_patch = cross_patch
+        self.lidar_in = nn.Sequential(nn.Linear(lidar_dim, d), nn.LayerNorm(d))
+        self.radar_in = nn.Sequential(nn.Linear(radar_dim + 3, d), nn.LayerNorm(d))
+        self.pos_l = _mlp(4, d, d)  # offset (LiDAR pixel - radar point) and its norm
+        self.pos_rk = nn.Linear(3, d, bias=False)  # linear relative-position terms of LiDAR -> radar
+        self.pos_rv = nn.Linear(3, d, bias=False)
+        self.r2l_q, self.r2l_k, self.r2l_v = nn.Linear(d, d), nn.Linear(d, d), nn.Linear(d, d)
+        self.r2l_out, self.r2l_norm = nn.Linear(d, d), nn.LayerNorm(d)
+        self.l2r_q, self.l2r_k, self.l2r_v = nn.Linear(d, d), nn.Linear(d, d), nn.Linear(d, d)
+        self.l2r_out, self.l2r_norm = nn.Linear(d, d), nn.LayerNorm(d)
+        self.pair = _mlp(3 * d + 4, 2 * d, d)
+        self.pair_score = nn.Linear(d, 1)
+        point_in = d + d
+        if cross_patch:
+            self.patch_qkv = nn.Linear(d, 3 * d)
+            self.patch_out = nn.Linear(d, d)
+            self.patch_norm = nn.LayerNorm(d)
+            point_in += d
+        self.point = _mlp(point_in, 2 * d, d)
+        self.point_score = nn.Linear(d, 1)
+        if cfg.pose_head == "regress":
+            self.pool = _mlp(d, 2 * d, 2 * d)
+            self.fc_q = nn.Linear(2 * d, 4)
+            self.fc_t = nn.Linear(2 * d, 3)
+        self.apply(_init_linear)
+        if cfg.pose_head == "regress":  # start near the identity residual
+            for fc in (self.fc_q, self.fc_t):
+                nn.init.normal_(fc.weight, std=1e-3)
+                nn.init.zeros_(fc.bias)
+
+    def _gather(self, flat: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+        """flat (B, P, C), idx (B, ...) -> (B, ..., C)."""
+        B, P, C = flat.shape
+        return torch.gather(flat, 1, idx.reshape(B, -1, 1).expand(-1, -1, C)).view(idx.shape + (C,))
+
+    def forward(self, pts: torch.Tensor, rfeat: torch.Tensor, rvalid: torch.Tensor, pix: torch.Tensor,
+                lidar_flat: torch.Tensor, lidar_xyz: torch.Tensor, lidar_valid: torch.Tensor,
+                grid: tuple[int, int], radar_nbr: torch.Tensor
+                ) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
+        """One level on radar points ``pts`` (B, M, 3) warped by the current pose.
+
+        rfeat (B, M, Cr) radar point features; rvalid (B, M); pix (B, M, 2) long (row, col)
+        of ``pts`` at this stage; lidar_flat (B, Hs*Ws, Cl), lidar_xyz (B, Hs*Ws, 3),
+        lidar_valid (B, Hs*Ws); grid (Hs, Ws); radar_nbr (B, M, kr) radar kNN indices.
+        Returns the residual (dq (B,4), dt (B,3)) and diagnostics.
+        """
+        cfg = self.cfg
+        B, M, _ = pts.shape
+        Hs, Ws = grid
+        sh, sw = cfg.search_window
+        dr = torch.arange(sh, device=pts.device) - sh // 2
+        dc = torch.arange(sw, device=pts.device) - sw // 2
+        rows = pix[..., 0, None, None] + dr[:, None]  # (B, M, sh, 1)
+        cols = (pix[..., 1, None, None] + dc[None, :]) % Ws  # (B, M, 1, sw)
+        in_rows = (rows >= 0) & (rows < Hs)
+        cand = (rows.clamp(0, Hs - 1) * Ws + cols).reshape(B, M, sh * sw)
+        cand_ok = in_rows.expand(B, M, sh, sw).reshape(B, M, sh * sw)
+        cand_ok = cand_ok & torch.gather(lidar_valid, 1, cand.view(B, -1)).view(B, M, -1)
+        cand_xyz = self._gather(lidar_xyz, cand)  # (B, M, S, 3)
+        dist = (cand_xyz - pts[:, :, None]).norm(dim=-1).masked_fill(~cand_ok, float("inf"))
+        dist_k, sel = torch.topk(dist, self.k, dim=-1, largest=False)  # (B, M, k)
+        nbr_ok = torch.isfinite(dist_k) & rvalid[..., None]
+        nbr = torch.gather(cand, 2, sel)
+        l_xyz = self._gather(lidar_xyz, nbr)  # (B, M, k, 3)
+        l_tok = self.lidar_in(self._gather(lidar_flat, nbr))  # (B, M, k, d)
+        r_tok = self.radar_in(torch.cat([rfeat, pts / cfg.xyz_scale], -1))  # (B, M, d)
+        off = l_xyz - pts[:, :, None]
+        off4 = torch.cat([off, off.norm(dim=-1, keepdim=True)], -1)
+        # radar -> LiDAR: each radar point queries its k LiDAR pixels
+        pe = self.pos_l(off4)
+        att = _mha(self.r2l_q(r_tok), self.r2l_k(l_tok + pe), self.r2l_v(l_tok + pe), nbr_ok, self.heads)
+        r_hat = self.r2l_norm(r_tok + self.r2l_out(att))
+        # LiDAR -> radar: each gathered LiDAR pixel j queries the kr radar points m near this
+        # radar point i. The relative-position terms are linear, K_jm = W_k r_m + A_k (x_m - l_j),
+        # V_jm = W_v r_m + A_v (x_m - l_j): the A_k l_j part is constant over m and drops out of
+        # the softmax, A_v l_j comes out of the sum, so nothing is (B, M, k, kr, d) sized.
+        rn_tok = self._gather(r_tok, radar_nbr)  # (B, M, kr, d)
+        rn_rel = self._gather(pts, radar_nbr) - pts[:, :, None]  # (B, M, kr, 3) x_m - x_i
+        rn_ok = torch.gather(rvalid, 1, radar_nbr.reshape(B, -1)).view(radar_nbr.shape)  # (B, M, kr)
+        kk = self.l2r_k(rn_tok) + self.pos_rk(rn_rel)
+        vv = self.l2r_v(rn_tok) + self.pos_rv(rn_rel)
+        h, dh = self.heads, self.d // self.heads
+        qq = self.l2r_q(l_tok).view(B, M, self.k, h, dh)
+        logits = torch.einsum("bmjhc,bmnhc->bmhjn", qq, kk.view(B, M, -1, h, dh)) * dh ** -0.5
+        logits = logits.masked_fill(~rn_ok[:, :, None, None, :], NEG_INF)
+        att = torch.einsum("bmhjn,bmnhc->bmjhc", torch.softmax(logits, -1), vv.view(B, M, -1, h, dh))
+        att = att.reshape(B, M, self.k, self.d) - self.pos_rv(off)  # + A_v (x_i - l_j), off = l_j - x_i
+        l_hat = self.l2r_norm(l_tok + self.l2r_out(att))  # (B, M, k, d)
+        # pair embeddings -> soft association over the k pixels
+        e = self.pair(torch.cat([r_hat[:, :, None].expand(-1, -1, self.k, -1), l_hat, l_tok, off4], -1))
+        a = masked_softmax(self.pair_score(e).squeeze(-1), nbr_ok)  # (B, M, k)
+        emb = (a[..., None] * e).sum(2)  # (B, M, d)
+        corr = (a[..., None] * l_xyz).sum(2)  # (B, M, 3) soft correspondence
+        ok = nbr_ok.any(-1)  # (B, M)
+        parts = [emb, r_hat]
+        if self.cross_patch:
+            parts.append(self._cross_patch(emb, ok, pix, grid))
+        pf = self.point(torch.cat(parts, -1))
+        score = self.point_score(pf).squeeze(-1)
+        has = ok.any(-1)  # (B,)
+        if cfg.pose_head == "regress":
+            w = masked_softmax(score, ok)
+            g = (w[..., None] * self.pool(pf)).sum(1)
+            dq = quat_normalize(self.fc_q(g) + g.new_tensor([1.0, 0.0, 0.0, 0.0]))
+            dt = self.fc_t(g)
+        else:
+            w = torch.sigmoid(score) * ok
+            R, dt, _ = weighted_procrustes(pts, corr, w)
+            dq = matrix_to_quat(R)
+            w = w / w.sum(-1, keepdim=True).clamp_min(1e-12)
+        ident = quat_identity(B, pts.device, pts.dtype)
+        dq = torch.where(has[:, None], dq, ident)
+        dt = torch.where(has[:, None], dt, torch.zeros_like(dt))
+        return dq, dt, {"corr": corr, "ok": ok, "weights": w}
+
+    def _cross_patch(self, emb: torch.Tensor, ok: torch.Tensor, pix: torch.Tensor, grid: tuple[int, int]
+                     ) -> torch.Tensor:
+        """Patch tokens (mean of their points' embeddings), self-attention across patches,
+        and each point gets its patch's output back. emb (B, M, d) -> (B, M, d)."""
+        B, M, d = emb.shape
+        gh, gw = self.cfg.patch_grid
+        nph, npw = _ceil_div(grid[0], gh), _ceil_div(grid[1], gw)
+        pid = (pix[..., 0] // gh).clamp(0, nph - 1) * npw + (pix[..., 1] // gw).clamp(0, npw - 1)  # (B, M)
+        okf = ok.to(emb.dtype)[..., None]
+        P = nph * npw
+        tok = emb.new_zeros(B, P, d).scatter_add_(1, pid[..., None].expand(-1, -1, d), emb * okf)
+        cnt = emb.new_zeros(B, P, 1).scatter_add_(1, pid[..., None], okf)
+        tok = tok / cnt.clamp_min(1.0)
+        # only the occupied patches matter: compact them (at most M of them) for the attention
+        occ = cnt.squeeze(-1) > 0  # (B, P)
+        n_occ = int(occ.sum(-1).max().item()) if occ.numel() else 0
+        n_occ = max(n_occ, 1)
+        order = torch.argsort((~occ).to(torch.int8), dim=1, stable=True)[:, :n_occ]  # occupied first
+        t = torch.gather(tok, 1, order[..., None].expand(-1, -1, d))
+        t_ok = torch.gather(occ, 1, order)
+        heads = self.cfg.cross_patch_heads
+        dh = d // heads
+        qkv = self.patch_qkv(t).view(B, n_occ, 3, heads, dh).permute(2, 0, 3, 1, 4)
+        logits = (qkv[0] @ qkv[1].transpose(-1, -2)) * dh ** -0.5
+        logits = logits.masked_fill(~t_ok[:, None, None, :], NEG_INF)
+        out = (torch.softmax(logits, -1) @ qkv[2]).transpose(1, 2).reshape(B, n_occ, d)
+        out = self.patch_norm(t + self.patch_out(out))
+        back = emb.new_zeros(B, P, d).scatter(1, order[..., None].expand(-1, -1, d), out)
+        return torch.gather(back, 1, pid[..., None].expand(-1, -1, d))
+
+
+# -- the network ----------------------------------------------------------------------------
+
+
+class CMRNet(nn.Module):
+    """Cross-modal LiDAR-radar registration; see the module docstring for the architecture."""
+
+    def __init__(self, cfg: CMRModelConfig):
+        super().__init__()
+        self.cfg = cfg
+        geo_in = 3
+        self.lidar_geo = SwinEncoder(geo_in, cfg)
+        self.radar_geo = SwinEncoder(geo_in + (1 if cfg.use_doppler else 0), cfg)
+        if cfg.use_intensity:
+            self.lidar_int = SwinEncoder(1, cfg)
+            self.radar_int = SwinEncoder(1, cfg)
+        mult = 2 if cfg.use_intensity else 1
+        self.levels = nn.ModuleList()
+        for lvl in range(cfg.n_scales):
+            c = cfg.channels[cfg.level_stage(lvl)]
+            self.levels.append(AssociationLevel(cfg, lvl, lidar_dim=mult * c + 3, radar_dim=mult * c,
+                                                cross_patch=lvl > 0))
+        ph, pw = cfg.patch_size
+        self.stage_factor = [(ph * 2 ** s, pw * 2 ** s) for s in range(len(cfg.channels))]
+
+    # -- helpers --------------------------------------------------------------------------
+
+    def _check(self, batch: dict[str, torch.Tensor], key: str) -> None:
+        H, W = batch[key].shape[-2:]
+        if (H, W) != tuple(self.cfg.image_size):
+            raise ValueError(f"{key}: image {H}x{W}, the model was built for {tuple(self.cfg.image_size)}")
+
+    @staticmethod
+    def _row_elevation(geometry: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """Per-row mean elevation (rad) of the valid LiDAR pixels, (B, H); empty rows are
+        interpolated linearly between (or held beyond) the nearest rows that have pixels.
+        This is the projection's row model: no ring table needs to be configured."""
+        x, y, z = geometry[:, 0], geometry[:, 1], geometry[:, 2]
+        m = mask[:, 0].to(geometry.dtype)
+        r = torch.sqrt(x * x + y * y + z * z).clamp_min(1e-6)
+        elev = torch.asin((z / r).clamp(-1.0, 1.0))
+        cnt = m.sum(-1)
+        mean = (elev * m).sum(-1) / cnt.clamp_min(1.0)  # (B, H)
+        known = cnt > 0
+        B, H = mean.shape
+        idx = torch.arange(H, device=mean.device).expand(B, H)
+        prev = torch.where(known, idx, torch.full_like(idx, -1)).cummax(1).values
+        nxt = torch.where(known, idx, torch.full_like(idx, H)).flip(1).cummin(1).values.flip(1)
+        has_prev, has_next = prev >= 0, nxt < H
+        vp = torch.gather(mean, 1, prev.clamp(0, H - 1))
+        vn = torch.gather(mean, 1, nxt.clamp(0, H - 1))
+        frac = (idx - prev).to(mean.dtype) / (nxt - prev).clamp_min(1).to(mean.dtype)
+        interp = vp + (vn - vp) * frac
+        out = torch.where(has_prev & has_next, interp, torch.where(has_prev, vp, vn))
+        # no LiDAR pixel at all: a nominal, evenly spaced table (15 deg .. -25 deg)
+        default = torch.linspace(math.radians(15.0), math.radians(-25.0), H, device=mean.device, dtype=mean.dtype)
+        return torch.where(known.any(1, keepdim=True), out, default.expand(B, H))
+
+    def _project(self, pts: torch.Tensor, row_elev: torch.Tensor) -> torch.Tensor:
+        """Full-resolution (row, col) (B, M, 2) long of points (B, M, 3), preprocess.py's convention:
+        col = floor((pi - atan2(y, x)) / (2 pi / W)) mod W, row = nearest row elevation."""
+        H, W = self.cfg.image_size
+        phi = torch.atan2(pts[..., 1], pts[..., 0])
+        col = torch.floor((math.pi - phi) / (2.0 * math.pi / W)).long() % W
+        r = pts.norm(dim=-1).clamp_min(1e-6)
+        elev = torch.asin((pts[..., 2] / r).clamp(-1.0, 1.0))
+        row = (elev[..., None] - row_elev[:, None, :]).abs().argmin(-1)
+        return torch.stack([row, col], -1)
+
+    def _stage_pix(self, pix: torch.Tensor, stage: int) -> torch.Tensor:
+        fh, fw = self.stage_factor[stage]
+        return torch.stack([pix[..., 0] // fh, pix[..., 1] // fw], -1)
+
+    def _masked_xyz_pyramid(self, xyz: torch.Tensor, mask: torch.Tensor, shapes: list[tuple[int, int]]
+                            ) -> list[torch.Tensor]:
+        out = []
+        m = mask.to(xyz.dtype)
+        H, W = xyz.shape[-2:]
+        for (fh, fw), (Hs, Ws) in zip(self.stage_factor, shapes):
+            pad = (0, Ws * fw - W, 0, Hs * fh - H)
+            s = F.avg_pool2d(F.pad(xyz * m, pad), (fh, fw))
+            c = F.avg_pool2d(F.pad(m, pad), (fh, fw))
+            out.append((s / c.clamp_min(1e-6)).permute(0, 2, 3, 1))
+        return out
+
+    # -- public API -----------------------------------------------------------------------
+
+    def encode_lidar(self, batch: dict[str, torch.Tensor]) -> LidarFeatures:
+        """Both LiDAR branches at all stages; independent of the prior (cache per teach node)."""
+        self._check(batch, "lidar_geometry")
+        geo = batch["lidar_geometry"].float()
+        mask = batch["lidar_mask"].bool()
+        g_feats, masks = self.lidar_geo(geo / self.cfg.xyz_scale, mask)
+        i_feats = None
+        if self.cfg.use_intensity:
+            i_feats, _ = self.lidar_int(batch["lidar_intensity"].float(), mask)
+        shapes = [tuple(v.shape[1:3]) for v in masks]
+        xyz = self._masked_xyz_pyramid(geo, mask, shapes)
+        return LidarFeatures(geometry=g_feats, intensity=i_feats, xyz=xyz, valid=masks,
+                             row_elevation=self._row_elevation(geo, mask), image_size=tuple(geo.shape[-2:]))
+
+    def forward(self, batch: dict[str, torch.Tensor]) -> CMROutput:
+        return self.forward_radar(self.encode_lidar(batch), batch)
+
+    def forward_radar(self, lidar: LidarFeatures, batch: dict[str, torch.Tensor]) -> CMROutput:
+        """Radar branch + association + progressive refinement against cached LiDAR features."""
+        cfg = self.cfg
+        self._check(batch, "radar_geometry")
+        rmask = batch["radar_mask"].bool()
+        rgeo = batch["radar_geometry"].float() / cfg.xyz_scale
+        if cfg.use_doppler:
+            rgeo = torch.cat([rgeo, batch["radar_doppler"].float()], 1)
+        # sparse evaluation of the radar Swin branches: only the radar's valid pixels (exact)
+        r_stages = self.radar_geo.forward_sparse(rgeo * rmask, rmask)
+        ri_stages = self.radar_int.forward_sparse(batch["radar_intensity"].float() * rmask, rmask) \
+            if cfg.use_intensity else None
+
+        pts0 = batch["radar_points"].float()
+        rvalid = batch["radar_point_valid"].bool()
+        if pts0.shape[1] == 0:  # no radar point at all: one invalid dummy keeps every shape non-empty
+            pts0 = pts0.new_zeros(pts0.shape[0], 1, 3)
+            rvalid = rvalid.new_zeros(rvalid.shape[0], 1)
+        B, M, _ = pts0.shape
+        if lidar.batch_size != B:
+            raise ValueError(f"LiDAR features for batch {lidar.batch_size}, radar batch {B}")
+        pts0 = torch.where(rvalid[..., None], pts0, torch.zeros_like(pts0))
+        row_elev = lidar.row_elevation
+        pix0 = self._project(pts0, row_elev)
+        # radar kNN (3-D, at the prior; includes the point itself), shared by all levels
+        d = torch.cdist(pts0, pts0).masked_fill(~rvalid[:, None, :], float("inf"))
+        radar_nbr = torch.topk(d, min(cfg.radar_neighbours, M), dim=-1, largest=False).indices
+
+        q = quat_identity(B, pts0.device, pts0.dtype)
+        t = pts0.new_zeros(B, 3)
+        poses: list[tuple[torch.Tensor, torch.Tensor]] = []
+        info: dict[str, torch.Tensor] = {}
+        pts = pts0
+        for lvl, level in enumerate(self.levels):
+            s = cfg.level_stage(lvl)
+            Hs, Ws = lidar.valid[s].shape[1:3]
+            # radar point features: their own pixel (at the prior) in the radar maps
+            rp = self._stage_pix(pix0, s)
+            rfeat = r_stages[s].lookup(rp)
+            if ri_stages is not None:
+                rfeat = torch.cat([rfeat, ri_stages[s].lookup(rp)], -1)
+            # LiDAR pixel channel [xyz / scale, f_geo (, f_int)] at this stage
+            parts = [lidar.xyz[s] / cfg.xyz_scale, lidar.geometry[s]]
+            if lidar.intensity is not None:
+                parts.append(lidar.intensity[s])
+            lflat = torch.cat(parts, -1).reshape(B, Hs * Ws, -1)
+            lxyz = lidar.xyz[s].reshape(B, Hs * Ws, 3)
+            lval = lidar.valid[s].reshape(B, Hs * Ws)
+            if lvl > 0:
+                qw, tw = (q.detach(), t.detach()) if cfg.detach_between_levels else (q, t)
+                pts = transform_points(qw, tw, pts0)
+            pix = self._stage_pix(self._project(pts, row_elev), s)
+            dq, dt, info = level(pts, rfeat, rvalid, pix, lflat, lxyz, lval, (Hs, Ws), radar_nbr)
+            q, t = compose_pose(dq, dt, q, t)
+            q = quat_normalize(q)
+            poses.append((q, t))
+
+        ok = info.get("ok", rvalid)
+        w = info.get("weights", torch.zeros_like(pts0[..., 0]))
+        final = transform_points(q, t, pts0)
+        if "corr" in info:
+            res_pt = (final - info["corr"]).norm(dim=-1)
+            residual = (w * res_pt * ok).sum(-1) / (w * ok).sum(-1).clamp_min(1e-12)
+        else:
+            residual = pts0.new_zeros(B)
+        return CMROutput(poses=poses, T=pose_to_matrix(q, t), residual=residual,
+                         valid_points=ok.sum(-1), weights=w)

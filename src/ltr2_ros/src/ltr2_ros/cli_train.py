@@ -1,0 +1,74 @@
+"""``ltr2 train``: pre-train the CMR network on recorded bags (thin wrapper over
+:func:`ltr2_cmr.cmr.train.train`)."""
+
+from __future__ import annotations
+
+import argparse
+import os
+from pathlib import Path
+
+import yaml
+
+from ltr2_ros.cli_tools import ToolError
+
+DESCRIPTION = """Pre-train the CMR network (paper Sec. III-B) on bags.
+
+--data takes bags and directories: X_teach.bag + X_repeat.bag (same folder) form a simulator
+teach/repeat pair (each repeat radar frame with the teach LiDAR frame nearest ahead within 3 m,
+by /ground_truth/odom); any other bag is a robot recording whose LiDAR frames are paired by
+time with N radar frames (extrinsics from /tf_static, relative poses from train.data.odom_topic).
+Validation runs every epoch on the --val bags, or on held-out sequences of --data.
+Writes DIR/{config.json,train.log,history.json,curves.png,last.pt,best.pt}; the preprocessed
+pairs are cached in DIR/cache (or --cache). Under torchrun --nproc_per_node=N it trains with DDP.
+"""
+
+
+def _set(text: str) -> tuple[str, object]:
+    if "=" not in text:
+        raise argparse.ArgumentTypeError(f"expected train.key=value, got '{text}'")
+    key, value = text.split("=", 1)
+    try:
+        parsed = yaml.safe_load(value) if value.strip() else None
+    except yaml.YAMLError:
+        parsed = value
+    return key.strip(), parsed
+
+
+def add_train_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("train", help="pre-train the CMR network on bags",
+                       description=DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--config", default="config/cmr/small.yaml",
+                   help="config/cmr/<size>.yaml or a size name (small, paper); default small")
+    p.add_argument("--data", nargs="+", type=Path, required=True, help="bags or directories of bags")
+    p.add_argument("--val", nargs="+", type=Path, default=None, help="validation bags or directories")
+    p.add_argument("--out", type=Path, required=True, help="output directory")
+    p.add_argument("--cache", type=Path, default=None, help="preprocessed-pair cache (default DIR/cache)")
+    p.add_argument("--resume", action="store_true", help="continue from DIR/last.pt")
+    p.add_argument("--epochs", type=int, default=None)
+    p.add_argument("--device", default=None, help="auto, cpu, cuda or cuda:N (default: the config's)")
+    p.add_argument("--set", dest="overrides", type=_set, action="append", default=[], metavar="train.KEY=VALUE",
+                   help="override a train setting (repeatable), e.g. --set train.batch_size=8")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_train)
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from ltr2_cmr.cmr.train import TrainError, train
+
+    if args.epochs is not None and args.epochs < 1:
+        raise ToolError(f"--epochs must be at least 1, got {args.epochs}")
+    try:
+        result = train(args.config, args.data, args.out, resume=args.resume, val=args.val, epochs=args.epochs,
+                       device=args.device, overrides=dict(args.overrides), cache_dir=args.cache,
+                       progress=not args.quiet)
+    except TrainError as exc:
+        raise ToolError(str(exc)) from None
+    if os.environ.get("RANK", "0") != "0":  # torchrun: one report
+        return 0
+    best = result["best"]
+    if result["history"]:
+        h = result["history"][-1]
+        print(f"epoch {h['epoch']}: val RTE {h['val_rte_m']:.3f} m, RYE {h['val_rye_deg']:.2f} deg; best "
+              f"{best['metric']} {best['value']:.4f} at epoch {best['epoch']}")
+    print(f"wrote {args.out / 'last.pt'}, {args.out / 'best.pt'}, {args.out / 'history.json'}")
+    return 0

@@ -1,0 +1,141 @@
+"""``ltr2 demo``: the most the project can do end to end, on the simulated campus.
+
+Stage reached so far: the simulated campus and the data path. The demo records the
+``smoke`` scenario's teach and repeat drives as ROS 1 bags, draws the world, the drives
+and LiDAR/radar frames from inside the smoke, the paper's preprocessing figure for a teach
+frame, and runs a short open-loop registration benchmark of the repeat radar (through the
+smoke) against the teach LiDAR, all summarised in ``report.md``. Later stages add teach,
+closed-loop repeat and fine-tuning here.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+DEMO_METHODS = ["icp", "gicp", "adpgicp"]
+
+
+def run_demo(out: Path, scenario: str = "smoke", seed: int = 0, length: float | None = None,
+             progress: bool = True) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from ltr2_cmr import bagio
+    from ltr2_cmr.viz import render_frame_figure
+    from ltr2_gtsam.se3 import invert
+    from ltr2_ros.openloop import OpenLoopConfig, bag_paths, run_openloop
+    from ltr2_sim.config import load_sim_config
+    from ltr2_sim.plots import draw_lidar_bev, draw_radar_bev, draw_world
+    from ltr2_sim.record import git_revision, record
+    from ltr2_sim.scenarios import PHASES, build_world, validate
+    from ltr2_sim.types import GroundTruthSample, LidarScan, RadarScan
+
+    out.mkdir(parents=True, exist_ok=True)
+    cfg = load_sim_config()
+    _, route_length = validate(scenario, length, "teach")
+    ol_cfg = OpenLoopConfig(scenario, seed, route_length, DEMO_METHODS, [0.0, 15.0], stride=4, bag_dir=str(out))
+    bags = bag_paths(ol_cfg, out, route_length)
+    results, keep = {}, {}
+    for phase in PHASES:
+        traj: list[np.ndarray] = []
+        frames: dict = {"lidar": None, "radar": None}
+
+        def on_event(event, sim, traj=traj, frames=frames):
+            if isinstance(event, GroundTruthSample):
+                traj.append(event.T_world_base[:3, 3].copy())
+            elif isinstance(event, (LidarScan, RadarScan)):
+                key = "lidar" if isinstance(event, LidarScan) else "radar"
+                d = abs(sim.progress_m - sim.path.length / 2)  # the route's middle: inside the smoke
+                if frames[key] is None or d < frames[key][0]:
+                    frames[key] = (d, event)
+
+        bag = bags[phase]
+        summary = record(scenario, seed, bag, phase, length, cfg, progress=progress, on_event=on_event)
+        results[phase] = {"bag": bag.name, "sim_seconds": round(summary.sim_seconds, 1),
+                          "wall_seconds": round(summary.wall_seconds, 1),
+                          "realtime_factor": round(summary.realtime_factor, 2),
+                          "distance_m": round(summary.distance_m, 1), "messages": summary.counts}
+        keep[phase] = {"traj": np.asarray(traj), "frames": frames}
+        print(f"{phase}: {bag} ({summary.sim_seconds:.0f} s simulated, {summary.realtime_factor:.2f}x real time)")
+
+    sw = build_world(scenario, seed, length, "repeat", cfg.world)
+    fig, axes = plt.subplots(2, 2, figsize=(14, 12))
+    draw_world(axes[0, 0], sw, {"teach drive": keep["teach"]["traj"][:, :2],
+                                "repeat drive": keep["repeat"]["traj"][:, :2]})
+    lidar_t, lidar_r = keep["teach"]["frames"]["lidar"][1], keep["repeat"]["frames"]["lidar"][1]
+    draw_lidar_bev(axes[0, 1], lidar_t, title=f"teach LiDAR mid-route, clear air "
+                   f"({np.isfinite(lidar_t.points[..., 0]).mean():.0%} returns)")
+    draw_lidar_bev(axes[1, 0], lidar_r, title=f"repeat LiDAR mid-route, in smoke "
+                   f"({np.isfinite(lidar_r.points[..., 0]).mean():.0%} returns, mostly early)")
+    radar_r = keep["repeat"]["frames"]["radar"][1]
+    draw_radar_bev(axes[1, 1], radar_r, title=f"repeat radar mid-route, in smoke ({len(radar_r)} points)")
+    fig.tight_layout()
+    fig.savefig(out / "demo_overview.png", dpi=110)
+    plt.close(fig)
+
+    # The paper's preprocessing figure: a mid-route teach LiDAR frame with its radar frame.
+    teach_bag = out / results["teach"]["bag"]
+    with bagio.Bag(teach_bag) as bag:
+        n = bagio.bag_index(bag)[cfg.lidar.topic].count
+        lidar = bagio.lidar_at(bag, cfg.lidar, n // 2)
+        stamps = bagio.topic_stamps(bag, cfg.radar.topic, source="header")
+        radar = bagio.radar_at(bag, cfg.radar, int(np.argmin(np.abs(stamps - lidar.stamp))), "pcl")
+        ext = bagio.read_extrinsics(bag)
+    render_frame_figure(lidar, radar, invert(ext[cfg.lidar.frame_id]) @ ext[cfg.radar.frame_id],
+                        out / "preprocessing.png")
+
+    # Open-loop registration of the repeat radar (through the smoke) against the teach LiDAR.
+    ol = run_openloop(ol_cfg, out / "openloop", progress=progress)
+
+    lines = [
+        f"# LTR² demo — {scenario}, seed {seed}", "",
+        f"Generated {time.strftime('%Y-%m-%d %H:%M:%S')} at git {git_revision()}.", "",
+        "Stage reached: simulated campus and the data path (driver adapters, Doppler ego-velocity, "
+        "preprocessing, classical registration). Teach graph, closed-loop repeat and fine-tuning "
+        "join the demo as they are built.", "",
+        f"World (repeat state): {sw.world.description}", "",
+        "| phase | bag | simulated s | wall s | real-time factor | driven m |", "|---|---|---|---|---|---|",
+    ]
+    for phase, r in results.items():
+        lines.append(f"| {phase} | {r['bag']} | {r['sim_seconds']} | {r['wall_seconds']} | "
+                     f"{r['realtime_factor']} | {r['distance_m']} |")
+    lines += ["", "![overview](demo_overview.png)", "",
+              "## Preprocessing (paper Sec. IV-A)", "", "![preprocessing](preprocessing.png)", "",
+              "![intensity vs distance](preprocessing_intensity.png)", "",
+              "## Open-loop registration of the repeat radar against the teach LiDAR", "",
+              (out / "openloop" / "tables.md").read_text().split("\n", 2)[2], "",
+              "![errors](openloop/errors.png)", ""]
+    report = out / "report.md"
+    report.write_text("\n".join(lines))
+    (out / "demo.json").write_text(json.dumps({"scenario": scenario, "seed": seed, "recordings": results,
+                                               "openloop": {k: v for k, v in ol.items() if k != "_raw"},
+                                               "sim_config": cfg.model_dump(mode="json")}, indent=1))
+    print(f"report: {report}")
+    return report
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    run_demo(args.out, args.scenario, args.seed, args.length, progress=not args.quiet)
+    return 0
+
+
+def add_demo_parser(sub: argparse._SubParsersAction) -> None:
+    from ltr2_sim.scenarios import SCENARIOS
+
+    demo = sub.add_parser("demo", help="run the main job on the simulated campus and write a report",
+                          description="Teach and repeat drives of the smoke scenario recorded as bags, a map, "
+                                      "LiDAR and radar frames, the preprocessing figure and an open-loop "
+                                      "registration benchmark through the smoke, with a Markdown report.")
+    demo.add_argument("--out", type=Path, default=Path("runs/demo"), help="output directory")
+    demo.add_argument("--scenario", default="smoke", choices=sorted(SCENARIOS))
+    demo.add_argument("--seed", type=int, default=0)
+    demo.add_argument("--length", type=float, default=None)
+    demo.add_argument("--quiet", action="store_true")
+    demo.set_defaults(func=cmd_demo)
