@@ -61,7 +61,8 @@ def synthetic_batch(B: int = 2, M: int = 24, rot_deg: float = 3.0, trans_m: floa
         "lidar_geometry", "lidar_intensity", "lidar_mask", "radar_geometry", "radar_intensity", "radar_mask",
         "radar_doppler", "radar_points", "radar_point_values", "radar_point_valid", "T_prior", "T_delta"]}
     for _ in range(B):
-        rng = 6.0 + 3.0 * torch.sin(az[None, :] * 3 + torch.rand(1, generator=g) * 6) + 0.5 * torch.cos(elev[:, None] * 5)
+        phase = torch.rand(1, generator=g) * 6
+        rng = 6.0 + 3.0 * torch.sin(az[None, :] * 3 + phase) + 0.5 * torch.cos(elev[:, None] * 5)
         rng = rng + 0.2 * torch.rand(H, W, generator=g)
         x = rng * torch.cos(elev[:, None]) * torch.cos(az[None, :])
         y = rng * torch.cos(elev[:, None]) * torch.sin(az[None, :])
@@ -203,7 +204,7 @@ def test_sparse_encoder_matches_dense(density):
     with torch.no_grad():
         dense, masks = enc(x, mask)
         sparse = enc.forward_sparse(x * mask, mask)
-    for f, m, st in zip(dense, masks, sparse):
+    for f, m, st in zip(dense, masks, sparse, strict=True):
         assert st.grid == tuple(m.shape[1:])
         for b in range(2):
             cells = torch.nonzero(m[b])
@@ -230,7 +231,7 @@ def test_forward_equals_cached_lidar(head):
         out3 = model.forward_radar(lf0.expand(2), b2)
         out4 = model({k: v[:1] for k, v in batch.items()})
     assert len(out.poses) == 3
-    for (q1, t1), (q2, t2) in zip(out.poses, out2.poses):
+    for (q1, t1), (q2, t2) in zip(out.poses, out2.poses, strict=True):
         assert q1.shape == (2, 4) and t1.shape == (2, 3)
         assert torch.allclose(q1, q2) and torch.allclose(t1, t2)
         assert torch.allclose(q1.norm(dim=-1), torch.ones(2), atol=1e-5)
@@ -247,7 +248,7 @@ def test_lidar_features_do_not_depend_on_prior():
     b2["radar_points"] = batch["radar_points"] + 1.0
     with torch.no_grad():
         a, b = model.encode_lidar(batch), model.encode_lidar(b2)
-    for x, y in zip(a.geometry + a.intensity, b.geometry + b.intensity):
+    for x, y in zip(a.geometry + a.intensity, b.geometry + b.intensity, strict=True):
         assert torch.equal(x, y)
 
 
@@ -331,5 +332,7 @@ def test_config_files_load():
     for size in ("small", "paper"):
         name, cfg, train = load_cmr_config(size)
         assert name == size and isinstance(cfg, CMRModelConfig) and isinstance(train, dict)
-    with pytest.raises(Exception):
+    from pydantic import ValidationError
+
+    with pytest.raises(ValidationError):
         CMRModelConfig(bogus=1)

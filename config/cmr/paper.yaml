@@ -1,6 +1,30 @@
 # CMR network at the paper's size (Sec. V-A), for GPUs; train with torchrun on several GPUs.
 name: paper
-model: {}
+model:
+  # Sec. V-A: window 4, shift 2; image 32 x 675 (Helios, self-collected; VoD: [64, 768]).
+  # The paper gives no widths/depths: these follow Swin-T proportions at a width that
+  # trains on GPUs in reasonable time.
+  image_size: [32, 675]
+  patch_size: [2, 4]          # stage 0 at 16 x 169, then 8 x 85, 4 x 43, 2 x 22
+  channels: [32, 64, 128, 256]
+  depths: [2, 2, 4, 2]
+  heads: [2, 4, 8, 8]
+  window: 4
+  shift: 2
+  mlp_ratio: 4.0
+  xyz_scale: 10.0
+  use_intensity: true
+  use_doppler: false
+  n_scales: 4
+  pose_head: regress
+  assoc_dim: [128, 128, 64, 64]  # coarse -> fine
+  assoc_heads: 4
+  k_neighbours: 16
+  search_window: [3, 9]
+  radar_neighbours: 16
+  patch_grid: [2, 4]
+  cross_patch_heads: 4
+  detach_between_levels: false
 train:
   # ltr2_cmr.cmr.train.TrainConfig at the paper's settings (Sec. V-A); torchrun --nproc_per_node=N
   epochs: 60

@@ -36,7 +36,12 @@ def add_bench_parser(sub: argparse._SubParsersAction) -> None:
     ol.add_argument("--seed", type=int, default=100, help="benchmark seed (default 100; training uses others)")
     ol.add_argument("--length", type=float, default=None, help="route length in metres (default: scenario's)")
     ol.add_argument("--methods", default=",".join(DEFAULT_METHODS),
-                    help="comma-separated registration methods (icp, gicp, ndt, gicp_sg, vgicp, adpgicp)")
+                    help="comma-separated registration methods (icp, gicp, ndt, gicp_sg, vgicp, adpgicp, cmr, "
+                         "cmr-no-intensity)")
+    ol.add_argument("--checkpoint", type=Path, default=None,
+                    help="checkpoint of the cmr method (default: the shipped models/cmr_small.pt)")
+    ol.add_argument("--checkpoint-no-intensity", type=Path, default=None,
+                    help="checkpoint of cmr-no-intensity (default: models/cmr_small_no_intensity.pt)")
     ol.add_argument("--yaw-noise-deg", type=_floats, default=[0.0, 5.0, 15.0, 30.0],
                     help="extra prior yaw noise levels, degrees (default 0,5,15,30)")
     ol.add_argument("--stride", type=int, default=5, help="evaluate every N-th repeat radar frame (default 5)")
@@ -48,17 +53,20 @@ def add_bench_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_bench_openloop(args: argparse.Namespace) -> int:
-    from ltr2_cmr.registration import METHODS
+    from ltr2_cmr.registration import ALL_METHODS
     from ltr2_ros.openloop import OpenLoopConfig, run_openloop
 
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
-    unknown = [m for m in methods if m not in METHODS]
+    unknown = [m for m in methods if m not in ALL_METHODS]
     if unknown:
-        raise ToolError(f"unknown method(s) {', '.join(unknown)} (known: {', '.join(METHODS)})")
+        raise ToolError(f"unknown method(s) {', '.join(unknown)} (known: {', '.join(ALL_METHODS)})")
     if args.stride < 1:
         raise ToolError(f"--stride must be at least 1, got {args.stride}")
+    checkpoints = {k: str(v) for k, v in (("cmr", args.checkpoint), ("cmr-no-intensity", args.checkpoint_no_intensity))
+                   if v is not None}
     cfg = OpenLoopConfig(args.scenario, args.seed, args.length, methods, args.yaw_noise_deg, stride=args.stride,
-                         max_pairs=args.max_pairs, bag_dir=str(args.bag_dir) if args.bag_dir else None)
+                         max_pairs=args.max_pairs, bag_dir=str(args.bag_dir) if args.bag_dir else None,
+                         checkpoints=checkpoints)
     result = run_openloop(cfg, args.out, progress=not args.quiet)
     print((args.out / "tables.md").read_text())
     print(f"wrote {args.out / 'results.json'} ({result['pairs']} pairs, {result['wall_seconds']} s)")

@@ -23,7 +23,7 @@ import numpy as np
 from ltr2_gtsam.metrics import percentile_summary, relative_pose_error, summarize_errors
 from ltr2_gtsam.se3 import from_xyz_yaw
 
-DEFAULT_METHODS = ("icp", "gicp", "ndt", "vgicp", "adpgicp")
+DEFAULT_METHODS = ("icp", "gicp", "ndt", "vgicp", "adpgicp")  #: classical; add cmr, cmr-no-intensity
 
 
 @dataclass
@@ -40,6 +40,7 @@ class OpenLoopConfig:
     max_pairs: int | None = None
     prior_seed: int = 0
     bag_dir: str | None = None  #: where bags are recorded or reused (default OUT/bags)
+    checkpoints: dict[str, str] = field(default_factory=dict)  #: learned method -> checkpoint (default shipped)
 
 
 @dataclass
@@ -221,7 +222,7 @@ def run_openloop(cfg: OpenLoopConfig, out: Path, progress: bool = True) -> dict:
     sensors = load_sim_config()
     reg_cfg = load_registration_config()
     dop_cfg = load_doppler_config()
-    methods = {name: build_registration(name, reg_cfg) for name in cfg.methods}
+    methods = {name: build_registration(name, reg_cfg, checkpoint=cfg.checkpoints.get(name)) for name in cfg.methods}
     levels = [f"{x:g}" for x in cfg.yaw_noise_deg]
 
     with bagio.Bag(bags["teach"]) as teach, bagio.Bag(bags["repeat"]) as repeat:

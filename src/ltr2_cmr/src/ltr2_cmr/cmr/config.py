@@ -58,7 +58,7 @@ class CMRModelConfig(BaseModel):
             raise ValueError("channels, depths and heads must have the same, non-zero length")
         if self.n_scales > n:
             raise ValueError(f"n_scales ({self.n_scales}) exceeds the number of Swin stages ({n})")
-        for c, h in zip(self.channels, self.heads):
+        for c, h in zip(self.channels, self.heads, strict=True):
             if c % h:
                 raise ValueError(f"channels {c} not divisible by heads {h}")
         if self.assoc_dim is not None:

@@ -5,6 +5,9 @@ Inputs (batch first, H x W cylindrical images in the LiDAR frame, radar mapped b
 ``radar_geometry``, ``radar_intensity``, ``radar_mask``, ``radar_doppler`` (same shapes),
 ``radar_points`` (B,M,3), ``radar_point_values`` (B,M), ``radar_point_valid`` (B,M) bool,
 ``T_prior`` (B,4,4). The output ``CMROutput.T`` is the correction: ``T_est = T @ T_prior``.
+``T_prior`` itself is not read (the radar arrives mapped by it); ``radar_point_values`` join
+the radar point embedding when the intensity branch is on; ``radar_doppler`` only with
+``use_doppler``. The LiDAR side never sees anything radar- or prior-dependent.
 
 Architecture (shapes for the small config, 32 x 675, patch 2 x 4, channels 16/32/48/64):
 
@@ -20,30 +23,44 @@ Architecture (shapes for the small config, 32 x 675, patch 2 x 4, channels 16/32
    masked mean xyz of its footprint and the concatenated geometry / intensity features.
    Everything on the LiDAR side depends only on the LiDAR images (``encode_lidar``,
    cacheable per teach node; no prior involved).
-3. **Radar point features**: the radar is sparse (M ~ 300), so the network works on the
-   radar *points* (``radar_points``): each point is projected once at the prior into the
-   radar feature maps and takes the feature of its pixel at every stage.
+3. **Radar branches, sparse**: the radar image has ~300 valid pixels out of 21600, so the
+   radar Swin encoders (same modules as the LiDAR's) are evaluated on the valid pixels
+   only (``SwinEncoder.forward_sparse``): the patch embedding is scattered from the valid
+   pixels, each (S)W-MSA window is built only where it holds a valid pixel, patch merging
+   gathers the valid children. Because blank pixels are masked out of the keys (and zeroed
+   after every block, in both paths), this is *exactly* the dense masked Swin at every
+   valid pixel (tested), at a cost that scales with the radar points. The mask-only
+   bookkeeping (``sparse_plan``) is computed once per frame for both radar branches.
+   Each radar point (``radar_points``) is projected once, at the prior, into these maps and
+   takes the feature of its pixel at every stage.
 4. **Doppler-guided association** (level 0, coarsest stage): the radar points, already at
    the Doppler-derived prior, are projected into the LiDAR image (columns by azimuth, rows
-   by the nearest LiDAR row elevation, measured from the LiDAR geometry image itself);
-   each gathers the ``k`` LiDAR pixels nearest in 3-D inside a ``search_window`` around its
-   pixel (RegFormer's projection-aware kNN). Attention radar -> LiDAR (query: radar point,
-   keys/values: its k LiDAR pixels with relative-position encodings) and LiDAR -> radar
-   (query: each gathered LiDAR pixel, keys/values: the ``radar_neighbours`` nearest radar
-   points) give pair embeddings, soft association weights over the k pixels, a soft
-   correspondence per radar point and a per-point embedding; the pose head turns them
-   into (q0, t0).
+   by the nearest LiDAR row elevation, measured from the LiDAR geometry image itself, so
+   no ring table has to be configured); each gathers the ``k`` LiDAR pixels nearest in
+   3-D inside a ``search_window`` around its pixel (RegFormer's projection-aware kNN).
+   Attention radar -> LiDAR (query: radar point; keys/values: its k LiDAR pixels with an
+   MLP relative-position encoding) and LiDAR -> radar (query: each gathered LiDAR pixel;
+   keys/values: the ``radar_neighbours`` 3-D nearest radar points, linear relative-position
+   terms) give pair embeddings, soft association weights over the k pixels, a soft
+   correspondence per radar point and a per-point embedding; the pose head gives (q0, t0).
 5. **Progressive optimisation** (levels 1.., finer stages): warp the radar points by the
-   current pose, re-project into that stage's image, re-gather and re-associate (local,
-   PWC-style registration), group the points into ``patch_grid`` patches of the stage's
-   image, cross-patch self-attention over the patch tokens, concatenate local and
+   current pose, re-project into that stage's image, re-gather the k pixels, PWC-style
+   local registration (a learned cost volume over [radar feature, LiDAR feature, offset]
+   with soft weights), group the points into ``patch_grid`` patches of the stage's image,
+   cross-patch self-attention over the occupied patch tokens, concatenate local and
    cross-patch features and pool into a residual (dq, dt) composed as ``q <- dq q``,
    ``t <- dq t dq^-1 + dt``.
 6. **Pose heads**: ``regress`` (RegFormer-style: softmax point weights, weighted pooling,
-   FC layers to a quaternion offset from identity and a translation) or ``procrustes``
-   (weighted SVD Procrustes from the warped radar points to their soft correspondences,
-   learned sigmoid weights). No valid radar point (or none with a LiDAR neighbour): the
-   level returns the identity.
+   FC layers to a quaternion offset from identity and a translation; the pooled vector
+   also carries two weighted moments of the soft correspondences, mean offset and mean
+   centred-position x offset, and the translation FC starts as the mean offset) or
+   ``procrustes`` (weighted SVD Procrustes from the warped radar points to their soft
+   correspondences, learned sigmoid weights). No valid radar point (or none with a LiDAR
+   neighbour): the level returns the identity.
+
+Shapes (small config, B = 1, M = 300): LiDAR stage features (1, 16, 169, 16), (1, 8, 85, 32),
+(1, 4, 43, 48), (1, 2, 22, 64) per branch; radar tokens ~ (1, 260, 16) ... (1, 18, 64);
+per level the gathered neighbourhoods are (1, 300, k=8, d) with d = assoc_dim.
 """
 
 from __future__ import annotations
@@ -68,7 +85,7 @@ from .geometry import (
     window_reverse,
 )
 
-__all__ = ["CMRNet", "CMROutput", "LidarFeatures", "build_model", "NEG_INF", "masked_softmax"]
+__all__ = ["CMRNet", "CMROutput", "LidarFeatures", "build_model", "NEG_INF", "masked_softmax", "softmax"]
 
 #: additive attention mask for blank keys: large but finite, so an all-blank row stays finite
 NEG_INF = -1.0e4
@@ -79,10 +96,19 @@ def build_model(cfg: CMRModelConfig) -> CMRNet:
     return CMRNet(cfg)
 
 
+def softmax(x: torch.Tensor, dim: int = -1) -> torch.Tensor:
+    """Softmax written out: torch's CPU kernel is ~6x slower on the short rows used here (8-16
+    entries: k neighbours, window pixels), and ``exp`` of a hugely negative number (a masked
+    entry) takes a ~50x slower underflow path, so the shifted logits are clamped at -60
+    first (a weight of e^-60 ~ 1e-26: still no leak worth the name)."""
+    e = (x - x.amax(dim, keepdim=True)).clamp_min(-60.0).exp()
+    return e / e.sum(dim, keepdim=True)
+
+
 def masked_softmax(logits: torch.Tensor, mask: torch.Tensor, dim: int = -1) -> torch.Tensor:
     """Softmax over ``dim`` with ``mask`` False entries excluded; all-False -> all zeros."""
     logits = logits.masked_fill(~mask, NEG_INF)
-    w = torch.softmax(logits, dim=dim) * mask
+    w = softmax(logits, dim=dim) * mask
     return w / w.sum(dim=dim, keepdim=True).clamp_min(1e-12)
 
 
@@ -129,18 +155,13 @@ class WindowAttention(nn.Module):
         rel = self.rel_bias[self.rel_index.view(-1)].view(N, N, self.heads).permute(2, 0, 1)
         return self.attend(x, rel[None] + bias[:, None])
 
-    def rel_bias_for(self, dr: torch.Tensor, dc: torch.Tensor) -> torch.Tensor:
-        """Relative position bias (..., heads) for row / column offsets (clamped to the window)."""
-        idx = (dr + self.wh - 1).clamp(0, 2 * self.wh - 2) * (2 * self.ww - 1) + (dc + self.ww - 1).clamp(0, 2 * self.ww - 2)
-        return self.rel_bias[idx]
-
     def attend(self, x: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
         """x (Bw, N, C); bias (Bw, heads or 1, N, N) additive, relative position bias included."""
         Bw, N, C = x.shape
         qkv = self.qkv(x).view(Bw, N, 3, self.heads, C // self.heads).permute(2, 0, 3, 1, 4)
         q, k, v = qkv[0], qkv[1], qkv[2]
         attn = (q * self.scale) @ k.transpose(-2, -1) + bias
-        out = torch.softmax(attn, dim=-1) @ v
+        out = softmax(attn, dim=-1) @ v
         return self.proj(out.transpose(1, 2).reshape(Bw, N, C))
 
 
@@ -192,19 +213,34 @@ class SwinBlock(nn.Module):
         x = x + h[:, :H, :W]
         return x + self.mlp(self.norm2(x))
 
-    def forward_sparse(self, x: torch.Tensor, coords: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
-        """The same block on the valid pixels only: x (B, N, C) tokens, coords (B, N, 2) long
-        (row, col) at this stage, valid (B, N). Exactly the dense block's output at valid
-        pixels (blank keys are masked there, so only valid pixels interact): a token's window
-        is ``floor((row - shift) / wh), floor((col - shift) / ww)``, which is the rolled,
-        region-masked partition of the dense block."""
-        r, c = coords[..., 0], coords[..., 1]
-        wr = torch.div(r - self.sh, self.wh, rounding_mode="floor")
-        wc = torch.div(c - self.sw, self.ww, rounding_mode="floor")
-        same = (wr[:, :, None] == wr[:, None, :]) & (wc[:, :, None] == wc[:, None, :]) & valid[:, None, :]
-        rel = self.attn.rel_bias_for(r[:, :, None] - r[:, None, :], c[:, :, None] - c[:, None, :])  # (B,N,N,h)
-        bias = rel.permute(0, 3, 1, 2) + (~same).to(x.dtype)[:, None] * NEG_INF
-        x = x + self.attn.attend(self.norm1(x), bias)
+    def sparse_plan(self, grid: _SparseGrid) -> _WindowPlan:
+        """Where each valid pixel of ``grid`` goes in this block's windows (mask-only work,
+        shared by every encoder with the same geometry). A token's window is
+        ``floor((row - shift) / wh), floor((col - shift) / ww)`` (the rolled, region-masked
+        partition of the dense block), its slot ``(row - shift) mod wh, (col - shift) mod ww``;
+        only the occupied windows are built."""
+        B, N = grid.valid.shape
+        r, c = grid.coords[..., 0] - self.sh, grid.coords[..., 1] - self.sw
+        wr = torch.div(r, self.wh, rounding_mode="floor")
+        wc = torch.div(c, self.ww, rounding_mode="floor")
+        o_r, o_c = (1 if self.sh else 0), (1 if self.sw else 0)
+        n_wr, n_wc = _ceil_div(grid.H, self.wh) + o_r, _ceil_div(grid.W, self.ww) + o_c
+        wins = _SparseGrid.from_children((wr + o_r) * n_wc + (wc + o_c), grid.valid, n_wr, n_wc)
+        S = self.wh * self.ww
+        slot = wins.child_token * S + (r - wr * self.wh) * self.ww + (c - wc * self.ww)  # (B, N)
+        fwd = _inverse_index(slot, grid.valid, wins.n * S, N)  # (B, nW*S), N = blank slot
+        bias = (fwd == N).float().mul(NEG_INF).view(B * wins.n, 1, S).expand(-1, S, -1)
+        return _WindowPlan(fwd=fwd, back=slot, bias=bias, n_windows=wins.n)
+
+    def forward_sparse(self, x: torch.Tensor, plan: _WindowPlan) -> torch.Tensor:
+        """The same block on the valid pixels only, x (B, N, C) tokens: exactly the dense
+        block's output at valid pixels (blank keys are masked there, so only valid pixels
+        interact)."""
+        B, N, C = x.shape
+        S = self.wh * self.ww
+        h = _gather_rows(F.pad(self.norm1(x), (0, 0, 0, 1)), plan.fwd)  # (B, nW*S, C), blank slots zero
+        out = self.attn(h.view(B * plan.n_windows, S, C), plan.bias).view(B, plan.n_windows * S, C)
+        x = x + _gather_rows(out, plan.back)
         return x + self.mlp(self.norm2(x))
 
 
@@ -238,7 +274,7 @@ class SwinEncoder(nn.Module):
         H, W = _ceil_div(cfg.image_size[0], ph), _ceil_div(cfg.image_size[1], pw)
         self.stages = nn.ModuleList()
         self.merges = nn.ModuleList()
-        for s, (c, d, nh) in enumerate(zip(cfg.channels, cfg.depths, cfg.heads)):
+        for s, (c, d, nh) in enumerate(zip(cfg.channels, cfg.depths, cfg.heads, strict=True)):
             blocks = nn.ModuleList([
                 SwinBlock(c, nh, (H, W), cfg.window, cfg.shift if i % 2 else 0, cfg.mlp_ratio) for i in range(d)
             ])
@@ -268,42 +304,74 @@ class SwinEncoder(nn.Module):
                 f = f * valid[..., None]
         return feats, masks
 
-    def forward_sparse(self, x: torch.Tensor, mask: torch.Tensor) -> list[SparseStage]:
+    def sparse_plan(self, mask: torch.Tensor) -> SparsePlan:
+        """All the mask-only bookkeeping of ``forward_sparse`` (pixel -> token grids, window
+        and merge layouts per stage). Encoders built from the same config share a plan, so
+        the radar's geometry and intensity branches compute it once per frame."""
+        ph, pw = self.patch
+        B, _, H, W = mask.shape
+        H0, W0 = _ceil_div(H, ph), _ceil_div(W, pw)
+        pix, pix_ok = _compact(mask.reshape(B, H * W).bool())  # (B, P)
+        pr, pc = pix // W, pix % W
+        grid = _SparseGrid.from_children((pr // ph) * W0 + pc // pw, pix_ok, H0, W0)
+        plan = SparsePlan(pix=pix, pix_ok=pix_ok, sub=(pr % ph) * pw + (pc % pw), pix_token=grid.child_token)
+        for s, blocks in enumerate(self.stages):
+            wins: dict[tuple[int, int, int, int], _WindowPlan] = {}
+            for blk in blocks:
+                key = (blk.wh, blk.ww, blk.sh, blk.sw)
+                if key not in wins:
+                    wins[key] = blk.sparse_plan(grid)
+            merge = nxt = None
+            if s < len(self.merges):
+                r, c = grid.coords[..., 0], grid.coords[..., 1]
+                Hn, Wn = _ceil_div(grid.H, 2), _ceil_div(grid.W, 2)
+                nxt = _SparseGrid.from_children((r // 2) * Wn + c // 2, grid.valid, Hn, Wn)
+                slot = nxt.child_token * 4 + (r % 2) + 2 * (c % 2)  # PatchMerging's concatenation order
+                merge = _inverse_index(slot, grid.valid, nxt.n * 4, grid.n)
+            plan.stages.append(_StagePlan(grid=grid, windows=wins, merge=merge))
+            grid = nxt
+        return plan
+
+    def forward_sparse(self, x: torch.Tensor, mask: torch.Tensor, plan: SparsePlan | None = None
+                       ) -> list[SparseStage]:
         """The same encoder evaluated on the valid pixels only (for the sparse radar images):
-        equal to ``forward`` at every valid pixel of every stage, at a cost that scales
-        with the number of valid pixels instead of the image size."""
+        equal to ``forward`` at every valid pixel of every stage, at a cost that scales with
+        the number of valid pixels instead of the image size. x (B, C, H, W), mask (B, 1, H, W)."""
+        plan = plan or self.sparse_plan(mask)
         ph, pw = self.patch
         B, cin, H, W = x.shape
-        H0, W0 = _ceil_div(H, ph), _ceil_div(W, pw)
-        pix, pix_ok = _compact(mask.view(B, H * W).bool())  # (B, P)
-        pr, pc = pix // W, pix % W
-        vals = torch.gather(x.reshape(B, cin, H * W), 2, pix[:, None].expand(-1, cin, -1)).transpose(1, 2)
-        vals = torch.cat([vals, torch.ones_like(vals[..., :1])], -1) * pix_ok[..., None].to(x.dtype)
+        vals = _gather_rows(x.reshape(B, cin, H * W).transpose(1, 2), plan.pix)  # (B, P, cin)
+        vals = torch.cat([vals, torch.ones_like(vals[..., :1])], -1) * plan.pix_ok[..., None].to(x.dtype)
         wt = self.embed.weight.permute(2, 3, 0, 1).reshape(ph * pw, -1, cin + 1)  # (ph*pw, C0, cin+1)
-        sub = (pr % ph) * pw + (pc % pw)
-        contrib = torch.einsum("bpi,bpoi->bpo", vals, wt[sub])  # (B, P, C0)
-        parent = (pr // ph) * W0 + pc // pw
-        st = _SparseGrid.from_children(parent, pix_ok, H0, W0)
+        contrib = torch.einsum("bpi,bpoi->bpo", vals, wt[plan.sub])  # (B, P, C0)
+        st = plan.stages[0].grid
         c0 = contrib.shape[-1]
-        tok = x.new_zeros(B, st.n, c0).scatter_add_(1, st.child_token[..., None].expand(-1, -1, c0), contrib)
+        tok = x.new_zeros(B, st.n, c0).scatter_add_(1, plan.pix_token[..., None].expand(-1, -1, c0), contrib)
         f = self.embed_norm(tok + self.embed.bias) * st.valid[..., None]
         out: list[SparseStage] = []
         for s, blocks in enumerate(self.stages):
+            sp = plan.stages[s]
+            vm = sp.grid.valid[..., None].to(f.dtype)
             for blk in blocks:
-                f = blk.forward_sparse(f, st.coords, st.valid) * st.valid[..., None]
-            out.append(SparseStage(f, st.coords, st.valid, st.idmap, (st.H, st.W)))
-            if s < len(self.merges):
-                r, c = st.coords[..., 0], st.coords[..., 1]
-                Hn, Wn = _ceil_div(st.H, 2), _ceil_div(st.W, 2)
-                nxt = _SparseGrid.from_children((r // 2) * Wn + c // 2, st.valid, Hn, Wn)
-                slot = (r % 2) + 2 * (c % 2)  # PatchMerging's concatenation order
+                f = blk.forward_sparse(f, sp.windows[(blk.wh, blk.ww, blk.sh, blk.sw)]) * vm
+            out.append(SparseStage(f, sp.grid.coords, sp.grid.valid, sp.grid.idmap, (sp.grid.H, sp.grid.W)))
+            if sp.merge is not None:
+                nxt = plan.stages[s + 1].grid
                 C = f.shape[-1]
-                cat = f.new_zeros(B, nxt.n * 4, C).scatter_add_(
-                    1, (nxt.child_token * 4 + slot)[..., None].expand(-1, -1, C), f * st.valid[..., None])
+                cat = _gather_rows(F.pad(f, (0, 0, 0, 1)), sp.merge).view(B, nxt.n, 4 * C)
                 merge = self.merges[s]
-                f = merge.reduce(merge.norm(cat.view(B, nxt.n, 4 * C))) * nxt.valid[..., None]
-                st = nxt
+                f = merge.reduce(merge.norm(cat)) * nxt.valid[..., None]
         return out
+
+
+def _inverse_index(slot: torch.Tensor, ok: torch.Tensor, size: int, blank: int) -> torch.Tensor:
+    """slot (B, N) distinct targets in [0, size) for the ``ok`` entries -> (B, size) long: the
+    entry that went to each target, ``blank`` where none did."""
+    B, N = slot.shape
+    inv = torch.full((B, size + 1), blank, dtype=torch.long, device=slot.device)
+    src = torch.arange(N, device=slot.device).expand(B, N)
+    inv.scatter_(1, torch.where(ok, slot, torch.full_like(slot, size)), src)
+    return inv[:, :size]
 
 
 def _compact(occ: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -342,6 +410,32 @@ class _SparseGrid:
         child = torch.gather(idmap, 1, parent).clamp_min(0)
         coords = torch.stack([order // W, order % W], -1)
         return _SparseGrid(coords, valid, idmap, child, H, W)
+
+
+@dataclass
+class _WindowPlan:
+    fwd: torch.Tensor  #: (B, nW * S) token feeding each window slot (N: blank slot)
+    back: torch.Tensor  #: (B, N) window slot of each token
+    bias: torch.Tensor  #: (B * nW, S, S) additive key mask
+    n_windows: int
+
+
+@dataclass
+class _StagePlan:
+    grid: _SparseGrid
+    windows: dict  #: (wh, ww, sh, sw) -> _WindowPlan
+    merge: torch.Tensor | None  #: (B, N_next * 4) token feeding each merge slot (N: blank)
+
+
+@dataclass
+class SparsePlan:
+    """Mask-only layout of a sparse encoding (see ``SwinEncoder.sparse_plan``)."""
+
+    pix: torch.Tensor  #: (B, P) flat index of each valid full-resolution pixel
+    pix_ok: torch.Tensor  #: (B, P)
+    sub: torch.Tensor  #: (B, P) position inside its patch
+    pix_token: torch.Tensor  #: (B, P) stage-0 token of each pixel
+    stages: list = field(default_factory=list)  #: _StagePlan per stage
 
 
 @dataclass
@@ -435,39 +529,55 @@ class CMROutput:
 
 
 def _mha(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, mask: torch.Tensor, heads: int) -> torch.Tensor:
-    """Masked attention of one query over its own key set: q (..., d), k/v (..., n, d), mask (..., n)."""
-    d = q.shape[-1]
-    dh = d // heads
-    qh = q.reshape(q.shape[:-1] + (heads, 1, dh))
-    kh = k.reshape(k.shape[:-1] + (heads, dh)).movedim(-2, -3)  # (..., heads, n, dh)
-    vh = v.reshape(v.shape[:-1] + (heads, dh)).movedim(-2, -3)
-    logits = (qh @ kh.transpose(-1, -2)) * dh ** -0.5  # (..., heads, 1, n)
-    logits = logits.masked_fill(~mask[..., None, None, :], NEG_INF)
-    out = torch.softmax(logits, -1) @ vh  # (..., heads, 1, dh)
-    return out.reshape(q.shape)
+    """Masked multi-head attention of each query set over its own key set.
+
+    q (..., nq, d), k / v (..., n, d), mask broadcastable to (..., nq, n) -> (..., nq, d).
+    The logits are laid out (..., heads, nq, n) contiguously (a softmax over a strided last
+    axis is many times slower on CPU)."""
+    lead, nq, d = q.shape[:-2], q.shape[-2], q.shape[-1]
+    n, dh = k.shape[-2], d // heads
+    qh = q.reshape(-1, nq, heads, dh).transpose(1, 2)  # (L, heads, nq, dh)
+    kh = k.reshape(-1, n, heads, dh).transpose(1, 2)
+    vh = v.reshape(-1, n, heads, dh).transpose(1, 2)
+    logits = (qh @ kh.transpose(-1, -2)) * dh ** -0.5  # (L, heads, nq, n)
+    m = mask.expand(lead + (nq, n)).reshape(-1, 1, nq, n)
+    logits = logits.masked_fill(~m, NEG_INF)
+    out = softmax(logits, -1) @ vh  # (L, heads, nq, dh)
+    return out.transpose(1, 2).reshape(lead + (nq, d))
+
+
+def _gather_rows(flat: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """flat (B, P, C), idx (B, ...) long in [0, P) -> (B, ..., C) (index_select: faster than gather)."""
+    B, P, C = flat.shape
+    off = (torch.arange(B, device=idx.device) * P).view((B,) + (1,) * (idx.dim() - 1))
+    return flat.reshape(B * P, C).index_select(0, (idx + off).reshape(-1)).view(idx.shape + (C,))
 
 
 class AssociationLevel(nn.Module):
-    """One pose level: projection-aware kNN, two-way cross-modal attention, (cross-patch), pose head."""
+    """One pose level: projection-aware kNN, then either the Doppler-guided association
+    (``two_way``: radar -> LiDAR and LiDAR -> radar attention, level 0) or the PWC-style
+    local registration of the progressive optimisation (a learned cost volume over the k
+    pixels) plus cross-patch attention (``cross_patch``, levels 1..), and the pose head."""
 
-    def __init__(self, cfg: CMRModelConfig, level: int, lidar_dim: int, radar_dim: int, cross_patch: bool):
+    def __init__(self, cfg: CMRModelConfig, level: int, lidar_dim: int, radar_dim: int, two_way: bool,
+                 cross_patch: bool):
         super().__init__()
         d = cfg.level_dims()[level]
         self.cfg, self.d, self.heads = cfg, d, cfg.assoc_heads
         self.k, self.kr = cfg.k_neighbours, cfg.radar_neighbours
-        self.cross_patch = cross_patch
+        self.two_way, self.cross_patch = two_way, cross_patch
         self.lidar_in = nn.Sequential(nn.Linear(lidar_dim, d), nn.LayerNorm(d))
         self.radar_in = nn.Sequential(nn.Linear(radar_dim + 3, d), nn.LayerNorm(d))
-        self.pos_l = _mlp(4, d, d)  # offset (LiDAR pixel - radar point) and its norm
-        self.pos_rk = nn.Linear(3, d, bias=False)  # linear relative-position terms of LiDAR -> radar
-        self.pos_rv = nn.Linear(3, d, bias=False)
-        self.r2l_q, self.r2l_k, self.r2l_v = nn.Linear(d, d), nn.Linear(d, d), nn.Linear(d, d)
-        self.r2l_out, self.r2l_norm = nn.Linear(d, d), nn.LayerNorm(d)
-        self.l2r_q, self.l2r_k, self.l2r_v = nn.Linear(d, d), nn.Linear(d, d), nn.Linear(d, d)
-        self.l2r_out, self.l2r_norm = nn.Linear(d, d), nn.LayerNorm(d)
-        self.pair = _mlp(3 * d + 4, 2 * d, d)
+        if two_way:
+            self.pos_l = _mlp(4, d, d)  # offset (LiDAR pixel - radar point) and its norm
+            self.pos_r = nn.Linear(3, 2 * d, bias=False)  # linear relative-position terms of LiDAR -> radar (K, V)
+            self.r2l_q, self.r2l_kv = nn.Linear(d, d), nn.Linear(d, 2 * d)
+            self.r2l_out, self.r2l_norm = nn.Linear(d, d), nn.LayerNorm(d)
+            self.l2r_q, self.l2r_kv = nn.Linear(d, d), nn.Linear(d, 2 * d)
+            self.l2r_out, self.l2r_norm = nn.Linear(d, d), nn.LayerNorm(d)
+        self.pair = _mlp((3 if two_way else 2) * d + 4, 2 * d, d)
         self.pair_score = nn.Linear(d, 1)
-        point_in = d + d
+        point_in = d + d + 6  # + soft-correspondence offset, radar xyz / xyz_scale
         if cross_patch:
             self.patch_qkv = nn.Linear(d, 3 * d)
             self.patch_out = nn.Linear(d, d)
@@ -477,18 +587,15 @@ class AssociationLevel(nn.Module):
         self.point_score = nn.Linear(d, 1)
         if cfg.pose_head == "regress":
             self.pool = _mlp(d, 2 * d, 2 * d)
-            self.fc_q = nn.Linear(2 * d, 4)
-            self.fc_t = nn.Linear(2 * d, 3)
+            self.fc_q = nn.Linear(2 * d + 6, 4)
+            self.fc_t = nn.Linear(2 * d + 6, 3)
         self.apply(_init_linear)
-        if cfg.pose_head == "regress":  # start near the identity residual
+        if cfg.pose_head == "regress":  # start near the identity residual ...
             for fc in (self.fc_q, self.fc_t):
                 nn.init.normal_(fc.weight, std=1e-3)
                 nn.init.zeros_(fc.bias)
-
-    def _gather(self, flat: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
-        """flat (B, P, C), idx (B, ...) -> (B, ..., C)."""
-        B, P, C = flat.shape
-        return torch.gather(flat, 1, idx.reshape(B, -1, 1).expand(-1, -1, C)).view(idx.shape + (C,))
+            with torch.no_grad():  # ... with dt = the weighted mean soft-correspondence offset
+                self.fc_t.weight[:, 2 * d:2 * d + 3] = torch.eye(3)
 
     def forward(self, pts: torch.Tensor, rfeat: torch.Tensor, rvalid: torch.Tensor, pix: torch.Tensor,
                 lidar_flat: torch.Tensor, lidar_xyz: torch.Tensor, lidar_valid: torch.Tensor,
@@ -513,43 +620,46 @@ class AssociationLevel(nn.Module):
         cand = (rows.clamp(0, Hs - 1) * Ws + cols).reshape(B, M, sh * sw)
         cand_ok = in_rows.expand(B, M, sh, sw).reshape(B, M, sh * sw)
         cand_ok = cand_ok & torch.gather(lidar_valid, 1, cand.view(B, -1)).view(B, M, -1)
-        cand_xyz = self._gather(lidar_xyz, cand)  # (B, M, S, 3)
+        cand_xyz = _gather_rows(lidar_xyz, cand)  # (B, M, S, 3)
         dist = (cand_xyz - pts[:, :, None]).norm(dim=-1).masked_fill(~cand_ok, float("inf"))
         dist_k, sel = torch.topk(dist, self.k, dim=-1, largest=False)  # (B, M, k)
         nbr_ok = torch.isfinite(dist_k) & rvalid[..., None]
         nbr = torch.gather(cand, 2, sel)
-        l_xyz = self._gather(lidar_xyz, nbr)  # (B, M, k, 3)
-        l_tok = self.lidar_in(self._gather(lidar_flat, nbr))  # (B, M, k, d)
+        l_xyz = _gather_rows(lidar_xyz, nbr)  # (B, M, k, 3)
+        l_tok = _gather_rows(self.lidar_in(lidar_flat), nbr)  # (B, M, k, d), projected before the gather
         r_tok = self.radar_in(torch.cat([rfeat, pts / cfg.xyz_scale], -1))  # (B, M, d)
         off = l_xyz - pts[:, :, None]
         off4 = torch.cat([off, off.norm(dim=-1, keepdim=True)], -1)
-        # radar -> LiDAR: each radar point queries its k LiDAR pixels
-        pe = self.pos_l(off4)
-        att = _mha(self.r2l_q(r_tok), self.r2l_k(l_tok + pe), self.r2l_v(l_tok + pe), nbr_ok, self.heads)
-        r_hat = self.r2l_norm(r_tok + self.r2l_out(att))
-        # LiDAR -> radar: each gathered LiDAR pixel j queries the kr radar points m near this
-        # radar point i. The relative-position terms are linear, K_jm = W_k r_m + A_k (x_m - l_j),
-        # V_jm = W_v r_m + A_v (x_m - l_j): the A_k l_j part is constant over m and drops out of
-        # the softmax, A_v l_j comes out of the sum, so nothing is (B, M, k, kr, d) sized.
-        rn_tok = self._gather(r_tok, radar_nbr)  # (B, M, kr, d)
-        rn_rel = self._gather(pts, radar_nbr) - pts[:, :, None]  # (B, M, kr, 3) x_m - x_i
-        rn_ok = torch.gather(rvalid, 1, radar_nbr.reshape(B, -1)).view(radar_nbr.shape)  # (B, M, kr)
-        kk = self.l2r_k(rn_tok) + self.pos_rk(rn_rel)
-        vv = self.l2r_v(rn_tok) + self.pos_rv(rn_rel)
-        h, dh = self.heads, self.d // self.heads
-        qq = self.l2r_q(l_tok).view(B, M, self.k, h, dh)
-        logits = torch.einsum("bmjhc,bmnhc->bmhjn", qq, kk.view(B, M, -1, h, dh)) * dh ** -0.5
-        logits = logits.masked_fill(~rn_ok[:, :, None, None, :], NEG_INF)
-        att = torch.einsum("bmhjn,bmnhc->bmjhc", torch.softmax(logits, -1), vv.view(B, M, -1, h, dh))
-        att = att.reshape(B, M, self.k, self.d) - self.pos_rv(off)  # + A_v (x_i - l_j), off = l_j - x_i
-        l_hat = self.l2r_norm(l_tok + self.l2r_out(att))  # (B, M, k, d)
-        # pair embeddings -> soft association over the k pixels
-        e = self.pair(torch.cat([r_hat[:, :, None].expand(-1, -1, self.k, -1), l_hat, l_tok, off4], -1))
+        if self.two_way:
+            # radar -> LiDAR: each radar point queries its k LiDAR pixels
+            pe = self.pos_l(off4)
+            kv = self.r2l_kv(l_tok + pe)
+            att = _mha(self.r2l_q(r_tok)[:, :, None], kv[..., :self.d], kv[..., self.d:], nbr_ok[:, :, None],
+                       self.heads).squeeze(2)
+            r_hat = self.r2l_norm(r_tok + self.r2l_out(att))
+            # LiDAR -> radar: each gathered LiDAR pixel j queries the kr radar points m near this
+            # radar point i. The relative-position terms are linear, K_jm = W_k r_m + A_k (x_m - l_j),
+            # V_jm = W_v r_m + A_v (x_m - l_j): the A_k l_j part is constant over m and drops out of
+            # the softmax, A_v l_j comes out of the sum, so nothing is (B, M, k, kr, d) sized.
+            rn_tok = _gather_rows(r_tok, radar_nbr)  # (B, M, kr, d)
+            rn_rel = _gather_rows(pts, radar_nbr) - pts[:, :, None]  # (B, M, kr, 3) x_m - x_i
+            rn_ok = torch.gather(rvalid, 1, radar_nbr.reshape(B, -1)).view(radar_nbr.shape)  # (B, M, kr)
+            kv = self.l2r_kv(rn_tok) + self.pos_r(rn_rel)
+            att = _mha(self.l2r_q(l_tok), kv[..., :self.d], kv[..., self.d:], rn_ok[:, :, None], self.heads)
+            att = att - F.linear(off, self.pos_r.weight[self.d:])  # + A_v (x_i - l_j), off = l_j - x_i
+            l_hat = self.l2r_norm(l_tok + self.l2r_out(att))  # (B, M, k, d)
+            # pair embeddings -> soft association over the k pixels
+            e = self.pair(torch.cat([r_hat[:, :, None].expand(-1, -1, self.k, -1), l_hat, l_tok, off4], -1))
+        else:
+            # PWC-style cost volume: [radar feature, LiDAR feature, offset] per pair
+            r_hat = r_tok
+            e = self.pair(torch.cat([r_tok[:, :, None].expand(-1, -1, self.k, -1), l_tok, off4], -1))
         a = masked_softmax(self.pair_score(e).squeeze(-1), nbr_ok)  # (B, M, k)
         emb = (a[..., None] * e).sum(2)  # (B, M, d)
         corr = (a[..., None] * l_xyz).sum(2)  # (B, M, 3) soft correspondence
         ok = nbr_ok.any(-1)  # (B, M)
-        parts = [emb, r_hat]
+        off_c = corr - pts  # (B, M, 3) where the soft correspondence wants each point to go
+        parts = [emb, r_hat, off_c, pts / cfg.xyz_scale]
         if self.cross_patch:
             parts.append(self._cross_patch(emb, ok, pix, grid))
         pf = self.point(torch.cat(parts, -1))
@@ -557,7 +667,14 @@ class AssociationLevel(nn.Module):
         has = ok.any(-1)  # (B,)
         if cfg.pose_head == "regress":
             w = masked_softmax(score, ok)
-            g = (w[..., None] * self.pool(pf)).sum(1)
+            # RegFormer-style pooled feature, plus two weighted geometric moments of the soft
+            # correspondences (mean offset; mean centred-position x offset, the small-angle
+            # rotation signal) so the FC layers can read the motion off linearly
+            wv = w[..., None]
+            ctr = pts - (wv * pts).sum(1, keepdim=True)
+            rot_moment = (wv * torch.cross(ctr, off_c, dim=-1)).sum(1) / cfg.xyz_scale
+            moments = torch.cat([(wv * off_c).sum(1), rot_moment], -1)
+            g = torch.cat([(wv * self.pool(pf)).sum(1), moments], -1)
             dq = quat_normalize(self.fc_q(g) + g.new_tensor([1.0, 0.0, 0.0, 0.0]))
             dt = self.fc_t(g)
         else:
@@ -595,7 +712,7 @@ class AssociationLevel(nn.Module):
         qkv = self.patch_qkv(t).view(B, n_occ, 3, heads, dh).permute(2, 0, 3, 1, 4)
         logits = (qkv[0] @ qkv[1].transpose(-1, -2)) * dh ** -0.5
         logits = logits.masked_fill(~t_ok[:, None, None, :], NEG_INF)
-        out = (torch.softmax(logits, -1) @ qkv[2]).transpose(1, 2).reshape(B, n_occ, d)
+        out = (softmax(logits, -1) @ qkv[2]).transpose(1, 2).reshape(B, n_occ, d)
         out = self.patch_norm(t + self.patch_out(out))
         back = emb.new_zeros(B, P, d).scatter(1, order[..., None].expand(-1, -1, d), out)
         return torch.gather(back, 1, pid[..., None].expand(-1, -1, d))
@@ -620,8 +737,9 @@ class CMRNet(nn.Module):
         self.levels = nn.ModuleList()
         for lvl in range(cfg.n_scales):
             c = cfg.channels[cfg.level_stage(lvl)]
-            self.levels.append(AssociationLevel(cfg, lvl, lidar_dim=mult * c + 3, radar_dim=mult * c,
-                                                cross_patch=lvl > 0))
+            self.levels.append(AssociationLevel(cfg, lvl, lidar_dim=mult * c + 3,
+                                                radar_dim=mult * c + (1 if cfg.use_intensity else 0),
+                                                two_way=lvl == 0, cross_patch=lvl > 0))
         ph, pw = cfg.patch_size
         self.stage_factor = [(ph * 2 ** s, pw * 2 ** s) for s in range(len(cfg.channels))]
 
@@ -678,7 +796,7 @@ class CMRNet(nn.Module):
         out = []
         m = mask.to(xyz.dtype)
         H, W = xyz.shape[-2:]
-        for (fh, fw), (Hs, Ws) in zip(self.stage_factor, shapes):
+        for (fh, fw), (Hs, Ws) in zip(self.stage_factor, shapes, strict=True):
             pad = (0, Ws * fw - W, 0, Hs * fh - H)
             s = F.avg_pool2d(F.pad(xyz * m, pad), (fh, fw))
             c = F.avg_pool2d(F.pad(m, pad), (fh, fw))
@@ -713,8 +831,9 @@ class CMRNet(nn.Module):
         if cfg.use_doppler:
             rgeo = torch.cat([rgeo, batch["radar_doppler"].float()], 1)
         # sparse evaluation of the radar Swin branches: only the radar's valid pixels (exact)
-        r_stages = self.radar_geo.forward_sparse(rgeo * rmask, rmask)
-        ri_stages = self.radar_int.forward_sparse(batch["radar_intensity"].float() * rmask, rmask) \
+        plan = self.radar_geo.sparse_plan(rmask)  # shared by both radar branches
+        r_stages = self.radar_geo.forward_sparse(rgeo, rmask, plan)
+        ri_stages = self.radar_int.forward_sparse(batch["radar_intensity"].float(), rmask, plan) \
             if cfg.use_intensity else None
 
         pts0 = batch["radar_points"].float()
@@ -726,6 +845,10 @@ class CMRNet(nn.Module):
         if lidar.batch_size != B:
             raise ValueError(f"LiDAR features for batch {lidar.batch_size}, radar batch {B}")
         pts0 = torch.where(rvalid[..., None], pts0, torch.zeros_like(pts0))
+        pvals = batch["radar_point_values"].float().reshape(B, -1, 1)
+        if pvals.shape[1] != M:  # the M = 0 dummy
+            pvals = pvals.new_zeros(B, M, 1)
+        pvals = pvals * rvalid[..., None]
         row_elev = lidar.row_elevation
         pix0 = self._project(pts0, row_elev)
         # radar kNN (3-D, at the prior; includes the point itself), shared by all levels
@@ -743,8 +866,8 @@ class CMRNet(nn.Module):
             # radar point features: their own pixel (at the prior) in the radar maps
             rp = self._stage_pix(pix0, s)
             rfeat = r_stages[s].lookup(rp)
-            if ri_stages is not None:
-                rfeat = torch.cat([rfeat, ri_stages[s].lookup(rp)], -1)
+            if ri_stages is not None:  # + the point's own pseudo intensity
+                rfeat = torch.cat([rfeat, ri_stages[s].lookup(rp), pvals], -1)
             # LiDAR pixel channel [xyz / scale, f_geo (, f_int)] at this stage
             parts = [lidar.xyz[s] / cfg.xyz_scale, lidar.geometry[s]]
             if lidar.intensity is not None:

@@ -41,16 +41,33 @@ METHODS: dict[str, type[Registration]] = {
 }
 
 
-def build_registration(name: str, cfg: RegistrationConfig | None = None) -> Registration:
-    """The registration method called ``name`` (see ``METHODS``), configured by ``cfg``
-    (default: ``load_registration_config()``). Unknown names raise ValueError listing the known ones."""
+#: learned methods -> the checkpoint shipped for them under models/ (override with ``checkpoint``)
+LEARNED_METHODS: dict[str, str] = {"cmr": "cmr_small.pt", "cmr-no-intensity": "cmr_small_no_intensity.pt"}
+
+#: every method name build_registration accepts
+ALL_METHODS: tuple[str, ...] = tuple(METHODS) + tuple(LEARNED_METHODS)
+
+
+def build_registration(name: str, cfg: RegistrationConfig | None = None, checkpoint: str | None = None,
+                       device: str = "cpu") -> Registration:
+    """The registration method called ``name`` (see ``ALL_METHODS``), configured by ``cfg``
+    (default: ``load_registration_config()``). Learned methods load ``checkpoint`` (default:
+    the shipped one). Unknown names raise ValueError listing the known ones."""
     key = str(name).strip().lower()
+    cfg = cfg if cfg is not None else load_registration_config()
+    if key in LEARNED_METHODS:
+        from ltr2_cmr.registration.cmr import SHIPPED_CHECKPOINT, CMRRegistration
+
+        path = checkpoint or SHIPPED_CHECKPOINT.with_name(LEARNED_METHODS[key])
+        return CMRRegistration(cfg, checkpoint=path, device=device, name=key)
     if key not in METHODS:
-        raise ValueError(f"unknown registration method '{name}'; known: {', '.join(sorted(METHODS))}")
-    return METHODS[key](cfg if cfg is not None else load_registration_config())
+        raise ValueError(f"unknown registration method '{name}'; known: {', '.join(sorted(ALL_METHODS))}")
+    return METHODS[key](cfg)
 
 
 __all__ = [
+    "ALL_METHODS",
+    "LEARNED_METHODS",
     "METHODS",
     "AdpgicpRegistration",
     "GicpRegistration",

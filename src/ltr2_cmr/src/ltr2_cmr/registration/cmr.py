@@ -1,0 +1,129 @@
+"""The CMR network behind the common registration interface (methods ``cmr``, ``cmr-no-intensity``).
+
+``prepare_target`` crops the LiDAR frame with the *nominal* radar pose (the extrinsic
+``T_l_r`` of the robot, widened to θ_mask), projects it and runs the LiDAR side of the
+network once (``CMRNet.encode_lidar``): a teach node's features are computed once and
+reused for every radar frame and every prior. ``register`` maps the radar by the prior,
+projects it and runs ``forward_radar``; the estimate is ``T = ΔT @ T_prior``. The same
+geometric score as the classical methods (kernel-weighted inlier fraction against the
+LiDAR points) makes the methods comparable.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from ltr2_cmr.frames import LidarFrame, RadarFrame
+from ltr2_cmr.registration.base import PreparedTarget, Registration, RegistrationConfig
+
+#: The checkpoint shipped in the repository (trained on simulator data; see README).
+SHIPPED_CHECKPOINT = Path(__file__).resolve().parents[5] / "models" / "cmr_small.pt"
+
+
+def nominal_T_l_r() -> np.ndarray:
+    """The robot's extrinsic radar pose in the LiDAR frame, from config/sensors/scout2.yaml."""
+    from ltr2_sim.config import load_sim_config
+
+    ext = load_sim_config().base.extrinsics
+    return np.linalg.inv(ext.lidar.matrix()) @ ext.radar.matrix()
+
+
+class CMRRegistration(Registration):
+    """Cross-modal registration with the trained CMR network."""
+
+    name = "cmr"
+
+    def __init__(self, cfg: RegistrationConfig | None = None, checkpoint: str | Path | None = None,
+                 T_l_r_nominal: np.ndarray | None = None, device: str = "cpu", name: str | None = None):
+        super().__init__(cfg)
+        from ltr2_cmr.cmr.data import load_data_preprocess_config
+        from ltr2_cmr.cmr.train import TrainConfig, load_model
+        from ltr2_cmr.preprocess import CylindricalProjector
+
+        path = Path(checkpoint) if checkpoint else SHIPPED_CHECKPOINT
+        if not path.exists():
+            raise FileNotFoundError(f"CMR checkpoint not found: {path}")
+        self.model, ck = load_model(path, device=device)
+        self.checkpoint = path
+        self.config_hash = ck.get("config_hash", "")
+        if name:
+            self.name = name
+        train_cfg = TrainConfig(**ck["config"].get("train", {}))
+        self.pre = load_data_preprocess_config(train_cfg.data)
+        self.projector = CylindricalProjector.from_config(self.pre)
+        self.T_crop = nominal_T_l_r() if T_l_r_nominal is None else np.asarray(T_l_r_nominal, float)
+        self.device = torch.device(device)
+
+    # -- target: LiDAR images and cached network features ------------------------------
+
+    def prepare_target(self, lidar: LidarFrame) -> PreparedTarget:
+        t0 = time.perf_counter()
+        target = super().prepare_target(lidar)  # downsampled cloud + KD-tree for the score
+        if not target.ok:
+            return target
+        from ltr2_cmr.cmr.data import _lidar_record
+
+        pix, xyz, inten = _lidar_record(lidar, self.T_crop, self.pre, self.projector)
+        H, W = self.projector.shape
+        geom = np.zeros((H * W, 3), np.float32)
+        img = np.zeros(H * W, np.float32)
+        mask = np.zeros(H * W, bool)
+        geom[pix], img[pix], mask[pix] = xyz, inten, True
+        if not mask.any():
+            target.error = "no LiDAR points inside the radar's widened field of view"
+            return target
+        batch = {
+            "lidar_geometry": torch.from_numpy(geom.reshape(H, W, 3).transpose(2, 0, 1)[None].copy()),
+            "lidar_intensity": torch.from_numpy(img.reshape(1, 1, H, W)),
+            "lidar_mask": torch.from_numpy(mask.reshape(1, 1, H, W)),
+        }
+        batch = {k: v.to(self.device) for k, v in batch.items()}
+        with torch.no_grad():
+            features = self.model.encode_lidar(batch)
+        target.payload = {"batch": batch, "features": features}
+        target.prepare_ms = (time.perf_counter() - t0) * 1e3
+        return target
+
+    def _prepare(self, down: np.ndarray, raw: np.ndarray) -> dict[str, Any]:
+        return {}  # the network side is added in prepare_target, which sees the whole frame
+
+    # -- one radar frame ---------------------------------------------------------------
+
+    def _align(self, target: PreparedTarget, radar: np.ndarray, radar_frame: RadarFrame, radar_idx: np.ndarray,
+               T_init: np.ndarray) -> tuple[np.ndarray, int | None, bool | None]:
+        from ltr2_cmr.cmr.data import radar_record
+
+        pts, vals, dop = radar_record(radar_frame, self.pre)
+        if len(pts) == 0:
+            raise ValueError("no radar points inside the range gate")
+        pts_l = pts @ T_init[:3, :3].T + T_init[:3, 3]
+        proj, idx = self.projector.project_with_index(pts_l, vals)
+        H, W = self.projector.shape
+        dimg = np.zeros((H, W), np.float32)
+        dimg[proj.mask] = dop[idx[proj.mask]]
+        f32 = np.float32
+        radar_batch = {
+            "radar_geometry": torch.from_numpy(np.ascontiguousarray(proj.geometry.transpose(2, 0, 1)[None], f32)),
+            "radar_intensity": torch.from_numpy(proj.intensity[None, None].astype(f32)),
+            "radar_mask": torch.from_numpy(proj.mask[None, None]),
+            "radar_doppler": torch.from_numpy(dimg[None, None]),
+            "radar_points": torch.from_numpy(pts_l[None].astype(f32)),
+            "radar_point_values": torch.from_numpy(vals[None].astype(f32)),
+            "radar_point_doppler": torch.from_numpy(dop[None].astype(f32)),
+            "radar_point_valid": torch.ones(1, len(pts), dtype=torch.bool),
+            "T_prior": torch.from_numpy(T_init[None].astype(f32)),
+        }
+        batch = {**target.payload["batch"], **{k: v.to(self.device) for k, v in radar_batch.items()}}
+        with torch.no_grad():
+            out = self.model.forward_radar(target.payload["features"], batch)
+        delta = out.T[0].detach().cpu().double().numpy()
+        T = delta @ T_init
+        # Re-orthonormalise (float32 network output) so the pose is rigid to machine precision.
+        u, _, vt = np.linalg.svd(T[:3, :3])
+        T[:3, :3] = u @ np.diag([1.0, 1.0, np.linalg.det(u @ vt)]) @ vt
+        return T, len(out.poses), True

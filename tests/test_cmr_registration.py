@@ -1,0 +1,89 @@
+"""The CMR network behind the registration interface: cached LiDAR side, finite results, bad input."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from ltr2_cmr.cmr.config import CMRModelConfig, load_cmr_config
+from ltr2_cmr.cmr.export import slim_checkpoint
+from ltr2_cmr.cmr.model import build_model
+from ltr2_cmr.cmr.train import config_hash, load_checkpoint
+from ltr2_cmr.frames import LidarFrame, RadarFrame
+from ltr2_cmr.registration import ALL_METHODS, build_registration
+from ltr2_gtsam.se3 import from_xyz_yaw
+from ltr2_sim.simulator import Simulator
+from ltr2_sim.types import LidarScan, RadarScan
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    """An untrained small network saved as a training checkpoint would be."""
+    torch.manual_seed(0)
+    name, model_cfg, train = load_cmr_config("config/cmr/small.yaml")
+    model = build_model(model_cfg)
+    path = tmp_path_factory.mktemp("ck") / "full.pt"
+    torch.save({"model": model.state_dict(), "optimizer": {}, "config": {"name": name,
+                "model": model_cfg.model_dump(mode="json"), "train": train},
+                "config_hash": config_hash(model_cfg), "epoch": 0}, path)
+    slim = slim_checkpoint(path, path.with_name("slim.pt"))
+    return slim
+
+
+@pytest.fixture(scope="module")
+def frames():
+    sim = Simulator("campus-long", 4, 30, "teach")
+    lidar = radar = None
+    while lidar is None or radar is None:
+        for e in sim.advance(0.1):
+            if isinstance(e, LidarScan) and sim.time > 1.0:
+                ring = np.broadcast_to(np.arange(e.num_rings), e.points.shape[:2])
+                ok = np.isfinite(e.points[..., 0])
+                lidar = LidarFrame(e.stamp, e.points[ok].astype(float), e.intensity[ok].astype(float),
+                                   ring=ring[ok], num_rings=e.num_rings)
+            elif isinstance(e, RadarScan) and lidar is not None:
+                radar = RadarFrame(e.stamp, e.xyz.astype(float), e.doppler.astype(float), e.power_db.astype(float))
+    T = np.linalg.inv(sim.extrinsics.T_base_lidar) @ sim.extrinsics.T_base_radar
+    return lidar, radar, T
+
+
+def test_slim_checkpoint_loads_with_weights_only_and_keeps_the_hash(checkpoint):
+    ck = load_checkpoint(checkpoint, expected_model_config=CMRModelConfig(**load_cmr_config(
+        "config/cmr/small.yaml")[1].model_dump()))
+    assert "optimizer" not in ck and ck["config"]["name"] == "small"
+    assert checkpoint.stat().st_size < 5e6
+
+
+def test_cmr_method_caches_the_lidar_side_and_returns_finite_poses(checkpoint, frames):
+    lidar, radar, T_nominal = frames
+    assert {"cmr", "cmr-no-intensity"} <= set(ALL_METHODS)
+    reg = build_registration("cmr", checkpoint=str(checkpoint))
+    target = reg.prepare_target(lidar)
+    assert target.ok and "features" in target.payload
+    prior = T_nominal @ from_xyz_yaw(0.2, -0.1, 0.0, np.deg2rad(2.0))
+    a = reg.register(target, radar, prior)
+    b = reg.register(lidar, radar, prior)
+    assert np.all(np.isfinite(a.T_l_r)) and a.time_ms > 0
+    np.testing.assert_allclose(a.T_l_r, b.T_l_r, atol=1e-5)  # the cache changes nothing
+    R = a.T_l_r[:3, :3]
+    np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-9)
+
+
+def test_cmr_method_never_raises_on_bad_input(checkpoint, frames):
+    lidar, radar, T_nominal = frames
+    reg = build_registration("cmr", checkpoint=str(checkpoint))
+    empty_radar = RadarFrame(0.0, np.zeros((0, 3)), np.zeros(0), np.zeros(0))
+    nan_prior = np.full((4, 4), np.nan)
+    empty_lidar = LidarFrame(0.0, np.zeros((0, 3)), np.zeros(0))
+    for lid, rad, prior, why in [(lidar, empty_radar, T_nominal, "empty radar"),
+                                 (lidar, radar, nan_prior, "non-finite"),
+                                 (empty_lidar, radar, T_nominal, "empty LiDAR")]:
+        res = reg.register(lid, rad, prior)
+        assert not res.success and np.all(np.isfinite(res.T_l_r)), why
+        assert res.message
+
+
+def test_missing_checkpoint_is_a_clear_error(tmp_path):
+    with pytest.raises(FileNotFoundError, match="CMR checkpoint not found"):
+        build_registration("cmr", checkpoint=str(tmp_path / "none.pt"))
