@@ -311,6 +311,8 @@ def run_openloop(cfg: OpenLoopConfig, out: Path, progress: bool = True) -> dict:
             "velocity_error_median_mps": percentile_summary(np.asarray(vec_err), (50,))["p50"],
         },
         "wall_seconds": round(wall, 1),
+        "checkpoints": {name: {"path": str(m.checkpoint), "config_hash": m.config_hash}
+                        for name, m in methods.items() if hasattr(m, "checkpoint")},
         "bags": {k: str(v) for k, v in bags.items()},
         "git_revision": git_revision(),
         "config": {"openloop": asdict(cfg), "registration": reg_cfg.model_dump(mode="json"),
