@@ -23,7 +23,8 @@ def table(path: str) -> str:
             x = r["results"][m][lv]
             cells.append(f"{x['rte_m']:.3f} m / {x['rye_deg']:.2f}° / {x['success_rate']:.0%}")
         x0 = r["results"][m][levels[0]]
-        lines.append(f"| {m} | " + " | ".join(cells) + f" | {x0['ms_per_frame_median']:.1f} / {x0['ms_per_frame_p95']:.1f} |")
+        ms = f"{x0['ms_per_frame_median']:.1f} / {x0['ms_per_frame_p95']:.1f}"
+        lines.append(f"| {m} | " + " | ".join(cells) + f" | {ms} |")
     d = r["doppler"]
     lines.append(f"\nDoppler ego-speed error: median {d['speed_error_median_mps']:.3f} m/s, "
                  f"p95 {d['speed_error_p95_mps']:.3f} m/s ({d['frames']} frames).\n")

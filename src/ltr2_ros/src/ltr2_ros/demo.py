@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-DEMO_METHODS = ["icp", "gicp", "adpgicp"]
+DEMO_METHODS = ["icp", "gicp", "adpgicp"]  #: plus "cmr" when the shipped checkpoint is there
 
 
 def run_demo(out: Path, scenario: str = "smoke", seed: int = 0, length: float | None = None,
@@ -40,7 +40,10 @@ def run_demo(out: Path, scenario: str = "smoke", seed: int = 0, length: float | 
     out.mkdir(parents=True, exist_ok=True)
     cfg = load_sim_config()
     _, route_length = validate(scenario, length, "teach")
-    ol_cfg = OpenLoopConfig(scenario, seed, route_length, DEMO_METHODS, [0.0, 15.0], stride=4, bag_dir=str(out))
+    from ltr2_cmr.registration.cmr import SHIPPED_CHECKPOINT
+
+    methods = DEMO_METHODS + (["cmr"] if SHIPPED_CHECKPOINT.exists() else [])
+    ol_cfg = OpenLoopConfig(scenario, seed, route_length, methods, [0.0, 15.0], stride=4, bag_dir=str(out))
     bags = bag_paths(ol_cfg, out, route_length)
     results, keep = {}, {}
     for phase in PHASES:

@@ -1,0 +1,26 @@
+"""The checkpoints shipped in models/ load safely and match the configs they claim."""
+
+from pathlib import Path
+
+import pytest
+
+from ltr2_cmr.cmr.config import load_cmr_config
+from ltr2_cmr.cmr.train import TrainError, load_checkpoint
+
+ROOT = Path(__file__).resolve().parents[1]
+SHIPPED = [("cmr_small.pt", "small.yaml"), ("cmr_small_no_intensity.pt", "small_no_intensity.yaml")]
+
+
+@pytest.mark.parametrize("checkpoint, config", SHIPPED)
+def test_shipped_checkpoint_matches_its_config(checkpoint, config):
+    path = ROOT / "models" / checkpoint
+    assert path.stat().st_size < 5e6, "shipped checkpoints stay a few MB"
+    _, model_cfg, _ = load_cmr_config(ROOT / "config" / "cmr" / config)
+    ck = load_checkpoint(path, expected_model_config=model_cfg)  # torch.load(weights_only=True)
+    assert "optimizer" not in ck and ck["history"], "a slim checkpoint with its training history"
+
+
+def test_a_checkpoint_of_another_config_is_refused():
+    _, other, _ = load_cmr_config(ROOT / "config" / "cmr" / "small_no_intensity.yaml")
+    with pytest.raises(TrainError, match="trained with another model config"):
+        load_checkpoint(ROOT / "models" / "cmr_small.pt", expected_model_config=other)
