@@ -329,4 +329,5 @@ def test_adpgicp_driver_accuracy(scene, cfg):
     u = radar.points / np.linalg.norm(radar.points, axis=1, keepdims=True)
     np.testing.assert_allclose(np.einsum("ni,nij,nj->n", u, C, u), 0.25, rtol=1e-9)  # range sigma 0.5 m
     base = build_registration("adpgicp", cfg).source_covariances(radar.points, frame, idx)
-    np.testing.assert_allclose(np.einsum("ni,nij,nj->n", u, base, u), cfg.adpgicp.range_sigma_m**2, rtol=1e-9)  # off by default
+    off_by_default = cfg.adpgicp.range_sigma_m**2
+    np.testing.assert_allclose(np.einsum("ni,nij,nj->n", u, base, u), off_by_default, rtol=1e-9)

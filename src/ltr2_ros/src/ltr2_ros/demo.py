@@ -1,6 +1,6 @@
 """``ltr2 demo``: the most the project can do end to end, on the simulated campus.
 
-Stage reached so far: the simulated campus and the data path. The demo records the
+Stage reached so far: the simulated campus, the data path and the CMR network. The demo records the
 ``smoke`` scenario's teach and repeat drives as ROS 1 bags, draws the world, the drives
 and LiDAR/radar frames from inside the smoke, the paper's preprocessing figure for a teach
 frame, and runs a short open-loop registration benchmark of the repeat radar (through the
@@ -100,8 +100,8 @@ def run_demo(out: Path, scenario: str = "smoke", seed: int = 0, length: float | 
     lines = [
         f"# LTR² demo — {scenario}, seed {seed}", "",
         f"Generated {time.strftime('%Y-%m-%d %H:%M:%S')} at git {git_revision()}.", "",
-        "Stage reached: simulated campus and the data path (driver adapters, Doppler ego-velocity, "
-        "preprocessing, classical registration). Teach graph, closed-loop repeat and fine-tuning "
+        "Stage reached: simulated campus, the data path (driver adapters, Doppler ego-velocity, "
+        "preprocessing, classical registration) and the CMR network. Teach graph, closed-loop repeat and fine-tuning "
         "join the demo as they are built.", "",
         f"World (repeat state): {sw.world.description}", "",
         "| phase | bag | simulated s | wall s | real-time factor | driven m |", "|---|---|---|---|---|---|",

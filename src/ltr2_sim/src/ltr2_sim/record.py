@@ -98,7 +98,7 @@ def record(
         with SimBagWriter(out, sim.extrinsics, topics, cfg.lidar.layout, lidar_width_is_rings=cfg.lidar.width_is_rings,
                           compression=compression, overwrite=True) as writer, tqdm(
             total=round(sim.path.length, 1), unit="m", desc=f"{scenario} {phase}", disable=not progress,
-            leave=False,
+            leave=False, mininterval=1.0,
         ) as bar:
             try:
                 while not sim.finished and sim.time < limit:
@@ -106,8 +106,7 @@ def record(
                         writer.write(event)
                         if on_event is not None:
                             on_event(event, sim)
-                    bar.n = round(min(sim.progress_m, sim.path.length), 1)
-                    bar.refresh()
+                    bar.update(round(min(sim.progress_m, sim.path.length), 1) - bar.n)  # honours mininterval
             except KeyboardInterrupt:
                 interrupted = True
             summary.counts = dict(writer.counts)
