@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -16,12 +18,14 @@ from ltr2_gtsam.se3 import from_xyz_yaw
 from ltr2_sim.simulator import Simulator
 from ltr2_sim.types import LidarScan, RadarScan
 
+SMALL = Path(__file__).resolve().parents[1] / "config" / "cmr" / "small.yaml"
+
 
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory):
     """An untrained small network saved as a training checkpoint would be."""
     torch.manual_seed(0)
-    name, model_cfg, train = load_cmr_config("config/cmr/small.yaml")
+    name, model_cfg, train = load_cmr_config(SMALL)
     model = build_model(model_cfg)
     path = tmp_path_factory.mktemp("ck") / "full.pt"
     torch.save({"model": model.state_dict(), "optimizer": {}, "config": {"name": name,
@@ -50,7 +54,7 @@ def frames():
 
 def test_slim_checkpoint_loads_with_weights_only_and_keeps_the_hash(checkpoint):
     ck = load_checkpoint(checkpoint, expected_model_config=CMRModelConfig(**load_cmr_config(
-        "config/cmr/small.yaml")[1].model_dump()))
+        SMALL)[1].model_dump()))
     assert "optimizer" not in ck and ck["config"]["name"] == "small"
     assert checkpoint.stat().st_size < 5e6
 
