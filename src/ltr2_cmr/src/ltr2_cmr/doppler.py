@@ -17,7 +17,6 @@ Pure numpy; no ROS types.
 from __future__ import annotations
 
 import math
-import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -25,6 +24,8 @@ from typing import Any, NamedTuple
 import numpy as np
 import yaml
 from pydantic import BaseModel, ConfigDict, Field
+
+from ltr2_sim.config import default_config_dir  # one definition of the repo's config/ for all cores
 
 STATUSES = ("ok", "zero_velocity", "too_few_points", "ill_conditioned", "no_consensus")
 VALID_STATUSES = ("ok", "zero_velocity")
@@ -75,14 +76,6 @@ class DopplerConfig(BaseModel):
                 raise KeyError(f"unknown config key 'doppler.{name}'")
             data[name] = value
         return cls(**data)
-
-
-def default_config_dir() -> Path:
-    """The repository's ``config/`` (or ``$LTR2_CONFIG_DIR``)."""
-    env = os.environ.get("LTR2_CONFIG_DIR")
-    if env:
-        return Path(env)
-    return Path(__file__).resolve().parents[4] / "config"
 
 
 def load_doppler_config(path: Path | str | None = None, overrides: dict[str, Any] | None = None) -> DopplerConfig:

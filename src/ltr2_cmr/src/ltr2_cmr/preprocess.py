@@ -44,7 +44,6 @@ Cylindrical image conventions (``CylindricalProjector``)
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, NamedTuple
@@ -54,6 +53,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from ltr2_cmr.frames import LidarFrame, RadarFrame
+from ltr2_sim.config import default_config_dir  # one definition of the repo's config/ for all cores
 
 __all__ = [
     "NormalizationConfig",
@@ -125,14 +125,6 @@ class PreprocessConfig(_Model):
         if self.fov_down_deg >= self.fov_up_deg:
             raise ValueError("fov_down_deg must be below fov_up_deg")
         return self
-
-
-def default_config_dir() -> Path:
-    """The repository's ``config/`` (or ``$LTR2_CONFIG_DIR``)."""
-    env = os.environ.get("LTR2_CONFIG_DIR")
-    if env:
-        return Path(env)
-    return Path(__file__).resolve().parents[4] / "config"
 
 
 def _set_dotted(tree: dict[str, Any], dotted: str, value: Any) -> None:

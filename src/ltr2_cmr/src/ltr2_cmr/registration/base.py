@@ -30,7 +30,6 @@ method-defined, in [0, 1], higher is better (each class documents it in ``score_
 from __future__ import annotations
 
 import abc
-import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -43,6 +42,7 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from ltr2_cmr.frames import LidarFrame, RadarFrame
+from ltr2_sim.config import default_config_dir  # one definition of the repo's config/ for all cores
 
 # --------------------------------------------------------------------------- configuration
 
@@ -124,17 +124,6 @@ class RegistrationConfig(_Model):
     gicp_sg: SmallGicpConfig = SmallGicpConfig()
     vgicp: VgicpConfig = VgicpConfig()
     adpgicp: AdpgicpConfig = AdpgicpConfig()
-
-
-def default_config_dir() -> Path:
-    """The repository's ``config/`` (or ``$LTR2_CONFIG_DIR``).
-
-    This file is src/ltr2_cmr/src/ltr2_cmr/registration/base.py: parents[5] is the repository root.
-    """
-    env = os.environ.get("LTR2_CONFIG_DIR")
-    if env:
-        return Path(env)
-    return Path(__file__).resolve().parents[5] / "config"
 
 
 def _apply_override(tree: dict[str, Any], dotted: str, value: Any) -> None:
