@@ -22,10 +22,9 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 import numpy as np
-import yaml
 from pydantic import BaseModel, ConfigDict, Field
 
-from ltr2_sim.config import default_config_dir  # one definition of the repo's config/ for all cores
+from ltr2_sim.config import read_section  # shared config I/O
 
 STATUSES = ("ok", "zero_velocity", "too_few_points", "ill_conditioned", "no_consensus")
 VALID_STATUSES = ("ok", "zero_velocity")
@@ -84,19 +83,7 @@ def load_doppler_config(path: Path | str | None = None, overrides: dict[str, Any
     Default: ``ltr2.yaml`` in :func:`default_config_dir`. A missing section gives the
     paper's defaults; unknown keys are an error (``extra="forbid"``).
     """
-    p = Path(path) if path is not None else default_config_dir()
-    if p.is_dir():
-        p = p / "ltr2.yaml"
-    try:
-        with open(p) as f:
-            raw = yaml.safe_load(f) or {}
-    except FileNotFoundError as exc:
-        raise FileNotFoundError(f"config file not found: {p}") from exc
-    if not isinstance(raw, dict):
-        raise ValueError(f"config file {p} does not hold a mapping")
-    section = raw.get("doppler") or {}
-    if not isinstance(section, dict):
-        raise ValueError(f"config file {p}: 'doppler' is not a mapping")
+    section = read_section(path, "doppler")
     return DopplerConfig.from_yaml_dict(section, overrides)
 
 

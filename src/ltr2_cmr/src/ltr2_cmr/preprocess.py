@@ -53,7 +53,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from ltr2_cmr.frames import LidarFrame, RadarFrame
-from ltr2_sim.config import default_config_dir  # one definition of the repo's config/ for all cores
+from ltr2_sim.config import apply_overrides, default_config_dir, read_section  # shared config I/O
 
 __all__ = [
     "NormalizationConfig",
@@ -127,20 +127,6 @@ class PreprocessConfig(_Model):
         return self
 
 
-def _set_dotted(tree: dict[str, Any], dotted: str, value: Any) -> None:
-    keys = dotted.split(".")
-    if keys[0] == "preprocess" and len(keys) > 1:
-        keys = keys[1:]
-    node = tree
-    for key in keys[:-1]:
-        if not isinstance(node.get(key), dict):
-            raise KeyError(f"unknown preprocess config key '{dotted}'")
-        node = node[key]
-    if keys[-1] not in node:
-        raise KeyError(f"unknown preprocess config key '{dotted}'")
-    node[keys[-1]] = value
-
-
 def load_preprocess_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None
                            ) -> PreprocessConfig:
     """Read the ``preprocess`` section of ``path`` (default ``<config dir>/ltr2.yaml``).
@@ -151,22 +137,8 @@ def load_preprocess_config(path: str | Path | None = None, overrides: dict[str, 
     ``overrides`` are dotted keys relative to the section (``{"normalization.method":
     "fixed"}``; a leading ``preprocess.`` is accepted); an unknown key raises KeyError.
     """
-    path = Path(path) if path is not None else default_config_dir() / "ltr2.yaml"
-    if path.is_dir():
-        path = path / "ltr2.yaml"
-    try:
-        with open(path) as f:
-            raw = yaml.safe_load(f) or {}
-    except FileNotFoundError as exc:
-        raise FileNotFoundError(f"config file not found: {path}") from exc
-    if not isinstance(raw, dict):
-        raise ValueError(f"config file {path} does not hold a mapping")
-    section = raw.get("preprocess") or {}
-    if not isinstance(section, dict):
-        raise ValueError(f"{path}: 'preprocess' is not a mapping")
-    tree = PreprocessConfig(**section).model_dump()
-    for key, value in (overrides or {}).items():
-        _set_dotted(tree, key, value)
+    tree = PreprocessConfig(**read_section(path, "preprocess")).model_dump()
+    apply_overrides(tree, overrides, prefix="preprocess")
     return PreprocessConfig(**tree)
 
 

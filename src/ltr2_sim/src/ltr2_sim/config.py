@@ -174,7 +174,8 @@ def default_config_dir() -> Path:
     return Path(__file__).resolve().parents[4] / "config"
 
 
-def _read_yaml(path: Path) -> dict[str, Any]:
+def read_yaml(path: Path) -> dict[str, Any]:
+    """A YAML file that must hold a mapping (one-line errors for a missing or odd file)."""
     try:
         with open(path) as f:
             data = yaml.safe_load(f) or {}
@@ -185,16 +186,34 @@ def _read_yaml(path: Path) -> dict[str, Any]:
     return data
 
 
-def _apply_override(tree: dict[str, Any], dotted: str, value: Any) -> None:
-    keys = dotted.split(".")
-    node = tree
-    for key in keys[:-1]:
-        if key not in node or not isinstance(node[key], dict):
-            raise KeyError(f"unknown config key '{dotted}'")
-        node = node[key]
-    if keys[-1] not in node:
-        raise KeyError(f"unknown config key '{dotted}'")
-    node[keys[-1]] = value
+def read_section(path: Path | str | None, section: str, filename: str = "ltr2.yaml") -> dict[str, Any]:
+    """Section ``section`` of ``path`` (a YAML file, or a directory holding ``filename``;
+    default: the repository's config dir). A missing section is an empty mapping."""
+    p = Path(path) if path is not None else default_config_dir()
+    if p.is_dir():
+        p = p / filename
+    data = read_yaml(p).get(section) or {}
+    if not isinstance(data, dict):
+        raise ValueError(f"config file {p}: '{section}' is not a mapping")
+    return data
+
+
+def apply_overrides(tree: dict[str, Any], overrides: dict[str, Any] | None, prefix: str | None = None) -> None:
+    """Set dotted keys (``"radar.fading_sigma_db"``) in a config tree; unknown keys raise
+    KeyError. With ``prefix``, keys may also carry it (``"registration.voxel_m"``)."""
+    for dotted, value in (overrides or {}).items():
+        keys = dotted.split(".")
+        if prefix and keys[0] == prefix and len(keys) > 1:
+            keys = keys[1:]
+        name = ".".join(([prefix] if prefix else []) + keys)
+        node = tree
+        for key in keys[:-1]:
+            if not isinstance(node.get(key), dict):
+                raise KeyError(f"unknown config key '{name}'")
+            node = node[key]
+        if keys[-1] not in node:
+            raise KeyError(f"unknown config key '{name}'")
+        node[keys[-1]] = value
 
 
 def load_sim_config(
@@ -202,17 +221,16 @@ def load_sim_config(
 ) -> SimConfig:
     """Load ``sim.yaml`` plus the sensor files it names; apply dotted overrides."""
     root = Path(config_dir) if config_dir else default_config_dir()
-    raw = _read_yaml(root / "sim.yaml")
+    raw = read_yaml(root / "sim.yaml")
     tree: dict[str, Any] = {
         "physics_dt_s": raw.get("physics_dt_s", 0.01),
         "ground_truth_rate_hz": raw.get("ground_truth_rate_hz", 50.0),
-        "lidar": _read_yaml(root / raw.get("lidar_config", "sensors/helios32.yaml")),
-        "radar": _read_yaml(root / raw.get("radar_config", "sensors/oculii_eagle.yaml")),
-        "base": _read_yaml(root / raw.get("base_config", "sensors/scout2.yaml")),
+        "lidar": read_yaml(root / raw.get("lidar_config", "sensors/helios32.yaml")),
+        "radar": read_yaml(root / raw.get("radar_config", "sensors/oculii_eagle.yaml")),
+        "base": read_yaml(root / raw.get("base_config", "sensors/scout2.yaml")),
         "pilot": raw.get("pilot", {}),
         "world": raw.get("world", {}),
     }
     defaults = SimConfig(**tree).model_dump()
-    for key, value in (overrides or {}).items():
-        _apply_override(defaults, key, value)
+    apply_overrides(defaults, overrides)
     return SimConfig(**defaults)

@@ -36,13 +36,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import yaml
 from pydantic import BaseModel, ConfigDict, Field, PositiveFloat
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from ltr2_cmr.frames import LidarFrame, RadarFrame
-from ltr2_sim.config import default_config_dir  # one definition of the repo's config/ for all cores
+from ltr2_sim.config import apply_overrides, default_config_dir, read_section  # shared config I/O
 
 # --------------------------------------------------------------------------- configuration
 
@@ -126,20 +125,6 @@ class RegistrationConfig(_Model):
     adpgicp: AdpgicpConfig = AdpgicpConfig()
 
 
-def _apply_override(tree: dict[str, Any], dotted: str, value: Any) -> None:
-    keys = dotted.split(".")
-    if keys[0] == "registration" and len(keys) > 1:
-        keys = keys[1:]
-    node = tree
-    for key in keys[:-1]:
-        if key not in node or not isinstance(node[key], dict):
-            raise KeyError(f"unknown config key 'registration.{'.'.join(keys)}'")
-        node = node[key]
-    if keys[-1] not in node:
-        raise KeyError(f"unknown config key 'registration.{'.'.join(keys)}'")
-    node[keys[-1]] = value
-
-
 def load_registration_config(
     path: Path | str | None = None, overrides: dict[str, Any] | None = None
 ) -> RegistrationConfig:
@@ -150,20 +135,8 @@ def load_registration_config(
     ``registration.`` prefix: ``{"adpgicp.range_sigma_m": 0.3, "registration.voxel_m": 0.2}``.
     Unknown keys raise (``KeyError`` for overrides, pydantic's ``ValidationError`` for the file).
     """
-    p = Path(path) if path is not None else default_config_dir()
-    if p.is_dir():
-        p = p / "ltr2.yaml"
-    try:
-        with open(p) as f:
-            data = yaml.safe_load(f) or {}
-    except FileNotFoundError as exc:
-        raise FileNotFoundError(f"config file not found: {p}") from exc
-    if not isinstance(data, dict):
-        raise ValueError(f"config file {p} does not hold a mapping")
-    section = data.get("registration") or {}
-    tree = RegistrationConfig(**section).model_dump()
-    for key, value in (overrides or {}).items():
-        _apply_override(tree, key, value)
+    tree = RegistrationConfig(**read_section(path, "registration")).model_dump()
+    apply_overrides(tree, overrides, prefix="registration")
     return RegistrationConfig(**tree)
 
 
