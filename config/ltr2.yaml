@@ -66,3 +66,33 @@ registration:          # classical baselines; every method shares the interface
     elevation_sigma_deg: 0.289
     covariance_neighbours: 20   # LiDAR neighbourhood covariances of the target
     use_driver_accuracy: false  # true: per-point rangeAccu/aziAccu/eleAccu from the driver where present
+
+teach:                 # Sec. III-C, Alg. 1; read by ltr2_ros.teach.TeachConfig
+  odometry:                     # ltr2_cmr.odometry.TeachOdometryConfig
+    source: kiss-icp            # kiss-icp | topic:/odom_topic (LIO-SAM, FAST-LIO, wheel odometry)
+    max_range_m: 80.0
+    min_range_m: 1.0
+    voxel_size_m: 0.5
+    deskew: true
+    max_threads: 1
+    max_frame_translation_m: 1.0   # larger jumps between 10 Hz frames: track lost
+    max_gap_s: 0.5                 # larger LiDAR/odometry gaps: dropped sensor
+  selection: adaptive           # adaptive (two-stage, Alg. 1) | fixed:DIST_M,YAW_DEG (e.g. fixed:1.0,10)
+  registration_method: cmr      # what stage 1 registers with
+  checkpoint: null              # null: models/cmr_small.pt
+  node_selection:               # ltr2_gtsam.node_selection.NodeSelectionConfig
+    hermite_speed_mps: 1.2      # v_i
+    w_pos: 1.0                  # w_pos
+    w_rot_m_per_rad: 1.15       # w_rot
+    epsilon_global_m: 0.16      # epsilon (mean E over the route; see DESIGN.md)
+    epsilon_segment_m: 0.04     # epsilon_seg
+    max_refinement_rounds: 50
+    stage1_max_error_m: 0.3     # stage 1: a registration farther than this from the odometry truth fails
+    stage1_max_error_deg: 3.0
+    stage1_stride: 2            # test every 2nd LiDAR frame (5 Hz at 10 Hz)
+    stage1_min_gap_frames: 1
+  stage1_confirm: 3             # (L_i, R_j) fails when it and the next 2 tested frames fail (CMR error tail)
+  stage1_prior:                 # the prior stage 1 registers from: truth moved by N(0, sigma), seeded
+    sigma_t_m: 0.1
+    sigma_yaw_deg: 1.0
+    seed: 0

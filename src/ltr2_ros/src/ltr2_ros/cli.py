@@ -11,6 +11,7 @@ import argparse
 import sys
 
 from ltr2_cmr.frames import FrameError
+from ltr2_ros.cli_route import add_route_parsers
 from ltr2_ros.cli_tools import ToolError, add_bench_parser, add_viz_parser
 from ltr2_ros.cli_train import add_train_parser
 from ltr2_ros.demo import add_demo_parser
@@ -23,6 +24,9 @@ Subcommands:
   sim record      drive a scenario with the scripted pilot and write a ROS 1 bag
   bench openloop  open-loop registration benchmark (classical methods and the CMR network)
   train           train the CMR network on bags (CPU, CUDA, torchrun/DDP)
+  teach           build a route database from a teach bag (odometry, node selection, teach graph)
+  route info      nodes, length, storage and selection of a route
+  route export    the teach graph as g2o, the route as a PNG
   viz frame       the paper's preprocessing figure for one LiDAR frame of a bag
   demo            the main job on the simulated campus, with a report under runs/
 """
@@ -35,6 +39,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_sim_parser(sub)
     add_bench_parser(sub)
     add_train_parser(sub)
+    add_route_parsers(sub)
     add_viz_parser(sub)
     add_demo_parser(sub)
     return parser

@@ -110,6 +110,10 @@ class DataConfig(_Model):
     lidar_frame: str | None = None  #: default: config/sensors frame_id
     radar_frame: str | None = None
     max_pair_distance_m: float = Field(3.0, gt=0.0)  #: teach/repeat: LiDAR ahead within this
+    #: teach/repeat: instead of the nearest LiDAR frame ahead, the one nearest to a distance
+    #: drawn uniformly from this range ahead of the radar (seeded per source). At repeat time
+    #: the target node is up to a node spacing ahead, so the network must see such offsets.
+    pair_ahead_m: tuple[float, float] | None = None
     radar_per_lidar: int = Field(3, ge=1)  #: single bags: N radar frames per LiDAR frame
     max_dt_s: float = Field(0.2, ge=0.0)  #: single bags: time pairing window
     radar_stride: int = Field(1, ge=1)  #: teach/repeat: every k-th repeat radar frame
@@ -346,7 +350,11 @@ def _plan_teach_repeat(source: Source, cfg: DataConfig, names: dict[str, str]) -
         raise DataError(f"{source.name}: no LiDAR/radar frame within the ground-truth time span")
     T_wl = bagio.interpolate_pose(gt_t, gt_T, l_st[keep_l]) @ T_bl
     T_wr = bagio.interpolate_pose(gr_t, gr_T, r_st[keep_r]) @ T_br
-    pairs = pair_ahead(T_wr, T_wl, cfg.max_pair_distance_m)
+    if cfg.pair_ahead_m is None:
+        pairs = pair_ahead(T_wr, T_wl, cfg.max_pair_distance_m)
+    else:
+        pairs = pair_at_offsets(T_wr, T_wl, cfg.pair_ahead_m, seed=int(hashlib.sha256(
+            source.name.encode()).hexdigest()[:8], 16))
     pairs = [pairs[i] for i in _thin(len(pairs), cfg.max_pairs_per_source)]
     if not pairs:
         raise DataError(f"{source.name}: no repeat radar frame has a teach LiDAR frame within "
@@ -354,6 +362,37 @@ def _plan_teach_repeat(source: Source, cfg: DataConfig, names: dict[str, str]) -
     triples = [(int(keep_l[j]), int(keep_r[i]), np.linalg.inv(T_wl[j]) @ T_wr[i]) for i, j in pairs]
     return {"triples": triples, "lidar_bag": teach_path, "radar_bag": repeat_path, "lidar_stamps": l_st,
             "radar_stamps": r_st, "pose": (gt_t, gt_T, T_bl), "T_crop": np.linalg.inv(T_bl_rep) @ T_br}
+
+
+def pair_at_offsets(radar_poses: np.ndarray, lidar_poses: np.ndarray, ahead_m: tuple[float, float], seed: int = 0,
+                    max_lateral_m: float = 1.5, tolerance_m: float = 0.3) -> list[tuple[int, int]]:
+    """(radar i, lidar j) with LiDAR j about d ahead of radar i along its heading, d ~ U(ahead_m).
+
+    Facing the same way (cos > 0.7), within ``max_lateral_m`` of the radar's line of travel
+    and within ``tolerance_m`` of the drawn distance; radar frames without such a frame are
+    skipped."""
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(seed)
+    lo, hi = float(ahead_m[0]), float(ahead_m[1])
+    tree = cKDTree(lidar_poses[:, :2, 3])
+    out = []
+    for i, T in enumerate(radar_poses):
+        d = rng.uniform(lo, hi)
+        heading = T[:2, 0] / max(np.linalg.norm(T[:2, 0]), 1e-9)
+        cand = tree.query_ball_point(T[:2, 3] + d * heading, max_lateral_m + tolerance_m)
+        if not cand:
+            continue
+        cand = np.asarray(cand)
+        rel = lidar_poses[cand, :2, 3] - T[:2, 3]
+        fwd = rel @ heading
+        lat = np.abs(rel @ np.array([-heading[1], heading[0]]))
+        same = lidar_poses[cand, :2, 0] @ heading > 0.7
+        ok = same & (lat <= max_lateral_m) & (np.abs(fwd - d) <= tolerance_m)
+        if ok.any():
+            k = np.flatnonzero(ok)[np.argmin(np.abs(fwd[ok] - d))]
+            out.append((i, int(cand[k])))
+    return out
 
 
 def _plan_single(source: Source, cfg: DataConfig, names: dict[str, str]) -> dict[str, Any]:

@@ -1,0 +1,191 @@
+"""``ltr2 teach`` and ``ltr2 route info|export``: build and inspect route databases."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from ltr2_ros.cli_tools import ToolError
+
+TEACH_DESCRIPTION = """Build a route database from a teach bag (LiDAR + radar + /tf_static).
+
+  ltr2 teach --bag TEACH.bag --out ROUTE.db [--odometry kiss-icp|topic:/odom]
+             [--selection adaptive|fixed:1.0,10] [--checkpoint CMR.pt] [--set teach.KEY=VALUE]
+
+Teach odometry (kiss-icp on the LiDAR, or an odometry topic of the bag), node selection
+(the paper's two stages with the CMR, or a fixed distance/yaw rule), the teach graph in
+GTSAM, and the route written in transactions (an interrupted build stays readable and is
+marked incomplete; run the command again to rebuild). The effective config is stored in
+the route's metadata."""
+
+
+def _set(text: str) -> tuple[str, object]:
+    import yaml
+
+    if "=" not in text:
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
+    key, value = text.split("=", 1)
+    return key.strip(), yaml.safe_load(value) if value.strip() else None
+
+
+def add_route_parsers(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("teach", help="build a route database from a teach bag", description=TEACH_DESCRIPTION,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--bag", type=Path, required=True, help="teach bag (LiDAR, radar, /tf_static)")
+    p.add_argument("--out", type=Path, required=True, help="route database to write (.db)")
+    p.add_argument("--odometry", default=None, help="kiss-icp (default) or topic:/odom_topic")
+    p.add_argument("--selection", default=None, help="adaptive (default) or fixed:DIST_M,YAW_DEG")
+    p.add_argument("--method", default=None, help="registration method of stage 1 (default cmr)")
+    p.add_argument("--checkpoint", default=None, help="CMR checkpoint (default models/cmr_small.pt)")
+    p.add_argument("--config", type=Path, default=None, help="config file (default config/ltr2.yaml)")
+    p.add_argument("--set", dest="overrides", type=_set, action="append", default=[], metavar="teach.KEY=VALUE",
+                   help="override a teach setting, e.g. --set node_selection.stage1_stride=4")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing route file")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=cmd_teach)
+
+    r = sub.add_parser("route", help="inspect or export a route database",
+                       description="Inspect (info) or export (g2o, PNG) a route database.")
+    rsub = r.add_subparsers(dest="route_command", required=True)
+    info = rsub.add_parser("info", help="nodes, length, storage, selection of a route")
+    info.add_argument("route", type=Path)
+    info.add_argument("--json", action="store_true", help="machine-readable output")
+    info.set_defaults(func=cmd_route_info)
+    exp = rsub.add_parser("export", help="export the teach graph (g2o) or a plot of the route (PNG)")
+    exp.add_argument("route", type=Path)
+    exp.add_argument("--g2o", type=Path, default=None, help="write the teach graph as g2o")
+    exp.add_argument("--png", type=Path, default=None, help="plot the route with its nodes and their density")
+    exp.set_defaults(func=cmd_route_export)
+
+
+def teach_config_from_args(args: argparse.Namespace):
+    from ltr2_ros.teach import load_teach_config
+
+    overrides = dict(args.overrides)
+    for key, value in (("odometry.source", args.odometry), ("selection", args.selection),
+                       ("registration_method", args.method), ("checkpoint", args.checkpoint)):
+        if value is not None:
+            overrides[key] = value
+    try:
+        return load_teach_config(args.config, overrides)
+    except KeyError as exc:
+        raise ToolError(f"teach config: {exc.args[0]}") from exc
+    except ValueError as exc:  # pydantic: name the first bad field in one line
+        raise ToolError("teach config: " + " ".join(str(exc).split())) from exc
+
+
+def cmd_teach(args: argparse.Namespace) -> int:
+    from ltr2_gtsam.route_db import RouteError
+    from ltr2_ros.teach import TeachError, build_route
+
+    cfg = teach_config_from_args(args)
+    try:
+        info = build_route(args.bag, args.out, cfg, overwrite=args.overwrite, progress=not args.quiet,
+                           log=None if args.quiet else print)
+    except (TeachError, RouteError) as exc:
+        raise ToolError(str(exc)) from exc
+    print(_format_info(args.out, info))
+    return 0
+
+
+def _format_info(path: Path, info: dict) -> str:
+    lines = [f"route {path}",
+             f"  complete      {info.get('complete')}",
+             f"  nodes         {info.get('nodes')} ({info.get('edges')} edges)",
+             f"  length        {info.get('length_m', float('nan')):.1f} m along the nodes, "
+             f"{info.get('odometry_length_m', float('nan')):.1f} m of teach odometry",
+             f"  storage       {info.get('storage_mb', float('nan')):.2f} MB "
+             f"({info.get('scan_mb', float('nan')):.2f} MB of scans, {info.get('mb_per_km', float('nan')):.1f} MB/km)",
+             f"  selection     {info.get('selection')}"]
+    rep = info.get("selection_report")
+    if rep and rep.get("selection") == "adaptive":
+        lines.append(f"    stage 1     {rep['stage1_nodes']} nodes from {rep['stage1_registrations']} registrations "
+                     f"({rep['stage1_failures']} failed, {rep['stage1_s']:.0f} s)")
+        lines.append(f"    stage 2     {rep['stage2_nodes']} nodes after {rep['refinement'].get('rounds')} rounds")
+    if "build_s" in info:
+        lines.append(f"  built in      {info['build_s']:.0f} s")
+    return "\n".join(lines)
+
+
+def cmd_route_info(args: argparse.Namespace) -> int:
+    from ltr2_gtsam.route_db import Route, RouteError
+
+    try:
+        with Route.open(args.route) as route:
+            info = route.info()
+            info["selection_report"] = route.metadata.get("selection_report")
+            info["odometry_source"] = route.metadata.get("odometry_source")
+    except RouteError as exc:
+        raise ToolError(str(exc)) from exc
+    if args.json:
+        print(json.dumps(info, indent=2, default=str))
+    else:
+        print(_format_info(args.route, info))
+        print(f"  odometry      {info.get('odometry_source')}")
+    return 0
+
+
+def cmd_route_export(args: argparse.Namespace) -> int:
+    from ltr2_gtsam.route_db import Route, RouteError
+    from ltr2_gtsam.teach_graph import TeachGraph
+
+    if args.g2o is None and args.png is None:
+        raise ToolError("route export: give --g2o OUT.g2o and/or --png OUT.png")
+    try:
+        with Route.open(args.route) as route:
+            poses = route.poses
+            odo_t, odo_T = route.odometry()
+            info = route.info()
+            edges = route.edges
+    except RouteError as exc:
+        raise ToolError(str(exc)) from exc
+    if args.g2o is not None:
+        covs = np.asarray([e[3] for e in edges]) if edges else None
+        graph = TeachGraph.from_odometry(poses, covs)
+        args.g2o.parent.mkdir(parents=True, exist_ok=True)
+        graph.write_g2o(args.g2o)
+        print(f"wrote {args.g2o} ({len(poses)} poses, {len(edges)} edges)")
+    if args.png is not None:
+        plot_route(args.png, poses, odo_T, title=f"{args.route.name}: {info['nodes']} nodes, "
+                   f"{info['storage_mb']:.1f} MB, {info.get('selection')}")
+        print(f"wrote {args.png}")
+    return 0
+
+
+def node_density_per_10m(poses: np.ndarray) -> np.ndarray:
+    """Nodes within ±5 m of path distance of each node (the storage figure's colour)."""
+    p = poses[:, :2, 3]
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))])
+    lo = np.searchsorted(s, s - 5.0, side="left")
+    hi = np.searchsorted(s, s + 5.0, side="right")
+    return (hi - lo).astype(float)
+
+
+def plot_route(path: Path, poses: np.ndarray, odometry: np.ndarray | None, title: str = "", ax=None) -> None:
+    """The teach path with its nodes coloured by node density (like the paper's storage figure)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    own = ax is None
+    if own:
+        fig, ax = plt.subplots(figsize=(8, 6))
+    if odometry is not None and len(odometry):
+        ax.plot(odometry[:, 0, 3], odometry[:, 1, 3], "-", color="0.7", lw=1.0, label="teach odometry")
+    dens = node_density_per_10m(poses)
+    sc = ax.scatter(poses[:, 0, 3], poses[:, 1, 3], c=dens, s=10, cmap="viridis", zorder=3, label="nodes")
+    plt.colorbar(sc, ax=ax, label="nodes per 10 m")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x (m, route frame)")
+    ax.set_ylabel("y (m)")
+    ax.set_title(title, fontsize=9)
+    ax.legend(loc="best", fontsize=8)
+    if own:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fig.tight_layout()
+        fig.savefig(path, dpi=120)
+        plt.close(fig)

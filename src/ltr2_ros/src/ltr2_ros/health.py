@@ -1,0 +1,310 @@
+"""Localization health and the safety state machine of the repeat (DESIGN.md §5 "Health").
+
+Each radar frame's registration is graded from its score (CMR confidence in [0, 1]), its
+innovation against the motion-prior prediction and the smoother's position σ:
+
+- good: score ≥ ``min_score_ok``, innovation within limits, σ ≤ ``max_position_sigma_m``;
+- middling: registered, but the score lies between the two thresholds, is missing, or σ is
+  too large;
+- bad: registration failed, score below ``min_score_degraded`` or not finite, or an
+  outlier against the motion prior (innovation beyond its limit).
+
+Localization states: ``OK`` (full speed), ``DEGRADED`` (drive at ``degraded_speed_scale``),
+``LOST`` (zero velocity, relocalization requested; only a successful relocalization leaves
+it, then ``recover_after_successes`` good frames reach OK). ``LOST`` follows
+``lost_after_failures`` consecutive bad frames, or dead reckoning beyond
+``max_dead_reckoning_m`` since the last accepted registration, whatever the scores.
+
+``STOPPED`` is the safe state above localization: stale radar (cleared by the next frame,
+which also drops OK to DEGRADED), a time jump backwards, a fault or the route end (both
+latched until :meth:`HealthMonitor.reset`). The localization state is kept underneath, so a
+stale gap cannot get the robot out of LOST. Pure Python; no ROS types.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from enum import StrEnum
+from typing import Any, NamedTuple
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+
+class HealthConfig(BaseModel):
+    """Parameters of the health monitor (``health:`` in ``config/ltr2.yaml``)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    min_score_ok: float = Field(0.5, ge=0.0, le=1.0)  #: registration score for OK (higher is better)
+    min_score_degraded: float = Field(0.3, ge=0.0, le=1.0)  #: below: a failed frame
+    max_innovation_m: float = Field(0.5, gt=0.0)  #: registration vs motion-prior prediction
+    max_innovation_deg: float = Field(10.0, gt=0.0)
+    max_position_sigma_m: float = Field(0.3, gt=0.0)  #: smoother's position σ for OK
+    lost_after_failures: int = Field(5, ge=1)  #: consecutive bad frames → LOST
+    recover_after_successes: int = Field(3, ge=0)  #: consecutive good frames DEGRADED → OK
+    max_dead_reckoning_m: float = Field(3.0, gt=0.0)  #: distance since the last accepted registration
+    stale_sensor_s: float = Field(0.5, gt=0.0)  #: no radar frame for this long → STOPPED
+    max_time_jump_back_s: float = Field(0.05, ge=0.0)  #: stamps older than the last by more → STOPPED
+    degraded_speed_scale: float = Field(0.5, ge=0.0, le=1.0)  #: speed factor in DEGRADED
+
+    @model_validator(mode="after")
+    def _check(self) -> HealthConfig:
+        if self.min_score_degraded > self.min_score_ok:
+            raise ValueError("min_score_degraded must not exceed min_score_ok")
+        return self
+
+    @classmethod
+    def from_yaml_dict(cls, data: dict[str, Any] | None) -> HealthConfig:
+        """From the ``health`` section, or from a whole ``ltr2.yaml`` mapping holding one."""
+        data = dict(data or {})
+        if isinstance(data.get("health"), dict):
+            data = dict(data["health"])
+        return cls(**data)
+
+
+class HealthState(StrEnum):
+    OK = "ok"
+    DEGRADED = "degraded"
+    LOST = "lost"
+    STOPPED = "stopped"
+
+
+@dataclass(frozen=True)
+class HealthStatus:
+    """What the repeat may do now, and why."""
+
+    state: HealthState
+    reason: str
+    may_drive: bool  #: False in LOST and STOPPED: command zero velocity
+    speed_scale: float  #: 1 in OK, degraded_speed_scale in DEGRADED, 0 otherwise
+    request_relocalization: bool  #: LOST (and not latched stopped): run place recognition
+    reset_required: bool = False  #: latched STOPPED (time jump, fault, route end): call reset()
+    stamp: float | None = None  #: of the event that produced this status
+    consecutive_failures: int = 0
+    consecutive_successes: int = 0
+
+
+class Transition(NamedTuple):
+    """One change of the reported state."""
+
+    stamp: float | None
+    from_state: HealthState | None
+    to_state: HealthState
+    reason: str
+
+
+_STALE = "stale"
+_LATCHED = "latched"
+
+
+class HealthMonitor:
+    """The health state machine; feed it every radar frame and call :meth:`check_stale` from a timer.
+
+    Starts (and :meth:`reset` returns) in LOST, "not localized": the initial localization is a
+    relocalization (place recognition against all teach nodes), reported by :meth:`relocalized`.
+    ``transitions`` holds the last ``max_transitions`` state changes for the per-frame log.
+    """
+
+    def __init__(self, config: HealthConfig | None = None, max_transitions: int = 1000) -> None:
+        self.config = config or HealthConfig()
+        self.max_transitions = int(max_transitions)
+        self.transitions: list[Transition] = []
+        self._reported: HealthState | None = None
+        self.reset()
+
+    # ----------------------------------------------------------------- state handling
+    def reset(self, stamp: float | None = None) -> HealthStatus:
+        """Back to "not localized" (LOST, relocalization requested); clears stops, counters, clocks."""
+        self._loc = HealthState.LOST
+        self._loc_reason = "lost: not localized yet; relocalization requested"
+        self._stop_kind: str | None = None
+        self._stop_reason = ""
+        self._failures = 0
+        self._successes = 0
+        self._reloc_failures = 0
+        self._last_stamp: float | None = None
+        self._last_received: float | None = None
+        self._watch_start: float | None = None
+        return self._sync(stamp)
+
+    def status(self, stamp: float | None = None) -> HealthStatus:
+        """The current status (no update)."""
+        state = HealthState.STOPPED if self._stop_kind else self._loc
+        scale = {HealthState.OK: 1.0, HealthState.DEGRADED: self.config.degraded_speed_scale}.get(state, 0.0)
+        return HealthStatus(
+            state=state,
+            reason=self._stop_reason if self._stop_kind else self._loc_reason,
+            may_drive=state in (HealthState.OK, HealthState.DEGRADED),
+            speed_scale=scale,
+            request_relocalization=self._loc is HealthState.LOST and self._stop_kind != _LATCHED,
+            reset_required=self._stop_kind == _LATCHED,
+            stamp=stamp,
+            consecutive_failures=self._failures,
+            consecutive_successes=self._successes,
+        )
+
+    def drain_transitions(self) -> list[Transition]:
+        """The logged transitions, removed from ``transitions``."""
+        out, self.transitions = self.transitions, []
+        return out
+
+    def _sync(self, stamp: float | None) -> HealthStatus:
+        st = self.status(stamp)
+        if st.state != self._reported:
+            self.transitions.append(Transition(stamp, self._reported, st.state, st.reason))
+            if len(self.transitions) > self.max_transitions:
+                del self.transitions[: len(self.transitions) - self.max_transitions]
+            self._reported = st.state
+        return st
+
+    def _latch(self, reason: str, stamp: float | None) -> HealthStatus:
+        self._stop_kind, self._stop_reason = _LATCHED, reason
+        return self._sync(stamp)
+
+    def _set_loc(self, state: HealthState, reason: str) -> None:
+        self._loc, self._loc_reason = state, reason
+
+    # ----------------------------------------------------------------- inputs
+    def stop(self, reason: str, stamp: float | None = None) -> HealthStatus:
+        """Latched safe stop (route end, a fault elsewhere): STOPPED until :meth:`reset`."""
+        return self._latch(f"stopped: {reason}; reset required", stamp)
+
+    def update_frame(self, stamp: float, registration_ok: bool, score: float | None,
+                     innovation_m: float | None = None, innovation_rad: float | None = None,
+                     position_sigma_m: float | None = None, distance_since_last_accept_m: float | None = None,
+                     received: float | None = None) -> HealthStatus:
+        """Grade one radar frame's registration and update the state.
+
+        ``innovation_rad`` is the rotation angle of the innovation (radians; the limit is the
+        config's ``max_innovation_deg``). ``None`` means "not available": a missing score keeps
+        the frame from being good; missing innovation, σ or distance are not checked.
+        ``received`` is the arrival time on the clock :meth:`check_stale` uses (default: ``stamp``).
+        """
+        cfg = self.config
+        if self._stop_kind == _LATCHED:
+            return self.status(stamp)
+        if stamp is None or not math.isfinite(stamp):
+            return self._latch(f"stopped: invalid frame stamp {stamp}; reset required", stamp)
+        if self._last_stamp is not None and stamp < self._last_stamp - cfg.max_time_jump_back_s:
+            return self._latch(f"stopped: time jump backwards: stamp {stamp:.3f} s is "
+                               f"{self._last_stamp - stamp:.3f} s before the last {self._last_stamp:.3f} s; "
+                               "reset required", stamp)
+        self._last_stamp = stamp if self._last_stamp is None else max(self._last_stamp, stamp)
+        now = stamp if received is None else received
+        self._last_received = now if self._last_received is None else max(self._last_received, now)
+
+        if self._stop_kind == _STALE:
+            self._stop_kind, self._stop_reason = None, ""
+            if self._loc is HealthState.OK:
+                self._set_loc(HealthState.DEGRADED, "degraded: radar frames resumed after a stale gap")
+            self._successes = 0
+
+        quality, detail = self._grade(registration_ok, score, innovation_m, innovation_rad, position_sigma_m)
+        if quality == "bad":
+            self._failures += 1
+            self._successes = 0
+        elif quality == "middling":
+            self._failures = 0
+            self._successes = 0
+        else:
+            self._failures = 0
+            self._successes += 1
+
+        dr = distance_since_last_accept_m
+        if dr is not None and not (math.isfinite(dr) and dr <= cfg.max_dead_reckoning_m):
+            if self._loc is not HealthState.LOST:
+                self._set_loc(HealthState.LOST, f"lost: dead reckoning {dr:.2f} m beyond "
+                              f"{cfg.max_dead_reckoning_m:.2f} m since the last accepted registration; "
+                              "relocalization requested")
+        elif self._loc is HealthState.LOST:
+            pass  # only relocalized(True) leaves LOST
+        elif quality == "bad":
+            if self._failures >= cfg.lost_after_failures:
+                self._set_loc(HealthState.LOST, f"lost: {self._failures} consecutive failed/outlier frames "
+                              f"(last: {detail}); relocalization requested")
+            else:
+                self._set_loc(HealthState.DEGRADED,
+                              f"degraded: bad frame {self._failures}/{cfg.lost_after_failures}: {detail}")
+        elif quality == "middling":
+            self._set_loc(HealthState.DEGRADED, f"degraded: {detail}")
+        elif self._loc is HealthState.DEGRADED:
+            if self._successes >= cfg.recover_after_successes:
+                self._set_loc(HealthState.OK, f"ok: recovered after {self._successes} good frames ({detail})")
+            else:
+                self._set_loc(HealthState.DEGRADED, f"degraded: recovering, {self._successes}/"
+                              f"{cfg.recover_after_successes} good frames ({detail})")
+        else:
+            self._set_loc(HealthState.OK, f"ok: {detail}")
+        return self._sync(stamp)
+
+    def _grade(self, registration_ok: bool, score: float | None, innovation_m: float | None,
+               innovation_rad: float | None, sigma: float | None) -> tuple[str, str]:
+        cfg = self.config
+        if not registration_ok:
+            return "bad", "registration failed"
+        if score is not None and not math.isfinite(score):
+            return "bad", f"score {score}"
+        if score is not None and score < cfg.min_score_degraded:
+            return "bad", f"score {score:.2f} < {cfg.min_score_degraded:.2f}"
+        if innovation_m is not None and not (math.isfinite(innovation_m) and innovation_m <= cfg.max_innovation_m):
+            return "bad", f"outlier: innovation {innovation_m:.2f} m > {cfg.max_innovation_m:.2f} m"
+        max_rad = math.radians(cfg.max_innovation_deg)
+        if innovation_rad is not None and not (math.isfinite(innovation_rad) and abs(innovation_rad) <= max_rad):
+            return "bad", (f"outlier: innovation {math.degrees(innovation_rad):.1f} deg > "
+                           f"{cfg.max_innovation_deg:.1f} deg")
+        if score is None:
+            return "middling", "no registration score"
+        if score < cfg.min_score_ok:
+            return "middling", f"score {score:.2f} < {cfg.min_score_ok:.2f}"
+        if sigma is not None and not (math.isfinite(sigma) and sigma <= cfg.max_position_sigma_m):
+            return "middling", f"position sigma {sigma:.2f} m > {cfg.max_position_sigma_m:.2f} m"
+        return "good", f"score {score:.2f}"
+
+    def check_stale(self, now: float) -> HealthStatus:
+        """Timer check: no radar frame for ``stale_sensor_s`` → STOPPED (cleared by the next frame).
+
+        Before the first frame the gap counts from the first call.
+        """
+        cfg = self.config
+        if self._stop_kind == _LATCHED:
+            return self.status(now)
+        if now is None or not math.isfinite(now):
+            return self._latch(f"stopped: invalid clock {now}; reset required", now)
+        ref = self._last_received if self._last_received is not None else self._watch_start
+        if ref is None:
+            self._watch_start = now
+            return self.status(now)
+        if now < ref - cfg.max_time_jump_back_s:
+            return self._latch(f"stopped: time jump backwards: clock {now:.3f} s is {ref - now:.3f} s before "
+                               f"the last frame {ref:.3f} s; reset required", now)
+        gap = now - ref
+        if gap > cfg.stale_sensor_s:
+            none_yet = " (none received yet)" if self._last_received is None else ""
+            self._stop_kind, self._stop_reason = _STALE, f"stale radar: no frame for {gap:.2f} s{none_yet}"
+        return self._sync(now)
+
+    def relocalized(self, success: bool, stamp: float | None = None) -> HealthStatus:
+        """Result of a relocalization (place recognition) attempt.
+
+        Success leaves LOST for DEGRADED (OK at once if ``recover_after_successes`` is 0); the
+        caller restarts its dead-reckoning distance, as the relocalization is an accepted
+        registration. Failure keeps LOST.
+        """
+        cfg = self.config
+        if self._stop_kind == _LATCHED:
+            return self.status(stamp)
+        if success:
+            self._failures = 0
+            self._successes = 0
+            self._reloc_failures = 0
+            if cfg.recover_after_successes == 0:
+                self._set_loc(HealthState.OK, "ok: relocalized")
+            elif self._loc is not HealthState.OK:
+                self._set_loc(HealthState.DEGRADED, f"degraded: relocalized, recovering 0/"
+                              f"{cfg.recover_after_successes} good frames")
+        elif self._loc is HealthState.LOST:
+            self._reloc_failures += 1
+            self._loc_reason = (f"lost: relocalization failed ({self._reloc_failures} attempts); "
+                                "relocalization requested")
+        return self._sync(stamp)

@@ -1,0 +1,397 @@
+"""The teach pipeline: a teach bag in, a route database out (``ltr2 teach``, teach.launch).
+
+1. Teach odometry over the LiDAR stream (kiss-icp) or from an odometry topic in the bag
+   (``ltr2_cmr.odometry``): ``T_route_lidar`` for every LiDAR frame.
+2. Node selection (``ltr2_gtsam.node_selection``): the paper's two stages (Alg. 1) with
+   the registration method of the route (the CMR by default) or a fixed distance/yaw rule.
+   Stage 1 registers the reference radar frame R_j to each LiDAR frame L_i from a prior
+   (the odometry-derived truth moved by a seeded perturbation of the size of a repeat
+   prior's error) and "fails" when the result is farther than the thresholds from that
+   truth.
+3. The teach graph in GTSAM (``ltr2_gtsam.teach_graph``): node poses, between factors from
+   the odometry, optimised; exported to g2o on request.
+4. The route database (``ltr2_gtsam.route_db``): nodes with their deskewed LiDAR frames as
+   compact cylindrical images, edges, the full-rate odometry, and the metadata (sensors,
+   extrinsics, parameters, the checkpoint hash used for selection). Written in
+   transactions and finalised last, so an interrupted build leaves a route marked
+   incomplete.
+
+Pure Python: no rospy; the teach node and the CLI both call ``build_route``.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from ltr2_cmr.frames import LidarFrame
+from ltr2_cmr.odometry import OdometryTrack, TeachOdometryConfig
+from ltr2_gtsam.node_selection import NodeSelectionConfig
+from ltr2_gtsam.se3 import from_xyz_yaw, invert
+
+__all__ = ["TeachConfig", "TeachError", "load_teach_config", "parse_selection", "build_route", "compact_scan",
+           "scan_to_frame", "teach_odometry"]
+
+
+class TeachError(RuntimeError):
+    """The route cannot be built (bad bag, missing topics, odometry lost, unusable frames)."""
+
+
+class Stage1PriorConfig(BaseModel):
+    """The prior stage 1 registers from: the truth moved by this seeded perturbation."""
+
+    model_config = ConfigDict(extra="forbid")
+    sigma_t_m: float = 0.1
+    sigma_yaw_deg: float = 1.0
+    seed: int = 0
+
+
+class TeachConfig(BaseModel):
+    """``teach`` section of config/ltr2.yaml."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    odometry: TeachOdometryConfig = Field(default_factory=TeachOdometryConfig)
+    selection: str = "adaptive"  #: "adaptive" (Alg. 1) or "fixed:DIST_M,YAW_DEG"
+    registration_method: str = "cmr"  #: what stage 1 asks; any method of ltr2_cmr.registration
+    checkpoint: str | None = None  #: CMR checkpoint (default: the shipped one)
+    node_selection: NodeSelectionConfig = Field(default_factory=NodeSelectionConfig)
+    stage1_prior: Stage1PriorConfig = Field(default_factory=Stage1PriorConfig)
+    stage1_confirm: int = 3  #: consecutive failed tests before stage 1 declares (L_i, R_j) failed
+    radar_topic_form: str = "pcl"
+    lidar_topic: str | None = None  #: default: config/sensors LiDAR topic
+    radar_topic: str | None = None
+    base_frame: str = "base_link"
+
+
+def load_teach_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> TeachConfig:
+    """The ``teach`` section of config/ltr2.yaml (or ``path``) with dotted overrides."""
+    from ltr2_sim.config import apply_overrides, read_section
+
+    data = read_section(path, "teach")
+    apply_overrides(data, overrides, prefix="teach")
+    return TeachConfig(**data)
+
+
+def parse_selection(text: str) -> tuple[str, float | None, float | None]:
+    """``adaptive`` or ``fixed:1.0,10`` -> (kind, distance_m, yaw_deg)."""
+    if text == "adaptive":
+        return "adaptive", None, None
+    if text.startswith("fixed:"):
+        try:
+            d, y = (float(x) for x in text[len("fixed:"):].split(","))
+        except ValueError:
+            raise TeachError(f"selection {text!r}: expected fixed:DIST_M,YAW_DEG, e.g. fixed:1.0,10") from None
+        if d <= 0 or y <= 0:
+            raise TeachError(f"selection {text!r}: thresholds must be positive")
+        return "fixed", d, y
+    raise TeachError(f"selection {text!r}: expected 'adaptive' or 'fixed:DIST_M,YAW_DEG'")
+
+
+# ----------------------------------------------------------------------------- scans
+
+
+def compact_scan(frame: LidarFrame, projector: Any):
+    """A deskewed LiDAR frame as the route's compact cylindrical image (nearest point per pixel).
+
+    The image has the CMR's resolution (32 x 675 for the Helios), so the network sees
+    the same pixels from the route as from the raw frame.
+    """
+    from ltr2_gtsam.route_db import CompactScan
+
+    index, pixels = projector.index_image(frame.points, frame.ring)
+    rows, cols = np.nonzero(index >= 0)
+    sel = index[rows, cols]
+    return CompactScan.from_pixels(projector.shape, rows, cols, frame.points[sel], frame.intensity[sel])
+
+
+def scan_to_frame(scan: Any, stamp: float, frame_id: str = "rslidar") -> LidarFrame:
+    """A route node's compact scan back as a LiDAR frame (rows are the rings)."""
+    pts, inten, rows = scan.to_points()
+    return LidarFrame(stamp=float(stamp), points=pts, intensity=inten, frame_id=frame_id,
+                      ring=rows.astype(np.int64), timestamps=None, num_rings=int(scan.shape[0]))
+
+
+# ----------------------------------------------------------------------------- odometry
+
+
+def teach_odometry(bag: Any, cfg: TeachConfig, sensors: Any, T_base_lidar: np.ndarray,
+                   progress: Callable[[int, int], None] | None = None) -> OdometryTrack:
+    """``T_route_lidar`` of every LiDAR frame of the bag from the configured source."""
+    from ltr2_cmr import bagio
+    from ltr2_cmr.odometry import KissOdometry, OdometryError, odometry_from_topic
+
+    lidar_topic = cfg.lidar_topic or sensors.lidar.topic
+    stamps = bagio.topic_stamps(bag, lidar_topic, source="header")
+    if cfg.odometry.topic:
+        topic = cfg.odometry.topic
+        if topic not in bag.topics:
+            raise TeachError(f"odometry topic {topic} is not in the bag (topics: {', '.join(bag.topics)})")
+        t, T, _ = bagio.read_odometry(bag, topic)
+        try:
+            return odometry_from_topic(t, T, stamps, T_base_lidar, cfg.odometry.source, cfg.odometry.max_gap_s)
+        except OdometryError as exc:
+            raise TeachError(str(exc)) from exc
+    odo = KissOdometry(cfg.odometry)
+    for k, frame in enumerate(bagio.iter_lidar(bag, sensors.lidar, topic=lidar_topic)):
+        try:
+            odo.process(frame)
+        except OdometryError as exc:
+            raise TeachError(f"kiss-icp: {exc}") from exc
+        if progress:
+            progress(k + 1, len(stamps))
+    return odo.track()
+
+
+# ----------------------------------------------------------------------------- selection
+
+
+@dataclass
+class Stage1Context:
+    """What stage 1 needs: frames on demand, the odometry-derived truth, the method."""
+
+    bag: Any
+    sensors: Any
+    cfg: TeachConfig
+    track: OdometryTrack
+    radar_stamps: np.ndarray
+    T_lidar_radar: np.ndarray
+    method: Any
+    lidar_topic: str
+    radar_topic: str
+    tests: int = 0
+    failures: int = 0
+
+    def __post_init__(self) -> None:
+        self._targets: dict[int, Any] = {}
+        self._radars: dict[int, Any] = {}
+        self._rng = np.random.default_rng(self.cfg.stage1_prior.seed)
+
+    def lidar_frame(self, i: int) -> LidarFrame:
+        from ltr2_cmr import bagio
+        from ltr2_cmr.deskew import deskew
+
+        frame = bagio.lidar_at(self.bag, self.sensors.lidar, i, topic=self.lidar_topic)
+        return deskew(frame, lambda ts: self.track.pose_at(np.clip(ts, self.track.stamps[0], self.track.stamps[-1])))
+
+    def nearest_radar(self, i: int) -> int:
+        t = self.track.stamps[i]
+        return int(np.argmin(np.abs(self.radar_stamps - t)))
+
+    def truth(self, i: int, j: int) -> np.ndarray:
+        """T_li_rj from the odometry: radar j's pose at its stamp in LiDAR frame i."""
+        t = float(np.clip(self.radar_stamps[j], self.track.stamps[0], self.track.stamps[-1]))
+        return invert(self.track.T_route_lidar[i]) @ self.track.pose_at(t)[0] @ self.T_lidar_radar
+
+    def _test(self, i: int, j: int) -> bool:
+        from ltr2_cmr import bagio
+        from ltr2_gtsam.metrics import relative_pose_error
+
+        if i not in self._targets:
+            if len(self._targets) > 8:  # the confirmation looks a few frames ahead and comes back
+                self._targets.clear()
+            self._targets[i] = self.method.prepare_target(self.lidar_frame(i))
+        if j not in self._radars:
+            self._radars = {j: bagio.radar_at(self.bag, self.sensors.radar, j, self.cfg.radar_topic_form,
+                                              topic=self.radar_topic)}
+        T_true = self.truth(i, j)
+        p = self.cfg.stage1_prior
+        dx, dy = self._rng.normal(0.0, p.sigma_t_m, 2)
+        prior = T_true @ from_xyz_yaw(dx, dy, 0.0, np.deg2rad(self._rng.normal(0.0, p.sigma_yaw_deg)))
+        res = self.method.register(self._targets[i], self._radars[j], prior)
+        self.tests += 1
+        err_t, err_yaw = relative_pose_error(T_true, res.T_l_r)
+        ns = self.cfg.node_selection
+        return bool(res.success and err_t <= ns.stage1_max_error_m and err_yaw <= ns.stage1_max_error_deg)
+
+    def registration_ok(self, i: int, j: int) -> bool:
+        """Alg. 1's test with confirmation: (L_i, R_j) fails only when it and the next
+        ``stage1_confirm - 1`` tested frames all fail, so one noisy registration (the CMR's
+        error has a tail) does not place a node; the node is still the frame before i."""
+        ns = self.cfg.node_selection
+        n = len(self.track)
+        for k in range(max(self.cfg.stage1_confirm, 1)):
+            ii = i + k * ns.stage1_stride
+            if ii >= n:
+                break
+            if self._test(ii, j):
+                return True
+        self.failures += 1
+        return False
+
+
+def select_nodes(cfg: TeachConfig, track: OdometryTrack, stage1: Stage1Context | None,
+                 progress: Callable[[int, int], None] | None = None) -> tuple[list[int], dict]:
+    """Frame indices of the nodes and a report, by the configured selection."""
+    from ltr2_gtsam.node_selection import refine_nodes, select_fixed, select_stage1
+
+    kind, dist, yaw = parse_selection(cfg.selection)
+    if len(track) < 2:
+        raise TeachError(f"the teach has {len(track)} LiDAR frame(s); at least 2 are needed")
+    if kind == "fixed":
+        nodes = select_fixed(track.T_route_lidar, dist, yaw)
+        return nodes, {"selection": cfg.selection, "nodes": len(nodes)}
+    assert stage1 is not None
+    n = len(track)
+    t0 = time.perf_counter()
+    stage1_nodes = select_stage1(n, stage1.nearest_radar, stage1.registration_ok, cfg.node_selection,
+                                 progress=(lambda i: progress(i, n)) if progress else None)
+    t1 = time.perf_counter()
+    nodes, refine = refine_nodes(stage1_nodes, track.stamps, track.T_route_lidar, cfg.node_selection)
+    report = {"selection": "adaptive", "stage1_nodes": len(stage1_nodes), "stage2_nodes": len(nodes),
+              "stage1_registrations": stage1.tests, "stage1_failures": stage1.failures,
+              "stage1_s": round(t1 - t0, 2), "stage2_s": round(time.perf_counter() - t1, 3),
+              "refinement": {k: v for k, v in refine.items() if k != "final_segment_errors_m"},
+              "registration_method": stage1.method.name}
+    return nodes, report
+
+
+# ----------------------------------------------------------------------------- build
+
+
+def _git_revision() -> str:
+    try:
+        from ltr2_sim.record import git_revision
+
+        return git_revision()
+    except Exception:  # noqa: BLE001 - provenance only
+        return "unknown"
+
+
+def build_route(bag_path: str | Path, out: str | Path, cfg: TeachConfig | None = None, *, overwrite: bool = False,
+                progress: bool = True, log: Callable[[str], None] | None = None,
+                track: OdometryTrack | None = None) -> dict:
+    """Build the route of a teach bag into ``out`` (SQLite); returns the route's info dict.
+
+    ``track`` reuses an odometry already computed for this bag (the node benchmark builds
+    several routes from one odometry).
+    """
+    from tqdm import tqdm
+
+    from ltr2_cmr import bagio
+    from ltr2_cmr.preprocess import CylindricalProjector, load_preprocess_config
+    from ltr2_cmr.registration import build_registration, load_registration_config
+    from ltr2_gtsam.route_db import Route, RouteWriter
+    from ltr2_gtsam.teach_graph import TeachGraph
+    from ltr2_sim.config import load_sim_config
+
+    cfg = cfg or load_teach_config()
+    say = log or (lambda s: None)
+    bag_path, out = Path(bag_path), Path(out)
+    if not bag_path.exists():
+        raise TeachError(f"teach bag not found: {bag_path}")
+    kind, _, _ = parse_selection(cfg.selection)
+    sensors = load_sim_config()
+    lidar_topic = cfg.lidar_topic or sensors.lidar.topic
+    default_radar = sensors.radar.topic if cfg.radar_topic_form == "pcl" else sensors.radar.topic_pcl2
+    radar_topic = cfg.radar_topic or default_radar
+    pre = load_preprocess_config()
+    projector = CylindricalProjector.from_config(pre)
+    t_start = time.perf_counter()
+
+    with bagio.Bag(bag_path) as bag:
+        missing = [t for t in (lidar_topic, radar_topic) if t not in bag.topics]
+        if missing:
+            raise TeachError(f"{bag_path.name}: missing topic(s) {', '.join(missing)} (has {', '.join(bag.topics)})")
+        ext = bagio.read_extrinsics(bag, cfg.base_frame)
+        for fid in (sensors.lidar.frame_id, sensors.radar.frame_id):
+            if fid not in ext:
+                raise TeachError(f"{bag_path.name}: no /tf_static extrinsic {cfg.base_frame} -> {fid}")
+        T_bl, T_br = ext[sensors.lidar.frame_id], ext[sensors.radar.frame_id]
+        T_lr = invert(T_bl) @ T_br
+        n_lidar = bag.index()[lidar_topic].count
+
+        if track is None:
+            say(f"teach odometry ({cfg.odometry.source}) over {n_lidar} LiDAR frames")
+            bar = tqdm(total=n_lidar, desc="odometry", unit="frame", disable=not progress, leave=False)
+            track = teach_odometry(bag, cfg, sensors, T_bl, lambda k, n: bar.update(1))
+            bar.close()
+        if len(track) != n_lidar:
+            raise TeachError(f"odometry has {len(track)} poses for {n_lidar} LiDAR frames")
+
+        method = None
+        stage1 = None
+        if kind == "adaptive":
+            method = build_registration(cfg.registration_method, load_registration_config(),
+                                        checkpoint=cfg.checkpoint)
+            radar_stamps = bagio.topic_stamps(bag, radar_topic, source="header")
+            if len(radar_stamps) == 0:
+                raise TeachError(f"{bag_path.name}: no radar frames on {radar_topic}")
+            stage1 = Stage1Context(bag, sensors, cfg, track, radar_stamps, T_lr, method, lidar_topic, radar_topic)
+        say(f"node selection: {cfg.selection}")
+        bar = tqdm(total=n_lidar, desc="node selection", unit="frame", disable=not progress, leave=False)
+        last = [0]
+
+        def step(i: int, n: int) -> None:
+            bar.update(max(i - last[0], 0))
+            last[0] = i
+
+        nodes, report = select_nodes(cfg, track, stage1, step)
+        bar.close()
+
+        graph = TeachGraph.from_odometry(track.T_route_lidar[nodes], None)
+        opt = graph.optimize()
+        edges, covs = graph.edges(), graph.edge_covariances()
+
+        meta = {
+            "kind": "ltr2-route",
+            "source_bag": str(bag_path.resolve()),
+            "selection_method": cfg.selection,
+            "odometry_source": track.source,
+            "registration_method": method.name if method else None,
+            "checkpoint": str(getattr(method, "checkpoint", "")) if method else None,
+            "checkpoint_hash": getattr(method, "config_hash", None) if method else None,
+            "sensors": {"lidar_topic": lidar_topic, "radar_topic": radar_topic,
+                        "lidar_frame": sensors.lidar.frame_id, "radar_frame": sensors.radar.frame_id,
+                        "base_frame": cfg.base_frame, "radar_form": cfg.radar_topic_form},
+            "extrinsics": {"T_base_lidar": T_bl.tolist(), "T_base_radar": T_br.tolist()},
+            "image_shape": list(projector.shape),
+            "parameters": {"teach": json.loads(cfg.model_dump_json()), "preprocess": json.loads(pre.model_dump_json())},
+            "git_revision": _git_revision(),
+        }
+        say(f"writing {len(nodes)} nodes to {out}")
+        bar = tqdm(total=len(nodes), desc="route", unit="node", disable=not progress, leave=False)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        with RouteWriter.create(out, meta, overwrite=overwrite) as writer:
+            writer.set_odometry(track.stamps, track.T_route_lidar)
+            kinds = _node_kinds(nodes, report)
+            for k, i in enumerate(nodes):
+                frame = stage1.lidar_frame(i) if stage1 else _deskewed(bag, sensors, lidar_topic, track, i)
+                if len(frame) == 0:
+                    raise TeachError(f"LiDAR frame {i} (node {k}) has no points")
+                writer.add_node(k, int(i), float(track.stamps[i]), opt.poses[k], compact_scan(frame, projector),
+                                kinds.get(i, "node"))
+                if k > 0:
+                    writer.add_edge(k - 1, k, edges[k - 1], covs[k - 1])
+                bar.update(1)
+            bar.close()
+            build_s = time.perf_counter() - t_start
+            writer.finalize({"selection_report": report, "build_s": round(build_s, 2),
+                             "graph": {"initial_error": opt.initial_error, "final_error": opt.final_error,
+                                       "iterations": opt.iterations},
+                             "odometry_length_m": round(track.path_length_m(), 3)})
+    with Route.open(out) as route:
+        info = route.info()
+    info["selection_report"] = report
+    info["build_s"] = round(time.perf_counter() - t_start, 2)
+    return info
+
+
+def _node_kinds(nodes: list[int], report: dict) -> dict[int, str]:
+    kinds = {nodes[0]: "start", nodes[-1]: "end"}
+    return kinds
+
+
+def _deskewed(bag: Any, sensors: Any, topic: str, track: OdometryTrack, i: int) -> LidarFrame:
+    from ltr2_cmr import bagio
+    from ltr2_cmr.deskew import deskew
+
+    frame = bagio.lidar_at(bag, sensors.lidar, i, topic=topic)
+    return deskew(frame, lambda ts: track.pose_at(np.clip(ts, track.stamps[0], track.stamps[-1])))

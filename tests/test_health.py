@@ -1,0 +1,186 @@
+"""Localization health and the safety state machine of the repeat."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+from pydantic import ValidationError
+
+from ltr2_ros.health import HealthConfig, HealthMonitor, HealthState
+
+CFG = HealthConfig()
+PERIOD = 1.0 / 14.0  # s, the Oculii's frame period
+
+
+def _good(mon: HealthMonitor, stamp: float, **kw):
+    args = dict(registration_ok=True, score=0.9, innovation_m=0.05, innovation_rad=math.radians(1.0),
+                position_sigma_m=0.05, distance_since_last_accept_m=0.0)
+    args.update(kw)
+    return mon.update_frame(stamp, **args)
+
+
+def _bad(mon: HealthMonitor, stamp: float, **kw):
+    args = dict(registration_ok=True, score=0.1, innovation_m=0.05, innovation_rad=0.0,
+                position_sigma_m=0.05, distance_since_last_accept_m=0.1)
+    args.update(kw)
+    return mon.update_frame(stamp, **args)
+
+
+def _localized(cfg: HealthConfig = CFG) -> tuple[HealthMonitor, float]:
+    """A monitor brought to OK the way the repeat does it: relocalization, then good frames."""
+    mon = HealthMonitor(cfg)
+    t = 0.0
+    mon.relocalized(True, t)
+    for _ in range(cfg.recover_after_successes):
+        t += PERIOD
+        st = _good(mon, t)
+    assert st.state is HealthState.OK
+    return mon, t
+
+
+def test_starts_not_localized():
+    st = HealthMonitor().status()
+    assert st.state is HealthState.LOST and not st.may_drive and st.request_relocalization
+    assert st.speed_scale == 0.0 and "not localized" in st.reason
+
+
+def test_ok_lost_relocalized_degraded_ok_cycle():
+    mon, t = _localized()
+    mon.drain_transitions()
+    st = _good(mon, t + PERIOD)
+    assert (st.state, st.may_drive, st.speed_scale, st.request_relocalization) == (HealthState.OK, True, 1.0, False)
+    t += PERIOD
+    for k in range(1, CFG.lost_after_failures):
+        t += PERIOD
+        st = _bad(mon, t)
+        assert st.state is HealthState.DEGRADED and st.may_drive and st.consecutive_failures == k
+        assert f"bad frame {k}/{CFG.lost_after_failures}" in st.reason
+    t += PERIOD
+    st = _bad(mon, t)
+    assert st.state is HealthState.LOST
+    assert not st.may_drive and st.speed_scale == 0.0 and st.request_relocalization
+    assert f"{CFG.lost_after_failures} consecutive" in st.reason
+    # good frames alone do not leave LOST
+    for _ in range(10):
+        t += PERIOD
+        st = _good(mon, t)
+        assert st.state is HealthState.LOST and not st.may_drive
+    st = mon.relocalized(False, t)
+    assert st.state is HealthState.LOST and "relocalization failed" in st.reason
+    st = mon.relocalized(True, t)
+    assert st.state is HealthState.DEGRADED and st.may_drive and st.speed_scale == CFG.degraded_speed_scale
+    assert not st.request_relocalization
+    for k in range(1, CFG.recover_after_successes):
+        t += PERIOD
+        st = _good(mon, t)
+        assert st.state is HealthState.DEGRADED and f"{k}/{CFG.recover_after_successes}" in st.reason
+    t += PERIOD
+    st = _good(mon, t)
+    assert st.state is HealthState.OK and st.speed_scale == 1.0
+    path = [(tr.from_state, tr.to_state) for tr in mon.transitions]
+    assert path == [(HealthState.OK, HealthState.DEGRADED), (HealthState.DEGRADED, HealthState.LOST),
+                    (HealthState.LOST, HealthState.DEGRADED), (HealthState.DEGRADED, HealthState.OK)]
+    assert all(tr.stamp is not None and tr.reason for tr in mon.transitions)
+
+
+def test_middling_frame_resets_the_recovery_count():
+    mon, t = _localized()
+    st = _good(mon, t + PERIOD, score=0.4)  # between min_score_degraded and min_score_ok
+    assert st.state is HealthState.DEGRADED and st.speed_scale == 0.5 and "score 0.40 < 0.50" in st.reason
+    assert st.consecutive_failures == 0
+    _good(mon, t + 2 * PERIOD)
+    _good(mon, t + 3 * PERIOD)
+    st = _good(mon, t + 4 * PERIOD, position_sigma_m=0.5)  # smoother too uncertain
+    assert st.state is HealthState.DEGRADED and "sigma" in st.reason and st.consecutive_successes == 0
+    st = _good(mon, t + 5 * PERIOD, score=None)  # no score: never good
+    assert st.state is HealthState.DEGRADED and "no registration score" in st.reason
+
+
+def test_innovation_outliers_count_as_failures():
+    mon, t = _localized()
+    for k in range(CFG.lost_after_failures):
+        kw = {"innovation_m": 0.8} if k % 2 else {"innovation_rad": math.radians(15.0)}
+        st = _good(mon, t + (k + 1) * PERIOD, **kw)
+    assert st.state is HealthState.LOST and "outlier" in st.reason
+
+
+def test_dead_reckoning_beyond_the_limit_is_lost_even_without_scores():
+    mon, t = _localized()
+    st = mon.update_frame(t + PERIOD, registration_ok=False, score=None, innovation_m=None, innovation_rad=None,
+                          position_sigma_m=None, distance_since_last_accept_m=2.9)
+    assert st.state is HealthState.DEGRADED  # one failed frame, still within the distance
+    st = mon.update_frame(t + 2 * PERIOD, registration_ok=False, score=None, innovation_m=None,
+                          innovation_rad=None, position_sigma_m=None, distance_since_last_accept_m=3.2)
+    assert st.state is HealthState.LOST and not st.may_drive and st.request_relocalization
+    assert "dead reckoning 3.20 m" in st.reason and st.consecutive_failures == 2
+
+
+def test_stale_sensor_stops_with_the_gap_and_resumes_degraded():
+    mon, t = _localized()
+    assert mon.check_stale(t + 0.3).state is HealthState.OK
+    st = mon.check_stale(t + 0.62)
+    assert st.state is HealthState.STOPPED and not st.may_drive and st.speed_scale == 0.0
+    assert st.reason == "stale radar: no frame for 0.62 s"
+    assert not st.reset_required and not st.request_relocalization
+    st = _good(mon, t + 0.7)  # frames resume: drive again, slowly, until OK is re-earned
+    assert st.state is HealthState.DEGRADED and st.may_drive
+    assert [tr.to_state for tr in mon.transitions][-2:] == [HealthState.STOPPED, HealthState.DEGRADED]
+
+
+def test_stale_before_any_frame_and_gap_does_not_clear_lost():
+    mon = HealthMonitor()
+    assert mon.check_stale(100.0).state is HealthState.LOST
+    st = mon.check_stale(100.8)
+    assert st.state is HealthState.STOPPED and "none received yet" in st.reason
+    st = _good(mon, 101.0)
+    assert st.state is HealthState.LOST and st.request_relocalization  # the gap is no way out of LOST
+
+
+def test_time_jump_backwards_stops_until_reset():
+    mon, t = _localized()
+    st = _good(mon, t - 0.02)  # reordering within max_time_jump_back_s: tolerated
+    assert st.state is HealthState.OK
+    st = _good(mon, t - 1.0)
+    assert st.state is HealthState.STOPPED and st.reset_required and not st.may_drive
+    assert "time jump backwards" in st.reason and "reset required" in st.reason
+    assert _good(mon, t + 1.0).state is HealthState.STOPPED  # frames are ignored while latched
+    assert mon.relocalized(True).state is HealthState.STOPPED
+    assert mon.check_stale(t + 5.0).state is HealthState.STOPPED
+    st = mon.reset(t + 5.0)
+    assert st.state is HealthState.LOST and st.request_relocalization and not st.reset_required
+    assert _good(mon, 0.5).state is HealthState.LOST  # new clock accepted after the reset
+
+
+def test_clock_jump_back_in_the_timer_stops():
+    mon, t = _localized()
+    st = mon.check_stale(t - 3.0)
+    assert st.state is HealthState.STOPPED and st.reset_required and "clock" in st.reason
+
+
+def test_latched_stop_for_route_end():
+    mon, t = _localized()
+    st = mon.stop("route end reached", t)
+    assert st.state is HealthState.STOPPED and st.reset_required and "route end" in st.reason
+    assert _good(mon, t + PERIOD).state is HealthState.STOPPED
+    assert mon.transitions[-1].to_state is HealthState.STOPPED
+
+
+def test_degraded_speed_scale_is_configurable_and_transitions_are_capped():
+    cfg = HealthConfig(degraded_speed_scale=0.3, recover_after_successes=0)
+    mon = HealthMonitor(cfg, max_transitions=3)
+    assert mon.relocalized(True, 0.0).state is HealthState.OK  # no recovery frames asked for
+    st = _good(mon, 0.1, score=0.45)
+    assert st.state is HealthState.DEGRADED and st.speed_scale == pytest.approx(0.3)
+    for k in range(10):
+        _good(mon, 0.2 + 0.2 * k, score=0.45 if k % 2 else 0.9)
+    assert len(mon.transitions) == 3
+    assert len(mon.drain_transitions()) == 3 and mon.transitions == []
+
+
+def test_config_is_strict():
+    with pytest.raises(ValidationError):
+        HealthConfig(min_score=0.5)
+    with pytest.raises(ValidationError):
+        HealthConfig(min_score_ok=0.3, min_score_degraded=0.5)
+    assert HealthConfig.from_yaml_dict({"health": {"lost_after_failures": 7}}).lost_after_failures == 7
