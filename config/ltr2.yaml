@@ -75,6 +75,7 @@ teach:                 # Sec. III-C, Alg. 1; read by ltr2_ros.teach.TeachConfig
     voxel_size_m: 0.5
     deskew: true
     max_threads: 1
+    min_height_m: null             # drop LiDAR points below this height (sensor frame) before kiss-icp
     max_frame_translation_m: 1.0   # larger jumps between 10 Hz frames: track lost
     max_gap_s: 0.5                 # larger LiDAR/odometry gaps: dropped sensor
   selection: adaptive           # adaptive (two-stage, Alg. 1) | fixed:DIST_M,YAW_DEG (e.g. fixed:1.0,10)
@@ -96,3 +97,53 @@ teach:                 # Sec. III-C, Alg. 1; read by ltr2_ros.teach.TeachConfig
     sigma_t_m: 0.1
     sigma_yaw_deg: 1.0
     seed: 0
+
+repeat:                # Sec. III-D; read by ltr2_ros.repeat.RepeatConfig
+  method: cmr                   # cmr | cmr-no-intensity | icp | gicp | ndt | gicp_sg | vgicp | adpgicp
+  checkpoint: null              # null: models/cmr_small.pt
+  switch_delta_m: 0.12          # delta: keep the target node while the base offset >= delta
+  switch_when_behind: true      # beyond the paper: switch once the node is behind the robot
+  radar_rate_hz: 14.0
+  min_radar_points: 20
+  max_frame_gap_s: 0.5
+  max_correction_m: 0.6         # registrations farther than this from the motion prediction are rejected
+  max_correction_deg: 8.0
+  target_cache_nodes: 12
+  prefetch_nodes: 2
+  place_recognition:
+    node_stride: 1
+    local_window: 10
+    min_score: 0.3
+    max_offset_m: 3.0
+  graph:                        # ltr2_gtsam.repeat_graph.RepeatGraphConfig
+    lag_s: 3.0
+    registration_sigma_t_m: 0.10
+    registration_sigma_rot_deg: 1.0
+    robust_kernel: cauchy
+    robust_k: 1.0
+    motion_sigma_floor_t_m: 0.02
+    motion_sigma_floor_rot_deg: 0.5
+    smoother: batch
+  health:                       # ltr2_ros.health.HealthConfig
+    min_score_ok: 0.5
+    min_score_degraded: 0.3
+    max_innovation_m: 0.5
+    max_innovation_deg: 10.0
+    max_position_sigma_m: 0.3
+    lost_after_failures: 5
+    recover_after_successes: 3
+    max_dead_reckoning_m: 3.0
+    stale_sensor_s: 0.5
+    max_time_jump_back_s: 0.05
+  tracking:                     # ltr2_ros.tracking.TrackingConfig
+    speed_mps: 1.2              # v_i
+    lookahead_m: 1.5
+    min_lookahead_m: 0.6
+    max_linear_mps: 1.5         # Scout 2.0
+    max_angular_rps: 0.5235
+    max_linear_accel: 1.0
+    max_angular_accel: 2.0
+    max_lateral_accel: 0.6
+    goal_tolerance_m: 0.3
+    slow_down_distance_m: 2.0
+    rotate_in_place_deg: 60.0

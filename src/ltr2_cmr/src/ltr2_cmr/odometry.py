@@ -45,6 +45,10 @@ class TeachOdometryConfig(BaseModel):
     deskew: bool = True
     max_points_per_voxel: int = 20
     max_threads: int = 1  #: kiss-icp registration threads (0 = all cores)
+    #: drop points lower than this in the LiDAR frame before kiss-icp (None: keep all). On
+    #: smooth ground a 32-beam LiDAR samples concentric rings that move with the sensor and
+    #: pull point-to-point ICP toward zero motion (measured: benchmarks/teach_odometry.py).
+    min_height_m: float | None = None
     max_frame_translation_m: float = 1.0  #: a larger jump between 10 Hz frames is a lost track
     max_gap_s: float = 0.5  #: a larger gap between LiDAR frames is a dropped sensor
 
@@ -129,7 +133,14 @@ class KissOdometry:
             ts = frame.timestamps - frame.stamp  # kiss-icp normalises them per sweep
         else:
             ts = np.zeros(len(frame))
-        self._kiss.register_frame(np.ascontiguousarray(frame.points, dtype=np.float64), ts)
+        pts = frame.points
+        if self.cfg.min_height_m is not None:
+            keep = pts[:, 2] >= self.cfg.min_height_m
+            if keep.sum() < 100:
+                raise OdometryError(f"only {int(keep.sum())} LiDAR points above {self.cfg.min_height_m} m "
+                                    f"at t={frame.stamp:.3f}")
+            pts, ts = pts[keep], ts[keep]
+        self._kiss.register_frame(np.ascontiguousarray(pts, dtype=np.float64), np.ascontiguousarray(ts))
         T = np.array(self._kiss.last_pose, dtype=np.float64)
         if self.poses:
             jump = float(np.linalg.norm(T[:3, 3] - self.poses[-1][:3, 3]))

@@ -11,6 +11,7 @@ import argparse
 import sys
 
 from ltr2_cmr.frames import FrameError
+from ltr2_ros.cli_repeat import add_repeat_parser
 from ltr2_ros.cli_route import add_route_parsers
 from ltr2_ros.cli_tools import ToolError, add_bench_parser, add_viz_parser
 from ltr2_ros.cli_train import add_train_parser
@@ -27,6 +28,7 @@ Subcommands:
   teach           build a route database from a teach bag (odometry, node selection, teach graph)
   route info      nodes, length, storage and selection of a route
   route export    the teach graph as g2o, the route as a PNG
+  repeat          closed-loop radar-only repeat of a route on the simulator
   viz frame       the paper's preprocessing figure for one LiDAR frame of a bag
   demo            the main job on the simulated campus, with a report under runs/
 """
@@ -40,6 +42,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_bench_parser(sub)
     add_train_parser(sub)
     add_route_parsers(sub)
+    add_repeat_parser(sub)
     add_viz_parser(sub)
     add_demo_parser(sub)
     return parser

@@ -51,6 +51,43 @@ def add_bench_parser(sub: argparse._SubParsersAction) -> None:
     ol.add_argument("--quiet", action="store_true")
     ol.set_defaults(func=cmd_bench_openloop)
 
+    nd = bench_sub.add_parser(
+        "nodes", help="node selection: adaptive (Alg. 1) vs fixed thresholds, storage and accuracy",
+        description="Record (or reuse) a teach and a repeat bag (lz4), build one route per selection (adaptive "
+                    "and 0.5 m/5 deg ... 8 m/60 deg), register every k-th repeat radar frame with the CMR to the "
+                    "node the switch rule targets, and report nodes, storage_mb, ate_m, yae_deg, ewa_ate, "
+                    "ewa_yae per selection. Writes DIR/results.json and DIR/storage.png.")
+    nd.add_argument("--scenario", default="campus-long")
+    nd.add_argument("--seed", type=int, default=100)
+    nd.add_argument("--length", type=float, default=600.0)
+    nd.add_argument("--odometry", default=None, help="teach odometry source (default: config teach.odometry)")
+    nd.add_argument("--selections", default=None, help="comma-separated list separated by ';' (default: all)")
+    nd.add_argument("--stride", type=int, default=10)
+    nd.add_argument("--checkpoint", default=None)
+    nd.add_argument("--bag-dir", type=Path, default=None)
+    nd.add_argument("--out", type=Path, required=True)
+    nd.add_argument("--quiet", action="store_true")
+    nd.set_defaults(func=cmd_bench_nodes)
+
+
+def cmd_bench_nodes(args: argparse.Namespace) -> int:
+    from ltr2_ros.bench_nodes import NodeBenchConfig, run_node_benchmark
+    from ltr2_ros.teach import TeachError, parse_selection
+
+    cfg = NodeBenchConfig(scenario=args.scenario, seed=args.seed, length_m=args.length, odometry=args.odometry,
+                          stride=args.stride, checkpoint=args.checkpoint,
+                          bag_dir=str(args.bag_dir) if args.bag_dir else None)
+    if args.selections:
+        cfg.selections = [s.strip() for s in args.selections.split(";") if s.strip()]
+    try:
+        for s in cfg.selections:
+            parse_selection(s)
+        res = run_node_benchmark(cfg, args.out, progress=not args.quiet)
+    except TeachError as exc:
+        raise ToolError(str(exc)) from exc
+    print(f"wrote {args.out / 'results.json'} and storage.png ({len(res['methods'])} selections)")
+    return 0
+
 
 def cmd_bench_openloop(args: argparse.Namespace) -> int:
     from ltr2_cmr.registration import ALL_METHODS

@@ -28,7 +28,8 @@ class Simulator:
     """A deterministic simulated Scout 2.0 with a Helios-32 and an Oculii Eagle."""
 
     def __init__(self, scenario: str, seed: int = 0, length_m: float | None = None, phase: str = "teach",
-                 driver: str = "pilot", config: SimConfig | None = None, pilot_seed: int | None = None):
+                 driver: str = "pilot", config: SimConfig | None = None, pilot_seed: int | None = None,
+                 render_lidar: bool = True):
         if driver not in DRIVERS:
             raise ValueError(f"driver must be one of {DRIVERS}, got '{driver}'")
         self.cfg = config or load_sim_config()
@@ -37,6 +38,8 @@ class Simulator:
         self.path = self.world.path
         self.driver = driver
         self.phase = phase
+        #: False skips the LiDAR's ray casting (a radar-only repeat needs none; it is most of the cost)
+        self.render_lidar = render_lidar
         base_cfg = self.cfg.base
         self.extrinsics = Extrinsics(
             T_base_lidar=base_cfg.extrinsics.lidar.matrix(),
@@ -136,7 +139,7 @@ class Simulator:
         while self._radar_index / self.cfg.radar.rate_hz <= t + 1e-9:
             out.append(self._render_radar(self._radar_index / self.cfg.radar.rate_hz))
             self._radar_index += 1
-        if self._tick % self._lidar_period_ticks == 0:
+        if self.render_lidar and self._tick % self._lidar_period_ticks == 0:
             out.append(self._render_lidar(t))
         return out
 

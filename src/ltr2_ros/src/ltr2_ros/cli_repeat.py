@@ -1,0 +1,63 @@
+"""``ltr2 repeat``: closed-loop radar-only repeat of a route on the simulator."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from ltr2_ros.cli_tools import ToolError
+
+DESCRIPTION = """Repeat a taught route closed loop on the simulator, radar only (or a baseline).
+
+  ltr2 repeat --route ROUTE.db [--scenario S --seed N --length M] [--method cmr] --out DIR
+
+The simulator runs the scenario's repeat world (parked cars moved, pedestrians, smoke,
+changed buildings) with our controller driving, in lockstep with the localization.
+Scenario, seed and length default to the route's teach bag. Methods: cmr,
+cmr-no-intensity, icp, gicp, ndt, gicp_sg, vgicp, adpgicp (cross-modal, radar to LiDAR
+nodes), lidar-gicp (LiDAR-teach LiDAR-repeat), radar-gicp, radar-ndt (radar-teach
+radar-repeat). Writes DIR/results.json, DIR/frames.jsonl and DIR/repeat.png."""
+
+
+def _set(text: str) -> tuple[str, object]:
+    import yaml
+
+    if "=" not in text:
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
+    key, value = text.split("=", 1)
+    return key.strip(), yaml.safe_load(value) if value.strip() else None
+
+
+def add_repeat_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("repeat", help="closed-loop repeat of a route on the simulator", description=DESCRIPTION,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--route", type=Path, required=True)
+    p.add_argument("--scenario", default=None)
+    p.add_argument("--seed", type=int, default=None)
+    p.add_argument("--length", type=float, default=None)
+    p.add_argument("--method", default="cmr")
+    p.add_argument("--checkpoint", default=None)
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--set", dest="overrides", type=_set, action="append", default=[], metavar="repeat.KEY=VALUE",
+                   help="override a repeat setting, e.g. --set tracking.speed_mps=1.0")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_repeat)
+
+
+def cmd_repeat(args: argparse.Namespace) -> int:
+    from ltr2_gtsam.route_db import RouteError
+    from ltr2_ros.closed_loop import ClosedLoopConfig, ClosedLoopError, run_closed_loop
+    from ltr2_ros.repeat import RepeatError
+
+    cfg = ClosedLoopConfig(route=str(args.route), scenario=args.scenario, seed=args.seed, length_m=args.length,
+                           method=args.method, checkpoint=args.checkpoint, overrides=dict(args.overrides))
+    try:
+        res = run_closed_loop(cfg, args.out, progress=not args.quiet)
+    except (RouteError, RepeatError, ClosedLoopError) as exc:
+        raise ToolError(str(exc)) from exc
+    keys = ("success", "failure", "route_length_m", "max_run_distance_m", "ate_m", "ate_std_m", "yae_deg",
+            "yae_std_deg", "localization_error_m", "registration_hz", "latency_ms_median", "latency_ms_p95")
+    print(json.dumps({k: res[k] for k in keys}, indent=1))
+    print(f"wrote {args.out}/results.json, frames.jsonl, repeat.png")
+    return 0 if res["success"] else 3

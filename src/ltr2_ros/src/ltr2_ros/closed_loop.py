@@ -1,0 +1,315 @@
+"""Closed-loop repeat on the simulator (``ltr2 repeat``): our controller drives the robot.
+
+The simulator runs the scenario's *repeat* world state with the external driver, in
+lockstep with :class:`ltr2_ros.repeat.RepeatPipeline`: every sensor frame is processed
+before simulated time moves on, so a slow machine gives the same result as a fast one.
+Ground truth is used for the evaluation only.
+
+Methods (``--method``):
+- ``cmr``, ``cmr-no-intensity``: radar frames against the route's LiDAR nodes (the system).
+- ``icp``, ``gicp``, ``ndt``, ``gicp_sg``, ``vgicp``, ``adpgicp``: cross-modal classical
+  registration of the same radar frames to the same LiDAR nodes.
+- ``lidar-gicp``: LiDAR-teach LiDAR-repeat: the simulated LiDAR's sweeps (deskewed with the
+  wheel odometry's twist) registered to the LiDAR nodes with GICP, motion from wheel odometry.
+- ``radar-gicp``, ``radar-ndt``: radar-teach radar-repeat: each node holds the teach radar
+  frame nearest to it (read from the route's teach bag), registered radar to radar.
+
+Outputs under ``--out``: ``results.json`` (the issue's fields, the config, the git
+revision), ``frames.jsonl`` (per-frame log), ``repeat.png`` (the repeat path coloured by
+its error over the teach path, like the paper's Fig. 1b).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ltr2_cmr.frames import LidarFrame, RadarFrame
+from ltr2_gtsam.se3 import invert
+
+LIDAR_METHODS = {"lidar-gicp": "gicp"}
+RADAR_TEACH_METHODS = {"radar-gicp": "gicp", "radar-ndt": "ndt"}
+
+
+class ClosedLoopError(RuntimeError):
+    """The closed-loop run cannot start (route and scenario disagree, no teach bag...)."""
+
+
+@dataclass
+class ClosedLoopConfig:
+    route: str
+    scenario: str | None = None  #: default: the route's teach bag metadata
+    seed: int | None = None
+    length_m: float | None = None
+    method: str = "cmr"
+    checkpoint: str | None = None
+    max_deviation_m: float = 1.0  #: farther from the teach path: a collision (the sim has no contact physics)
+    max_stop_s: float = 15.0  #: stopped (lost, stale) longer than this: failure
+    timeout_factor: float = 3.0  #: give up after this multiple of the route's length / speed
+    overrides: dict[str, Any] = field(default_factory=dict)  #: repeat.* config overrides
+
+
+def _meta_of_bag(bag: Path) -> dict:
+    meta = bag.with_name(bag.name + ".meta.json")
+    return json.loads(meta.read_text()) if meta.exists() else {}
+
+
+def teach_ground_truth(route_path: Path, source_bag: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Teach ground-truth base poses (world) for the evaluation; cached beside the route."""
+    cache = route_path.with_name(route_path.name + ".teach_gt.npz")
+    if cache.exists():
+        d = np.load(cache)
+        return d["stamps"], d["T_world_base"]
+    if not source_bag.exists():
+        raise ClosedLoopError(f"the evaluation needs the teach ground truth: {source_bag} is missing "
+                              f"and there is no {cache.name}")
+    from ltr2_cmr import bagio
+
+    t, T, _ = bagio.read_odometry(source_bag, "/ground_truth/odom")
+    np.savez_compressed(cache, stamps=t, T_world_base=T)
+    return t, T
+
+
+def _lidar_frame_from_scan(scan: Any, v: float, w: float, T_base_lidar: np.ndarray) -> LidarFrame:
+    """A sim sweep as a LiDAR frame deskewed to its stamp with the wheel twist (v, w)."""
+    from ltr2_cmr.doppler import frame_motion
+
+    pts = scan.points.reshape(-1, 3).astype(np.float64)
+    times = np.repeat(scan.column_times, scan.points.shape[1])
+    ok = np.all(np.isfinite(pts), axis=1)
+    pts, times = pts[ok], times[ok]
+    # base twist -> LiDAR twist; pose of the LiDAR at time t_i in the frame at the stamp
+    R = T_base_lidar[:3, :3]
+    lever = T_base_lidar[:3, 3]
+    v_l = R.T @ (np.array([v, 0.0, 0.0]) + np.cross([0.0, 0.0, w], lever))
+    w_l = R.T @ np.array([0.0, 0.0, w])
+    out = np.empty_like(pts)
+    bins = np.linspace(times.min(), times.max() + 1e-9, 33)
+    idx = np.clip(np.digitize(times, bins) - 1, 0, 31)
+    for b in range(32):
+        sel = idx == b
+        if not sel.any():
+            continue
+        dt = float(0.5 * (bins[b] + bins[b + 1]) - scan.stamp)  # <= 0: fired before the stamp
+        # pose at t_i in the frame at the stamp: exp(twist * dt) = exp(-twist * |dt|)
+        T = frame_motion(-v_l, 1.0 / abs(dt), angular_velocity=-w_l) if dt < 0 else np.eye(4)
+        out[sel] = pts[sel] @ T[:3, :3].T + T[:3, 3]
+    return LidarFrame(stamp=float(scan.stamp), points=out, intensity=scan.intensity.reshape(-1)[ok].astype(float))
+
+
+def _radar_node_frames(route: Any, source_bag: Path, T_lr: np.ndarray) -> dict[int, LidarFrame]:
+    """Radar-teach baselines: the teach radar frame nearest each node, in the node's LiDAR frame."""
+    from ltr2_cmr import bagio
+    from ltr2_sim.config import load_sim_config
+
+    if not source_bag.exists():
+        raise ClosedLoopError(f"radar-teach baselines read the teach radar frames from {source_bag}: missing")
+    sensors = load_sim_config()
+    topic = route.metadata.get("sensors", {}).get("radar_topic", sensors.radar.topic)
+    stamps = bagio.topic_stamps(source_bag, topic, source="header")
+    odo_t, odo_T = route.odometry()
+    out = {}
+    with bagio.Bag(source_bag) as bag:
+        for n, t_node in enumerate(route.stamps):
+            j = int(np.argmin(np.abs(stamps - t_node)))
+            radar = bagio.radar_at(bag, sensors.radar, j, "pcl", topic=topic)
+            tj = float(np.clip(stamps[j], odo_t[0], odo_t[-1]))
+            T_ln_lj = invert(route.poses[n]) @ bagio.interpolate_pose(odo_t, odo_T, tj)
+            T = T_ln_lj @ T_lr
+            pts = radar.points @ T[:3, :3].T + T[:3, 3]
+            out[n] = LidarFrame(stamp=float(t_node), points=pts, intensity=np.zeros(len(pts)))
+    return out
+
+
+def run_closed_loop(cfg: ClosedLoopConfig, out: Path, progress: bool = True) -> dict:
+    """One closed-loop repeat; writes results.json, frames.jsonl, repeat.png under ``out``."""
+    from scipy.spatial import cKDTree
+    from tqdm import tqdm
+
+    from ltr2_cmr.doppler import load_doppler_config
+    from ltr2_cmr.registration import build_registration, load_registration_config
+    from ltr2_gtsam.route_db import Route
+    from ltr2_ros.repeat import RepeatPipeline, check_route_sensors, load_repeat_config
+    from ltr2_sim.record import git_revision
+    from ltr2_sim.simulator import Simulator
+    from ltr2_sim.types import LidarScan, OdomSample, RadarScan
+
+    out.mkdir(parents=True, exist_ok=True)
+    route_path = Path(cfg.route)
+    route = Route.open(route_path, require_complete=True)
+    source_bag = Path(route.metadata.get("source_bag", ""))
+    meta = _meta_of_bag(source_bag) if source_bag.name else {}
+    scenario = cfg.scenario or meta.get("scenario")
+    seed = cfg.seed if cfg.seed is not None else meta.get("seed")
+    length = cfg.length_m if cfg.length_m is not None else meta.get("length_m")
+    if scenario is None or seed is None:
+        raise ClosedLoopError("give --scenario and --seed (the route's teach bag metadata has none)")
+    if meta and (meta.get("scenario"), meta.get("seed")) != (scenario, seed):
+        raise ClosedLoopError(f"route was taught on {meta.get('scenario')} seed {meta.get('seed')}, "
+                              f"not {scenario} seed {seed}")
+    rcfg = load_repeat_config(None, dict(cfg.overrides))
+    mode = "lidar" if cfg.method in LIDAR_METHODS else "radar-teach" if cfg.method in RADAR_TEACH_METHODS else "radar"
+    reg_name = LIDAR_METHODS.get(cfg.method) or RADAR_TEACH_METHODS.get(cfg.method) or cfg.method
+    method = build_registration(reg_name, load_registration_config(), checkpoint=cfg.checkpoint or rcfg.checkpoint)
+
+    sim = Simulator(scenario, int(seed), length, "repeat", driver="external", render_lidar=(mode == "lidar"))
+    T_bl, T_br = sim.extrinsics.T_base_lidar, sim.extrinsics.T_base_radar
+    check_route_sensors(route, T_bl, T_br)
+    node_frames = _radar_node_frames(route, source_bag, invert(T_bl) @ T_br) if mode == "radar-teach" else None
+    pipeline = RepeatPipeline(route, rcfg, method, T_bl, T_br, load_doppler_config(), node_frames=node_frames,
+                              T_base_sensor=T_bl if mode == "lidar" else None)
+    gt_t, gt_T = teach_ground_truth(route_path, source_bag)
+    teach_xy = gt_T[:, :2, 3]
+    teach_yaw = np.arctan2(gt_T[:, 1, 0], gt_T[:, 0, 0])
+    tree = cKDTree(teach_xy)
+    teach_len = float(np.linalg.norm(np.diff(teach_xy, axis=0), axis=1).sum())
+    timeout = cfg.timeout_factor * teach_len / max(rcfg.tracking.speed_mps, 0.1) + 60.0
+
+    rows, ate, yae, xy_rep, loc_err = [], [], [], [], []
+    odom_prev: Any = None
+    odom_last: Any = None
+    wheel_twist = (0.0, 0.0)
+    stopped_since: float | None = None
+    failure = ""
+    distance = 0.0
+    last_xy = sim.T_world_base[:2, 3].copy()
+    t_wall = time.perf_counter()
+    bar = tqdm(total=round(teach_len), desc=f"repeat {scenario} {cfg.method}", unit="m", disable=not progress,
+               leave=False)
+    dt = sim.cfg.physics_dt_s
+    frames = 0
+    while True:
+        events = sim.advance(dt)
+        for ev in events:
+            if isinstance(ev, OdomSample):
+                odom_last = ev
+                wheel_twist = (float(ev.linear[0]), float(ev.angular[2]))
+                continue
+            if mode == "lidar" and isinstance(ev, LidarScan):
+                frame_l = _lidar_frame_from_scan(ev, *wheel_twist, T_bl)
+                frame = RadarFrame(stamp=frame_l.stamp, points=frame_l.points, doppler=np.zeros(len(frame_l)),
+                                   power_db=np.zeros(len(frame_l)), frame_id="rslidar")
+                motion = None
+                if odom_prev is not None and odom_last is not None:
+                    D_b = invert(odom_prev.T_odom_base) @ odom_last.T_odom_base
+                    motion = (invert(T_bl) @ D_b @ T_bl, np.diag([1e-4, 1e-4, 4e-4, 1e-4, 1e-4, 1e-4]))
+                odom_prev = odom_last
+                res = pipeline.process(frame, motion if motion is not None else (np.eye(4), np.eye(6)))
+            elif mode != "lidar" and isinstance(ev, RadarScan):
+                frame = RadarFrame(stamp=float(ev.stamp), points=ev.xyz.astype(np.float64),
+                                   doppler=ev.doppler.astype(np.float64), power_db=ev.power_db.astype(np.float64))
+                res = pipeline.process(frame)
+            else:
+                continue
+            frames += 1
+            cmd = res.command
+            if cmd is not None:
+                sim.set_command(cmd.v, cmd.omega)
+            T_gt = sim.T_world_base
+            d, k = tree.query(T_gt[:2, 3])
+            yaw = math.atan2(T_gt[1, 0], T_gt[0, 0])
+            e_yaw = abs(math.degrees((yaw - teach_yaw[k] + math.pi) % (2 * math.pi) - math.pi))
+            row = res.log_row()
+            row.update({"sim_time": round(sim.time, 3), "gt_xy": [round(float(T_gt[0, 3]), 3),
+                                                                   round(float(T_gt[1, 3]), 3)],
+                        "ate_m": round(float(d), 4), "yae_deg": round(e_yaw, 3)})
+            if res.T_route_radar is not None and pipeline.initialized:
+                n = res.target_node
+                t_node = float(route.stamps[n])
+                from ltr2_cmr import bagio
+
+                T_w_bn = bagio.interpolate_pose(gt_t, gt_T, float(np.clip(t_node, gt_t[0], gt_t[-1])))
+                T_w_ln = T_w_bn @ T_bl
+                T_est = T_w_ln @ invert(route.poses[n]) @ res.T_route_radar
+                T_true = T_gt @ (T_bl if mode == "lidar" else T_br)
+                row["loc_err_m"] = round(float(np.linalg.norm(T_est[:2, 3] - T_true[:2, 3])), 4)
+                loc_err.append(row["loc_err_m"])
+            rows.append(row)
+            if pipeline.initialized:
+                ate.append(float(d))
+                yae.append(e_yaw)
+                xy_rep.append(T_gt[:2, 3].copy())
+            if d > cfg.max_deviation_m and pipeline.initialized:
+                failure = f"left the teach path by {d:.2f} m at {distance:.1f} m (collision risk)"
+            moving = cmd is not None and (abs(cmd.v) > 1e-3 or abs(cmd.omega) > 1e-3)
+            if not moving and not pipeline.finished:
+                stopped_since = sim.time if stopped_since is None else stopped_since
+                if sim.time - stopped_since > cfg.max_stop_s:
+                    failure = f"stopped for {cfg.max_stop_s:.0f} s ({res.status.reason or res.status.state})"
+            else:
+                stopped_since = None
+        xy = sim.T_world_base[:2, 3]
+        step = float(np.linalg.norm(xy - last_xy))
+        distance += step
+        last_xy = xy.copy()
+        bar.update(step)
+        if failure or (pipeline.finished and abs(sim.base.state.v_wheel) < 1e-3) or sim.time > timeout:
+            break
+    bar.close()
+    wall = time.perf_counter() - t_wall
+    if not failure and not pipeline.finished:
+        failure = f"timeout after {sim.time:.0f} s"
+    lat = np.asarray(pipeline.latencies_ms)
+    reg_ms = np.asarray([r["times_ms"].get("registration", np.nan) for r in rows], float)
+    end_gap = float(np.linalg.norm(sim.T_world_base[:2, 3] - teach_xy[-1]))
+    result = {
+        "benchmark": "closed_loop_repeat",
+        "scenario": scenario, "seed": int(seed), "length_m": length, "method": cfg.method, "mode": mode,
+        "route": str(route_path), "route_nodes": len(route.node_ids),
+        "success": not failure, "failure": failure,
+        "route_length_m": round(teach_len, 2),
+        "max_run_distance_m": round(distance, 2),
+        "end_distance_m": round(end_gap, 3),
+        "ate_m": _stat(ate, np.mean), "ate_std_m": _stat(ate, np.std),
+        "yae_deg": _stat(yae, np.mean), "yae_std_deg": _stat(yae, np.std),
+        "ate_max_m": _stat(ate, np.max),
+        "localization_error_m": _stat(loc_err, np.mean),
+        "registration_hz": round(1e3 / float(np.nanmean(reg_ms)), 2) if np.isfinite(reg_ms).any() else None,
+        "registration_accept_rate": round(float(np.mean([r["registration_ok"] for r in rows])), 4) if rows else None,
+        "latency_ms_median": _stat(lat, np.median), "latency_ms_p95": _stat(lat, lambda a: np.percentile(a, 95)),
+        "frames": frames, "sim_seconds": round(sim.time, 2), "wall_seconds": round(wall, 1),
+        "states": {s: sum(1 for r in rows if r["state"] == s) for s in sorted({r["state"] for r in rows})},
+        "config": json.loads(rcfg.model_dump_json()), "closed_loop": cfg.__dict__, "git_revision": git_revision(),
+    }
+    (out / "results.json").write_text(json.dumps(result, indent=2, default=str))
+    with open(out / "frames.jsonl", "w") as f:
+        for r in rows:
+            f.write(json.dumps(r) + "\n")
+    plot_repeat(out / "repeat.png", teach_xy, np.asarray(xy_rep).reshape(-1, 2), np.asarray(ate),
+                f"{scenario} seed {seed}, {cfg.method}: {'success' if not failure else failure[:60]}, "
+                f"ATE {result['ate_m']} m, YAE {result['yae_deg']} deg")
+    route.close()
+    return result
+
+
+def _stat(values: Any, fn: Any) -> float | None:
+    a = np.asarray(values, float)
+    a = a[np.isfinite(a)]
+    return round(float(fn(a)), 4) if a.size else None
+
+
+def plot_repeat(path: Path, teach_xy: np.ndarray, repeat_xy: np.ndarray, err: np.ndarray, title: str) -> None:
+    """The repeat path coloured by its distance to the teach path (paper Fig. 1b)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 6))
+    ax.plot(teach_xy[:, 0], teach_xy[:, 1], "-", color="0.6", lw=3, label="teach path")
+    if len(repeat_xy):
+        sc = ax.scatter(repeat_xy[:, 0], repeat_xy[:, 1], c=err, s=4, cmap="turbo", vmin=0,
+                        vmax=max(0.3, float(np.percentile(err, 99))), label="repeat (colour: ATE)")
+        plt.colorbar(sc, ax=ax, label="distance to teach path (m)")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_title(title, fontsize=9)
+    ax.legend(loc="best", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

@@ -1,0 +1,496 @@
+"""The repeat pipeline: one radar frame in, a localized pose and a velocity command out.
+
+Paper Sec. III-D, DESIGN.md section 5 "Repeat". :class:`RepeatPipeline` is shared by the
+repeat node, the closed-loop simulator runner (``ltr2 repeat``) and the tests:
+
+1. Input checks (empty / NaN clouds, time jumps, stale sensors) -> a health status.
+2. Doppler ego-velocity (``ltr2_cmr.doppler``) -> the motion ``T_r(m-1)_rm`` between frames,
+   with the yaw rate from the radar's lateral velocity at its mount offset.
+3. Place recognition on the first frame (and on relocalization requests): the frame is
+   registered against every teach node from the "robot at the node" prior; the node with
+   the smallest resulting offset among the successful registrations wins.
+4. The prior of the paper's eq. 12 (same node) or eq. 9 (after a switch), the registration
+   against the cached node target, and the repeat graph (GTSAM fixed-lag smoother) fusing
+   registrations (robust priors) with the Doppler motion (between factors).
+5. The target-node switch: the paper's δ rule, measured between the base poses (the sensors'
+   mount offset removed: the radar sits 0.32 m below and 0.27 m ahead of the LiDAR, so the
+   raw ``‖t(T_ln_rm)‖`` never drops below δ = 0.12 m), plus the behind-the-robot rule.
+6. Health (``ltr2_ros.health``) and pure pursuit (``ltr2_ros.tracking``) -> the command; the
+   robot stops when lost, stale, at the route's end or on a fault.
+
+No rospy here: numpy in, numpy out.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import OrderedDict
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from ltr2_cmr.doppler import DopplerConfig
+from ltr2_cmr.frames import LidarFrame, RadarFrame
+from ltr2_gtsam.repeat_graph import RepeatGraph, RepeatGraphConfig
+from ltr2_gtsam.se3 import invert
+from ltr2_ros.health import HealthConfig, HealthMonitor, HealthState, HealthStatus
+from ltr2_ros.tracking import Command, PurePursuit, TeachPath, TrackingConfig
+
+__all__ = ["RepeatConfig", "RepeatError", "RepeatPipeline", "FrameResult", "prior_same_node", "prior_after_switch",
+           "load_repeat_config", "RouteTargets"]
+
+
+class RepeatError(RuntimeError):
+    """The repeat cannot start (route of another sensor setup, missing checkpoint...)."""
+
+
+class PlaceRecognitionConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    node_stride: int = 1  #: test every k-th node (1: all, as the paper)
+    local_window: int = 10  #: relocalization tries nodes within this many of the last target first
+    min_score: float = 0.3  #: a candidate needs at least this registration score
+    max_offset_m: float = 3.0  #: and to land within this distance of the node
+
+
+class RepeatConfig(BaseModel):
+    """``repeat`` section of config/ltr2.yaml."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    method: str = "cmr"  #: registration method (cmr, cmr-no-intensity, icp, gicp, ndt, adpgicp, ...)
+    checkpoint: str | None = None  #: CMR checkpoint (default models/cmr_small.pt)
+    switch_delta_m: float = 0.12  #: δ (paper Tab. param), between base poses
+    switch_when_behind: bool = True  #: also switch once the node lies behind the robot
+    radar_rate_hz: float = 14.0  #: nominal; the motion uses the measured frame interval
+    min_radar_points: int = 20  #: fewer finite points: no registration, no Doppler
+    max_frame_gap_s: float = 0.5  #: a longer gap: the motion prior is not trusted (loose between)
+    max_correction_m: float = 0.6  #: a registration farther than this from the motion prediction is rejected
+    max_correction_deg: float = 8.0
+    target_cache_nodes: int = 12  #: prepared node targets kept (LRU); CMR features are ~MB each
+    prefetch_nodes: int = 2  #: prepare the next nodes ahead of the switch
+    place_recognition: PlaceRecognitionConfig = Field(default_factory=PlaceRecognitionConfig)
+    graph: RepeatGraphConfig = Field(default_factory=RepeatGraphConfig)
+    health: HealthConfig = Field(default_factory=HealthConfig)
+    tracking: TrackingConfig = Field(default_factory=TrackingConfig)
+
+
+def load_repeat_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> RepeatConfig:
+    from ltr2_sim.config import apply_overrides, read_section
+
+    data = read_section(path, "repeat")
+    apply_overrides(data, overrides, prefix="repeat")
+    return RepeatConfig(**data)
+
+
+# ----------------------------------------------------------------------------- priors
+
+
+def prior_same_node(T_ln_rm: np.ndarray, T_rm_rnext: np.ndarray) -> np.ndarray:
+    """Paper eq. 12: ``T'_ln_r(m+1) = T_ln_rm D⁻¹`` with ``D⁻¹ = T_rm_r(m+1)`` (the frame motion)."""
+    return T_ln_rm @ T_rm_rnext
+
+
+def prior_after_switch(T_ln_lnext: np.ndarray, T_ln_rm: np.ndarray, T_rm_rnext: np.ndarray) -> np.ndarray:
+    """Paper eq. 9: ``T'_l(n+1)_r(m+1) = T_l(n+1)_ln T_ln_rm D⁻¹``; ``T_ln_lnext`` is the teach edge."""
+    return invert(T_ln_lnext) @ T_ln_rm @ T_rm_rnext
+
+
+# ----------------------------------------------------------------------------- route targets
+
+
+class RouteTargets:
+    """Teach nodes of a route and their prepared registration targets (LRU cache).
+
+    ``target(n)`` decodes node n's compact scan and runs ``method.prepare_target`` (for the
+    CMR: the LiDAR branch of the network), once per node while it stays in the cache.
+    """
+
+    def __init__(self, route: Any, method: Any, cache_nodes: int = 12,
+                 node_frames: dict[int, LidarFrame] | None = None) -> None:
+        self.route = route
+        self.method = method
+        self.T_route_l = np.asarray(route.poses)
+        self.node_ids = np.asarray(route.node_ids)
+        self.edges = np.einsum("nij,njk->nik", np.linalg.inv(self.T_route_l[:-1]), self.T_route_l[1:])
+        self.cache_nodes = max(int(cache_nodes), 2)
+        self._cache: OrderedDict[int, Any] = OrderedDict()
+        self._node_frames = node_frames  #: override (radar-teach baselines): frames by node index
+        self.prepare_ms: list[float] = []
+
+    def __len__(self) -> int:
+        return int(self.T_route_l.shape[0])
+
+    def frame(self, n: int) -> LidarFrame:
+        from ltr2_ros.teach import scan_to_frame
+
+        if self._node_frames is not None:
+            return self._node_frames[n]
+        scan = self.route.scan(int(self.node_ids[n]))
+        if scan is None:
+            raise RepeatError(f"route node {n} has no stored scan")
+        return scan_to_frame(scan, float(self.route.stamps[n]))
+
+    def target(self, n: int) -> Any:
+        n = int(n)
+        if n in self._cache:
+            self._cache.move_to_end(n)
+            return self._cache[n]
+        t0 = time.perf_counter()
+        tgt = self.method.prepare_target(self.frame(n))
+        self.prepare_ms.append((time.perf_counter() - t0) * 1e3)
+        self._cache[n] = tgt
+        while len(self._cache) > self.cache_nodes:
+            self._cache.popitem(last=False)
+        return tgt
+
+
+# ----------------------------------------------------------------------------- results
+
+
+@dataclass
+class FrameResult:
+    """What one radar frame produced (one row of the per-frame log)."""
+
+    stamp: float
+    frame_index: int
+    status: HealthStatus
+    command: Command | None
+    T_route_base: np.ndarray | None  #: None before the first localization
+    T_route_radar: np.ndarray | None
+    target_node: int
+    switched: bool = False
+    registration_ok: bool = False
+    registration_score: float = float("nan")
+    correction_m: float = float("nan")
+    correction_deg: float = float("nan")
+    chi2: float = float("nan")
+    doppler_status: str = ""
+    speed_mps: float = float("nan")
+    relocalized: bool = False
+    message: str = ""
+    times_ms: dict[str, float] = field(default_factory=dict)
+
+    def log_row(self) -> dict[str, Any]:
+        row = {"stamp": round(self.stamp, 4), "frame": self.frame_index, "state": str(self.status.state),
+               "reason": self.status.reason, "target_node": self.target_node, "switched": self.switched,
+               "registration_ok": self.registration_ok, "score": _r(self.registration_score),
+               "correction_m": _r(self.correction_m), "correction_deg": _r(self.correction_deg),
+               "chi2": _r(self.chi2), "doppler": self.doppler_status, "speed_mps": _r(self.speed_mps),
+               "relocalized": self.relocalized, "message": self.message,
+               "times_ms": {k: round(v, 2) for k, v in self.times_ms.items()}}
+        if self.T_route_base is not None:
+            T = self.T_route_base
+            row["pose"] = [round(float(T[0, 3]), 4), round(float(T[1, 3]), 4), round(float(T[2, 3]), 4),
+                           round(math.atan2(T[1, 0], T[0, 0]), 5)]
+        if self.command is not None:
+            row["cmd"] = [round(self.command.v, 4), round(self.command.omega, 4)]
+        return row
+
+
+def _r(x: float, nd: int = 4) -> float | None:
+    return round(float(x), nd) if x is not None and math.isfinite(x) else None
+
+
+# ----------------------------------------------------------------------------- pipeline
+
+
+class RepeatPipeline:
+    """Localize each radar frame against the route and command the base (see module doc)."""
+
+    def __init__(self, route: Any, cfg: RepeatConfig, method: Any, T_base_lidar: np.ndarray,
+                 T_base_radar: np.ndarray, doppler_cfg: DopplerConfig | None = None,
+                 node_frames: dict[int, LidarFrame] | None = None, T_base_sensor: np.ndarray | None = None) -> None:
+        self.cfg = cfg
+        self.route = route
+        self.method = method
+        self.T_bl = np.asarray(T_base_lidar, float)
+        self.T_br = np.asarray(T_base_radar, float)
+        #: the repeat sensor (the radar; the LiDAR for the LiDAR-repeat baseline)
+        self.T_bs = self.T_br if T_base_sensor is None else np.asarray(T_base_sensor, float)
+        self.doppler_cfg = doppler_cfg or DopplerConfig()
+        self.targets = RouteTargets(route, method, cfg.target_cache_nodes, node_frames)
+        if len(self.targets) < 2:
+            raise RepeatError(f"the route has {len(self.targets)} node(s); a repeat needs at least 2")
+        T_route_base_nodes = self.targets.T_route_l @ invert(self.T_bl)
+        try:
+            _, odo = route.odometry()
+            dense = odo @ invert(self.T_bl) if len(odo) > 1 else None
+        except Exception:  # noqa: BLE001 - an old route without odometry: nodes only
+            dense = None
+        self.path = TeachPath.from_poses(T_route_base_nodes, dense)
+        self.controller = PurePursuit(self.path, cfg.tracking)
+        self.health = HealthMonitor(cfg.health)
+        self.graph = RepeatGraph(cfg.graph)
+        self.target = 0
+        self.m = -1
+        self.initialized = False
+        self.last_stamp: float | None = None
+        self.last_T_route_s: np.ndarray | None = None
+        self.last_T_ln_s: np.ndarray | None = None
+        self.last_motion: np.ndarray | None = None
+        self.switched_last = False
+        self.dead_reckoning_m = 0.0
+        self.finished = False
+        self.latencies_ms: list[float] = []
+
+    # -- helpers -------------------------------------------------------------------------
+
+    def _base_offset(self, T_ln_s: np.ndarray) -> np.ndarray:
+        """Repeat base pose in the teach base frame at the node: ``T_bn_bm``."""
+        return self.T_bl @ T_ln_s @ invert(self.T_bs)
+
+    def _motion(self, frame: RadarFrame, dt: float | None) -> tuple[np.ndarray | None, np.ndarray | None, Any]:
+        """Frame motion ``T_s(m-1)_sm`` and its covariance (GTSAM order) from the Doppler."""
+        from ltr2_cmr.doppler import base_twist_from_radar_velocity, estimate_ego_velocity, frame_motion
+
+        ego = estimate_ego_velocity(frame, self.doppler_cfg)
+        if not ego.valid or dt is None or dt <= 0 or dt > self.cfg.max_frame_gap_s:
+            return None, None, ego
+        tw = base_twist_from_radar_velocity(ego.velocity, self.T_br, ego.covariance)
+        wz = tw.yaw_rate if tw.yaw_rate is not None else 0.0
+        omega_r = self.T_br[:3, :3].T @ np.array([0.0, 0.0, wz])
+        D = frame_motion(ego.velocity, 1.0 / dt, angular_velocity=omega_r)
+        cov = np.zeros((6, 6))
+        cov[3:, 3:] = np.asarray(ego.covariance) * dt * dt
+        yaw_var = tw.yaw_rate_var if math.isfinite(tw.yaw_rate_var) else 0.05
+        cov[2, 2] = yaw_var * dt * dt
+        cov[0, 0] = cov[1, 1] = (0.002) ** 2  # roll/pitch over one frame (not observed by the Doppler)
+        return D, cov, ego
+
+    def _clean(self, frame: RadarFrame) -> RadarFrame:
+        pts = np.asarray(frame.points, float).reshape(-1, 3)
+        ok = np.all(np.isfinite(pts), axis=1) & np.isfinite(np.asarray(frame.doppler, float))
+        if ok.all():
+            return frame
+        return RadarFrame(stamp=frame.stamp, points=pts[ok], doppler=np.asarray(frame.doppler)[ok],
+                          power_db=np.asarray(frame.power_db)[ok], frame_id=frame.frame_id,
+                          power_kind=frame.power_kind)
+
+    # -- place recognition ------------------------------------------------------------------
+
+    def place_recognition(self, frame: RadarFrame, around: int | None = None) -> tuple[int, Any] | None:
+        """Register the frame against the teach nodes; the best (node, result) or None."""
+        pr = self.cfg.place_recognition
+        K = len(self.targets)
+        if around is None:
+            candidates = list(range(0, K, max(pr.node_stride, 1)))
+        else:
+            candidates = list(range(max(0, around - pr.local_window), min(K, around + pr.local_window + 1)))
+        T_nominal = invert(self.T_bl) @ self.T_bs
+        best = None
+        for n in candidates:
+            res = self.method.register(self.targets.target(n), frame, T_nominal)
+            if not res.success or res.score < pr.min_score:
+                continue
+            off = float(np.linalg.norm(self._base_offset(res.T_l_r)[:2, 3]))
+            if off > pr.max_offset_m:
+                continue
+            key = (off, -res.score)
+            if best is None or key < best[0]:
+                best = (key, n, res)
+        if best is None:
+            return None
+        return best[1], best[2]
+
+    # -- one frame ---------------------------------------------------------------------------
+
+    def process(self, frame: RadarFrame, motion: tuple[np.ndarray, np.ndarray | None] | None = None) -> FrameResult:
+        """Localize one frame and command the base.
+
+        ``frame`` is a radar frame; for the LiDAR-repeat baseline a LiDAR cloud in the same
+        container, with ``motion = (T_s(m-1)_sm, cov)`` from wheel odometry instead of the
+        Doppler (which a LiDAR does not measure).
+        """
+        t_in = time.perf_counter()
+        times: dict[str, float] = {}
+        stamp = float(frame.stamp)
+        self.m += 1
+        m = self.m
+
+        def done(status: HealthStatus, command: Command | None, **kw: Any) -> FrameResult:
+            times["total"] = (time.perf_counter() - t_in) * 1e3
+            if command is not None:
+                self.latencies_ms.append(times["total"])
+            T_rs = self.last_T_route_s
+            return FrameResult(stamp, m, status, command, None if T_rs is None else T_rs @ invert(self.T_bs), T_rs,
+                               self.target, times_ms=times, **kw)
+
+        # time checks
+        if self.last_stamp is not None and stamp < self.last_stamp - self.cfg.health.max_time_jump_back_s:
+            status = self.health.update_frame(stamp, False, None)
+            return done(status, self.controller.stop("time jump backwards"),
+                        message=f"time jumped back {self.last_stamp - stamp:.3f} s")
+        dt = None if self.last_stamp is None else stamp - self.last_stamp
+        frame = self._clean(frame)
+        if len(frame) < self.cfg.min_radar_points:
+            self.last_stamp = stamp
+            status = self.health.update_frame(stamp, False, None,
+                                              distance_since_last_accept_m=self.dead_reckoning_m)
+            return done(status, self._command(status, dt), message=f"only {len(frame)} finite points")
+
+        t0 = time.perf_counter()
+        if motion is None:
+            D, D_cov, ego = self._motion(frame, dt)
+        else:
+            D, D_cov = motion
+            ego = _ExternalMotion(D, dt)
+        times["doppler"] = (time.perf_counter() - t0) * 1e3
+        self.last_stamp = stamp
+
+        # first frame / relocalization: place recognition
+        if not self.initialized or self.health.status().request_relocalization:
+            t0 = time.perf_counter()
+            found = self.place_recognition(frame, None if not self.initialized else self.target)
+            if found is None and self.initialized:
+                found = self.place_recognition(frame, None)
+            times["place_recognition"] = (time.perf_counter() - t0) * 1e3
+            if found is None:
+                self.health.relocalized(False, stamp)
+                status = self.health.update_frame(stamp, False, None,
+                                                  distance_since_last_accept_m=self.dead_reckoning_m)
+                return done(status, self.controller.stop("not localized"), message="place recognition failed",
+                            doppler_status=ego.status)
+            n, res = found
+            self.target = n
+            if not self.initialized:
+                self.controller.reset(self._path_hint(n))
+            T_route_s = self.targets.T_route_l[n] @ res.T_l_r
+            self.graph = RepeatGraph(self.cfg.graph)  # a fresh graph: the old estimates are not trusted
+            self.m = m = 0
+            self.graph.add_frame(0, stamp, None, None, (self.targets.T_route_l[n], res.T_l_r, None), T_route_s)
+            self.initialized = True
+            self.health.relocalized(True, stamp)
+            self.dead_reckoning_m = 0.0
+            self.last_T_route_s = T_route_s
+            self.last_T_ln_s = res.T_l_r
+            status = self.health.update_frame(stamp, True, res.score, 0.0, 0.0, None, 0.0)
+            self._switch()
+            return done(status, self._command(status, dt), relocalized=True, registration_ok=True,
+                        registration_score=res.score, doppler_status=ego.status, speed_mps=ego.speed)
+
+        # prior (eq. 12 / eq. 9 through the graph's last estimate) and registration
+        n = self.target
+        motion = D if D is not None else (self.last_motion if self.last_motion is not None else np.eye(4))
+        T_route_pred = self.last_T_route_s @ motion
+        prior = invert(self.targets.T_route_l[n]) @ T_route_pred
+        t0 = time.perf_counter()
+        target = self.targets.target(n)
+        times["prepare"] = (time.perf_counter() - t0) * 1e3
+        res = self.method.register(target, frame, prior)
+        times["registration"] = res.time_ms
+        corr = invert(prior) @ res.T_l_r
+        corr_m = float(np.linalg.norm(corr[:3, 3]))
+        corr_deg = float(np.degrees(np.arccos(np.clip((np.trace(corr[:3, :3]) - 1) / 2, -1, 1))))
+        accepted = bool(res.success and corr_m <= self.cfg.max_correction_m and corr_deg <= self.cfg.max_correction_deg)
+
+        t0 = time.perf_counter()
+        reg = (self.targets.T_route_l[n], res.T_l_r, None) if accepted else None
+        try:
+            T_route_s = self.graph.add_frame(m, stamp, D, D_cov, reg, T_route_pred)
+            chi2 = float(self.graph.registration_chi2(m)) if accepted else float("nan")
+            if accepted and self.graph.is_registration_outlier(m):
+                accepted = False
+        except Exception as exc:  # noqa: BLE001 - a singular system: restart the graph, keep driving safely
+            self.graph = RepeatGraph(self.cfg.graph)
+            self.graph.add_frame(m, stamp, None, None, reg, T_route_pred)
+            T_route_s, chi2 = T_route_pred, float("nan")
+            times["graph_error"] = 1.0
+            _ = exc
+        times["graph"] = (time.perf_counter() - t0) * 1e3
+        if D is not None:
+            self.last_motion = D
+        step = float(np.linalg.norm(motion[:3, 3]))
+        self.dead_reckoning_m = 0.0 if accepted else self.dead_reckoning_m + step
+        self.last_T_route_s = T_route_s
+        self.last_T_ln_s = invert(self.targets.T_route_l[n]) @ T_route_s
+        sigma = None
+        try:
+            cov = self.graph.covariance(m)
+            sigma = float(np.sqrt(max(cov[3, 3] + cov[4, 4], 0.0)))
+        except Exception:  # noqa: BLE001 - marginals are a health input, not essential
+            sigma = None
+        status = self.health.update_frame(stamp, accepted, res.score, corr_m, math.radians(corr_deg), sigma,
+                                          self.dead_reckoning_m)
+        switched = self._switch()
+        t0 = time.perf_counter()
+        cmd = self._command(status, dt)
+        times["control"] = (time.perf_counter() - t0) * 1e3
+        return done(status, cmd, switched=switched, registration_ok=accepted, registration_score=res.score,
+                    correction_m=corr_m, correction_deg=corr_deg, chi2=chi2, doppler_status=ego.status,
+                    speed_mps=ego.speed, message=res.message if not res.success else "")
+
+    def _path_hint(self, n: int) -> int:
+        s = self.path.node_s[min(n, len(self.path.node_s) - 1)] if self.path.node_s is not None else 0.0
+        return int(np.searchsorted(self.path.s, s))
+
+    def _switch(self) -> bool:
+        """Advance the target node by the δ rule and the behind rule; prefetch ahead."""
+        switched = False
+        K = len(self.targets)
+        while self.target < K - 1 and self.last_T_route_s is not None:
+            T_ln_s = invert(self.targets.T_route_l[self.target]) @ self.last_T_route_s
+            off = self._base_offset(T_ln_s)  # repeat base in the teach node's base frame
+            close = float(np.linalg.norm(off[:2, 3])) < self.cfg.switch_delta_m
+            behind = self.cfg.switch_when_behind and float(invert(off)[0, 3]) < 0.0  # node behind the robot
+            if not (close or behind):
+                break
+            self.target += 1
+            switched = True
+        self.switched_last = switched
+        for k in range(1, self.cfg.prefetch_nodes + 1):  # keep the next targets warm
+            if self.target + k < K and (self.target + k) not in self.targets._cache:
+                self.targets.target(self.target + k)
+                break
+        return switched
+
+    def _command(self, status: HealthStatus, dt: float | None) -> Command:
+        if self.finished:
+            return self.controller.stop("route end")
+        if not status.may_drive or self.last_T_route_s is None:
+            return self.controller.stop(status.reason or str(status.state))
+        T_route_base = self.last_T_route_s @ invert(self.T_bs)
+        cmd = self.controller.command(T_route_base, dt if dt and 0 < dt < 1.0 else 1.0 / self.cfg.radar_rate_hz)
+        if cmd.finished:
+            self.finished = True
+            self.health.stop("route end", self.last_stamp)
+        if status.state == HealthState.DEGRADED:
+            cmd.v *= status.speed_scale
+            cmd.omega *= status.speed_scale
+        return cmd
+
+    def check_stale(self, now: float) -> HealthStatus:
+        """Call from a timer: a stale radar stops the robot."""
+        return self.health.check_stale(now)
+
+
+@dataclass
+class _ExternalMotion:
+    """Stands in for the Doppler result when the motion comes from wheel odometry."""
+
+    D: np.ndarray
+    dt: float | None
+    status: str = "external"
+
+    @property
+    def speed(self) -> float:
+        return float(np.linalg.norm(self.D[:3, 3]) / self.dt) if self.dt else float("nan")
+
+
+def check_route_sensors(route: Any, T_base_lidar: np.ndarray, T_base_radar: np.ndarray, tol_m: float = 0.05,
+                        tol_deg: float = 2.0) -> None:
+    """Refuse a route taught with another sensor setup (extrinsics differ beyond tolerance)."""
+    ext = route.metadata.get("extrinsics") or {}
+    for name, T_now in (("T_base_lidar", T_base_lidar), ("T_base_radar", T_base_radar)):
+        if name not in ext:
+            raise RepeatError(f"route has no {name} in its metadata: taught with another LTR2 version?")
+        T_route = np.asarray(ext[name], float)
+        d = invert(T_route) @ np.asarray(T_now, float)
+        dm = float(np.linalg.norm(d[:3, 3]))
+        dd = float(np.degrees(np.arccos(np.clip((np.trace(d[:3, :3]) - 1) / 2, -1, 1))))
+        if dm > tol_m or dd > tol_deg:
+            raise RepeatError(f"route was taught with another sensor setup: {name} differs by {dm:.3f} m / "
+                              f"{dd:.1f} deg from this robot's")
