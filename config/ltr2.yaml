@@ -69,7 +69,11 @@ registration:          # classical baselines; every method shares the interface
 
 teach:                 # Sec. III-C, Alg. 1; read by ltr2_ros.teach.TeachConfig
   odometry:                     # ltr2_cmr.odometry.TeachOdometryConfig
-    source: kiss-icp            # kiss-icp | topic:/odom_topic (LIO-SAM, FAST-LIO, wheel odometry)
+    # kiss-icp | topic:/odom_topic (LIO-SAM, FAST-LIO, wheel odometry). Default: the Scout's wheel
+    # odometry. Measured on simulated 80 m teach drives (benchmarks/teach_odometry.py, README):
+    # kiss-icp drifts 10 % (smoke) / 44 % (campus-long) per 10 m on the simulator's smooth ground,
+    # wheel odometry 1.4 % / 12.8 % (2-D odometry on 3-D slopes). On a robot with LIO, use its topic.
+    source: topic:/odom
     max_range_m: 80.0
     min_range_m: 1.0
     voxel_size_m: 0.5
@@ -117,16 +121,16 @@ repeat:                # Sec. III-D; read by ltr2_ros.repeat.RepeatConfig
     max_offset_m: 3.0
   graph:                        # ltr2_gtsam.repeat_graph.RepeatGraphConfig
     lag_s: 3.0
-    registration_sigma_t_m: 0.10
-    registration_sigma_rot_deg: 1.0
+    registration_sigma_t_m: 0.20      # the small CMR's error at node offsets (measured, README)
+    registration_sigma_rot_deg: 2.0
     robust_kernel: cauchy
     robust_k: 1.0
-    motion_sigma_floor_t_m: 0.02
-    motion_sigma_floor_rot_deg: 0.5
+    motion_sigma_floor_t_m: 0.005     # per frame (0.085 m at 1.2 m/s and 14 Hz)
+    motion_sigma_floor_rot_deg: 0.1
     smoother: batch
   health:                       # ltr2_ros.health.HealthConfig
-    min_score_ok: 0.5
-    min_score_degraded: 0.3
+    min_score_ok: 0.35            # CMR scores of good registrations: 0.35-0.75 (kernel inlier fraction)
+    min_score_degraded: 0.25
     max_innovation_m: 0.5
     max_innovation_deg: 10.0
     max_position_sigma_m: 0.3

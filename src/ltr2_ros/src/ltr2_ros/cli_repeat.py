@@ -38,6 +38,7 @@ def add_repeat_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--length", type=float, default=None)
     p.add_argument("--method", default="cmr")
     p.add_argument("--checkpoint", default=None)
+    p.add_argument("--no-wheel", action="store_true", help="do not fuse the wheel odometry (/odom)")
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--set", dest="overrides", type=_set, action="append", default=[], metavar="repeat.KEY=VALUE",
                    help="override a repeat setting, e.g. --set tracking.speed_mps=1.0")
@@ -51,7 +52,8 @@ def cmd_repeat(args: argparse.Namespace) -> int:
     from ltr2_ros.repeat import RepeatError
 
     cfg = ClosedLoopConfig(route=str(args.route), scenario=args.scenario, seed=args.seed, length_m=args.length,
-                           method=args.method, checkpoint=args.checkpoint, overrides=dict(args.overrides))
+                           method=args.method, checkpoint=args.checkpoint, overrides=dict(args.overrides),
+                           use_wheel_odometry=not args.no_wheel)
     try:
         res = run_closed_loop(cfg, args.out, progress=not args.quiet)
     except (RouteError, RepeatError, ClosedLoopError) as exc:

@@ -52,6 +52,7 @@ class ClosedLoopConfig:
     max_deviation_m: float = 1.0  #: farther from the teach path: a collision (the sim has no contact physics)
     max_stop_s: float = 15.0  #: stopped (lost, stale) longer than this: failure
     timeout_factor: float = 3.0  #: give up after this multiple of the route's length / speed
+    use_wheel_odometry: bool = True  #: fuse /odom as a between factor (the Scout publishes it)
     overrides: dict[str, Any] = field(default_factory=dict)  #: repeat.* config overrides
 
 
@@ -175,6 +176,8 @@ def run_closed_loop(cfg: ClosedLoopConfig, out: Path, progress: bool = True) -> 
     odom_prev: Any = None
     odom_last: Any = None
     wheel_twist = (0.0, 0.0)
+    odom_at_frame: Any = None  #: wheel odometry at the previous radar frame (the wheel factor)
+    wheel_cov = np.diag([0.02, 0.02, 0.005, 0.01, 0.01, 0.02]) ** 2  # per frame: roll pitch yaw x y z
     stopped_since: float | None = None
     failure = ""
     distance = 0.0
@@ -204,7 +207,11 @@ def run_closed_loop(cfg: ClosedLoopConfig, out: Path, progress: bool = True) -> 
             elif mode != "lidar" and isinstance(ev, RadarScan):
                 frame = RadarFrame(stamp=float(ev.stamp), points=ev.xyz.astype(np.float64),
                                    doppler=ev.doppler.astype(np.float64), power_db=ev.power_db.astype(np.float64))
-                res = pipeline.process(frame)
+                wheel = None
+                if cfg.use_wheel_odometry and odom_at_frame is not None and odom_last is not None:
+                    wheel = (invert(odom_at_frame.T_odom_base) @ odom_last.T_odom_base, wheel_cov)
+                odom_at_frame = odom_last
+                res = pipeline.process(frame, wheel=wheel)
             else:
                 continue
             frames += 1
@@ -304,7 +311,7 @@ def plot_repeat(path: Path, teach_xy: np.ndarray, repeat_xy: np.ndarray, err: np
     fig, ax = plt.subplots(figsize=(8, 6))
     ax.plot(teach_xy[:, 0], teach_xy[:, 1], "-", color="0.6", lw=3, label="teach path")
     if len(repeat_xy):
-        sc = ax.scatter(repeat_xy[:, 0], repeat_xy[:, 1], c=err, s=4, cmap="turbo", vmin=0,
+        sc = ax.scatter(repeat_xy[:, 0], repeat_xy[:, 1], c=err, s=5, cmap="turbo", vmin=0, zorder=3,
                         vmax=max(0.3, float(np.percentile(err, 99))), label="repeat (colour: ATE)")
         plt.colorbar(sc, ax=ax, label="distance to teach path (m)")
     ax.set_aspect("equal", adjustable="datalim")

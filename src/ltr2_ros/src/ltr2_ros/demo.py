@@ -1,11 +1,12 @@
-"""``ltr2 demo``: the most the project can do end to end, on the simulated campus.
+"""``ltr2 demo``: the main job end to end on the simulated campus.
 
-Stage reached so far: the simulated campus, the data path and the CMR network. The demo records the
-``smoke`` scenario's teach and repeat drives as ROS 1 bags, draws the world, the drives
-and LiDAR/radar frames from inside the smoke, the paper's preprocessing figure for a teach
-frame, and runs a short open-loop registration benchmark of the repeat radar (through the
-smoke) against the teach LiDAR, all summarised in ``report.md``. Later stages add teach,
-closed-loop repeat and fine-tuning here.
+The demo records the ``smoke`` scenario's teach and repeat drives as ROS 1 bags, builds the
+route from the teach bag (teach odometry, two-stage node selection with the shipped CMR
+checkpoint, the GTSAM teach graph, the route database), repeats it closed loop with the
+radar alone through the smoke (``ltr2_ros.closed_loop``), runs the LiDAR-teach
+LiDAR-repeat GICP baseline through the same smoke for contrast, and adds the world, the
+sensor frames inside the smoke, the preprocessing figure and a short open-loop benchmark,
+all summarised in ``report.md``. Fine-tuning joins when it is built.
 """
 
 from __future__ import annotations
@@ -94,15 +95,37 @@ def run_demo(out: Path, scenario: str = "smoke", seed: int = 0, length: float | 
     render_frame_figure(lidar, radar, invert(ext[cfg.lidar.frame_id]) @ ext[cfg.radar.frame_id],
                         out / "preprocessing.png")
 
+    # Teach: the route from the teach bag (shipped CMR checkpoint for the node selection).
+    from ltr2_ros.closed_loop import ClosedLoopConfig, run_closed_loop
+    from ltr2_ros.teach import build_route, load_teach_config
+
+    route_path = out / "route.db"
+    route_info = build_route(teach_bag, route_path, load_teach_config(), overwrite=True, progress=progress,
+                             log=print)
+    print(f"route: {route_path} ({route_info['nodes']} nodes, {route_info['storage_mb']:.1f} MB)")
+    from ltr2_gtsam.route_db import Route
+    from ltr2_ros.cli_route import plot_route
+
+    with Route.open(route_path) as route:
+        plot_route(out / "route.png", route.poses, route.odometry()[1],
+                   title=f"route: {route_info['nodes']} nodes, {route_info['storage_mb']:.1f} MB")
+
+    # Repeat: closed loop, radar only, through the smoke; and the LiDAR-only baseline.
+    repeats = {}
+    for method in ("cmr", "lidar-gicp"):
+        cl = ClosedLoopConfig(route=str(route_path), scenario=scenario, seed=seed, length_m=length, method=method)
+        repeats[method] = run_closed_loop(cl, out / f"repeat_{method}", progress=progress)
+        r = repeats[method]
+        print(f"repeat {method}: success {r['success']} {r['failure']}, ATE {r['ate_m']} m, YAE {r['yae_deg']} deg")
+
     # Open-loop registration of the repeat radar (through the smoke) against the teach LiDAR.
     ol = run_openloop(ol_cfg, out / "openloop", progress=progress)
 
     lines = [
         f"# LTR² demo — {scenario}, seed {seed}", "",
         f"Generated {time.strftime('%Y-%m-%d %H:%M:%S')} at git {git_revision()}.", "",
-        "Stage reached: simulated campus, the data path (driver adapters, Doppler ego-velocity, "
-        "preprocessing, classical registration) and the CMR network. Teach graph, closed-loop repeat and fine-tuning "
-        "join the demo as they are built.", "",
+        "Teach with LiDAR and radar, repeat with the radar alone through a smoke cloud, closed loop on the "
+        "simulator (our controller drives). Fine-tuning joins the demo when it is built.", "",
         f"World (repeat state): {sw.world.description}", "",
         "| phase | bag | simulated s | wall s | real-time factor | driven m |", "|---|---|---|---|---|---|",
     ]
@@ -110,6 +133,21 @@ def run_demo(out: Path, scenario: str = "smoke", seed: int = 0, length: float | 
         lines.append(f"| {phase} | {r['bag']} | {r['sim_seconds']} | {r['wall_seconds']} | "
                      f"{r['realtime_factor']} | {r['distance_m']} |")
     lines += ["", "![overview](demo_overview.png)", "",
+              "## Teach: the route", "",
+              f"{route_info['nodes']} nodes over {route_info['length_m']:.1f} m, {route_info['storage_mb']:.2f} MB "
+              f"({route_info['mb_per_km']:.1f} MB/km), selection {route_info.get('selection')}, teach odometry "
+              f"{load_teach_config().odometry.source}.", "", "![route](route.png)", "",
+              "## Repeat: closed loop through the smoke", "",
+              "| method | success | ATE m | ATE std m | YAE deg | YAE std deg | run m / route m | "
+              "latency median / p95 ms |", "|---|---|---|---|---|---|---|---|"]
+    for method, r in repeats.items():
+        lines.append(f"| {method} | {'yes' if r['success'] else 'no: ' + r['failure']} | {r['ate_m']} | "
+                     f"{r['ate_std_m']} | {r['yae_deg']} | {r['yae_std_deg']} | {r['max_run_distance_m']} / "
+                     f"{r['route_length_m']} | {r['latency_ms_median']} / {r['latency_ms_p95']} |")
+    lines += ["", "ATE/YAE: each repeat position (ground truth) to the nearest teach position, with the yaw "
+              "difference there. cmr: radar only; lidar-gicp: LiDAR-teach LiDAR-repeat with GICP.", ""]
+    lines += [f"![repeat {m}](repeat_{m}/repeat.png)" for m in repeats] + [""]
+    lines += [
               "## Preprocessing (paper Sec. IV-A)", "", "![preprocessing](preprocessing.png)", "",
               "![intensity vs distance](preprocessing_intensity.png)", "",
               "## Open-loop registration of the repeat radar against the teach LiDAR", "",
@@ -119,6 +157,7 @@ def run_demo(out: Path, scenario: str = "smoke", seed: int = 0, length: float | 
     report.write_text("\n".join(lines))
     (out / "demo.json").write_text(json.dumps({"scenario": scenario, "seed": seed, "recordings": results,
                                                "openloop": {k: v for k, v in ol.items() if k != "_raw"},
+                                               "route": route_info, "repeat": repeats,
                                                "sim_config": cfg.model_dump(mode="json")}, indent=1))
     print(f"report: {report}")
     return report
@@ -133,9 +172,10 @@ def add_demo_parser(sub: argparse._SubParsersAction) -> None:
     from ltr2_sim.scenarios import SCENARIOS
 
     demo = sub.add_parser("demo", help="run the main job on the simulated campus and write a report",
-                          description="Teach and repeat drives of the smoke scenario recorded as bags, a map, "
-                                      "LiDAR and radar frames, the preprocessing figure and an open-loop "
-                                      "registration benchmark through the smoke, with a Markdown report.")
+                          description="Teach and repeat drives of the smoke scenario recorded as bags, the route "
+                                      "built from the teach bag, a closed-loop radar-only repeat through the smoke "
+                                      "(and the LiDAR-only baseline), the preprocessing figure and an open-loop "
+                                      "registration benchmark, with a Markdown report.")
     demo.add_argument("--out", type=Path, default=Path("runs/demo"), help="output directory")
     demo.add_argument("--scenario", default="smoke", choices=sorted(SCENARIOS))
     demo.add_argument("--seed", type=int, default=0)

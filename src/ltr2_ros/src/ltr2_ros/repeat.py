@@ -289,7 +289,11 @@ class RepeatPipeline:
             off = float(np.linalg.norm(self._base_offset(res.T_l_r)[:2, 3]))
             if off > pr.max_offset_m:
                 continue
-            key = (off, -res.score)
+            # The paper takes the node with the smallest transformation; a network that
+            # regresses toward small offsets makes every node look close, so the
+            # registration score (agreement of the radar points with the node's LiDAR
+            # points) ranks the candidates and the offset only breaks ties.
+            key = (-round(res.score, 3), off)
             if best is None or key < best[0]:
                 best = (key, n, res)
         if best is None:
@@ -298,12 +302,14 @@ class RepeatPipeline:
 
     # -- one frame ---------------------------------------------------------------------------
 
-    def process(self, frame: RadarFrame, motion: tuple[np.ndarray, np.ndarray | None] | None = None) -> FrameResult:
+    def process(self, frame: RadarFrame, motion: tuple[np.ndarray, np.ndarray | None] | None = None,
+                wheel: tuple[np.ndarray, np.ndarray | None] | None = None) -> FrameResult:
         """Localize one frame and command the base.
 
         ``frame`` is a radar frame; for the LiDAR-repeat baseline a LiDAR cloud in the same
         container, with ``motion = (T_s(m-1)_sm, cov)`` from wheel odometry instead of the
-        Doppler (which a LiDAR does not measure).
+        Doppler (which a LiDAR does not measure). ``wheel = (T_b(m-1)_bm, cov)`` is the wheel
+        odometry's base motion since the previous frame: one more between factor.
         """
         t_in = time.perf_counter()
         times: dict[str, float] = {}
@@ -389,8 +395,11 @@ class RepeatPipeline:
 
         t0 = time.perf_counter()
         reg = (self.targets.T_route_l[n], res.T_l_r, None) if accepted else None
+        wheel_s = None
+        if wheel is not None:
+            wheel_s = (invert(self.T_bs) @ wheel[0] @ self.T_bs, wheel[1])
         try:
-            T_route_s = self.graph.add_frame(m, stamp, D, D_cov, reg, T_route_pred)
+            T_route_s = self.graph.add_frame(m, stamp, D, D_cov, reg, T_route_pred, wheel=wheel_s)
             chi2 = float(self.graph.registration_chi2(m)) if accepted else float("nan")
             if accepted and self.graph.is_registration_outlier(m):
                 accepted = False

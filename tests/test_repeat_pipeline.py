@@ -1,0 +1,299 @@
+"""The repeat pipeline on synthetic geometry: priors (eq. 9, eq. 12), the node switch, a
+closed loop with a registration that knows the truth, and bad input (NaN points, dropouts,
+time jumps, stale radar, another sensor setup, a missing checkpoint)."""
+
+from __future__ import annotations
+
+import math
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from ltr2_cmr.frames import RadarFrame
+from ltr2_cmr.registration.base import RegistrationResult
+from ltr2_gtsam.route_db import CompactScan, Route, RouteWriter
+from ltr2_gtsam.se3 import from_xyz_rpy, from_xyz_yaw, invert
+from ltr2_ros.health import HealthState
+from ltr2_ros.repeat import (
+    RepeatConfig,
+    RepeatError,
+    RepeatPipeline,
+    check_route_sensors,
+    prior_after_switch,
+    prior_same_node,
+)
+
+T_BL = from_xyz_yaw(0.05, 0.0, 0.62, 0.0)  # LiDAR on the base (as config/sensors/scout2.yaml)
+T_BR = from_xyz_yaw(0.32, 0.0, 0.30, 0.0)  # radar ahead of and below the LiDAR
+RATE = 14.0
+
+
+# ----------------------------------------------------------------------------- priors
+
+
+def test_eq12_prior_is_last_pose_composed_with_the_frame_motion():
+    T_ln_rm = from_xyz_rpy([-1.2, 0.3, -0.3], [0.01, -0.02, 0.2])
+    motion = from_xyz_yaw(0.085, 0.002, 0.0, 0.01)  # T_rm_r(m+1)
+    # hand-composed: radar m+1 in the node frame = (radar m in node) then (m+1 in m)
+    expected = np.eye(4)
+    expected[:3, :3] = T_ln_rm[:3, :3] @ motion[:3, :3]
+    expected[:3, 3] = T_ln_rm[:3, :3] @ motion[:3, 3] + T_ln_rm[:3, 3]
+    np.testing.assert_allclose(prior_same_node(T_ln_rm, motion), expected, atol=1e-12)
+    # the paper's form T D^-1 with D = T_r(m+1)_rm
+    D = invert(motion)
+    np.testing.assert_allclose(prior_same_node(T_ln_rm, motion), T_ln_rm @ np.linalg.inv(D), atol=1e-12)
+
+
+def test_eq9_prior_moves_the_estimate_to_the_next_node_through_the_teach_edge():
+    T_route_ln = from_xyz_yaw(10.0, 2.0, 0.1, 0.4)
+    T_route_lnext = from_xyz_yaw(11.8, 2.9, 0.15, 0.55)
+    edge = invert(T_route_ln) @ T_route_lnext  # stored in the teach graph
+    T_ln_rm = from_xyz_yaw(-0.4, 0.1, -0.3, 0.05)
+    motion = from_xyz_yaw(0.08, 0.0, 0.0, 0.02)
+    # hand-composed through the route frame: radar m+1 in route, then into node n+1
+    T_route_rnext = T_route_ln @ T_ln_rm @ motion
+    expected = np.linalg.inv(T_route_lnext) @ T_route_rnext
+    np.testing.assert_allclose(prior_after_switch(edge, T_ln_rm, motion), expected, atol=1e-9)
+
+
+# ----------------------------------------------------------------------------- synthetic route
+
+
+def _route_poses(n_straight: int = 12, spacing: float = 2.0) -> np.ndarray:
+    """Base poses along a straight then a 90-degree left arc of radius 8 m, as LiDAR poses."""
+    poses = [from_xyz_yaw(i * spacing, 0.0, 0.0, 0.0) for i in range(n_straight)]
+    x0 = (n_straight - 1) * spacing
+    R = 8.0
+    for k in range(1, 8):
+        a = k * (math.pi / 2) / 7
+        poses.append(from_xyz_yaw(x0 + R * math.sin(a), R * (1 - math.cos(a)), 0.0, a))
+    return np.array([T @ T_BL for T in poses])
+
+
+def _write_route(path, T_route_l: np.ndarray, extrinsics: tuple[np.ndarray, np.ndarray] = (T_BL, T_BR)) -> None:
+    scan = CompactScan.from_pixels((4, 8), np.array([0, 1, 2]), np.array([0, 1, 2]),
+                                   np.array([[5.0, 0, 0], [0, 5.0, 0], [-5.0, 0, 1.0]]), np.array([10.0, 20, 30]))
+    meta = {"extrinsics": {"T_base_lidar": extrinsics[0].tolist(), "T_base_radar": extrinsics[1].tolist()},
+            "selection_method": "synthetic"}
+    with RouteWriter.create(path, meta) as w:
+        stamps = np.arange(len(T_route_l), dtype=float)
+        for k, T in enumerate(T_route_l):
+            w.add_node(k, k, float(stamps[k]), T, scan, "node")
+            if k:
+                w.add_edge(k - 1, k, invert(T_route_l[k - 1]) @ T, np.eye(6) * 1e-4)
+        # dense teach odometry: interpolate the node poses
+        dense = []
+        for k in range(len(T_route_l) - 1):
+            for a in np.linspace(0, 1, 10, endpoint=False):
+                p = (1 - a) * T_route_l[k][:3, 3] + a * T_route_l[k + 1][:3, 3]
+                yaw0 = math.atan2(T_route_l[k][1, 0], T_route_l[k][0, 0])
+                yaw1 = math.atan2(T_route_l[k + 1][1, 0], T_route_l[k + 1][0, 0])
+                dense.append(from_xyz_yaw(p[0], p[1], p[2], yaw0 + a * (yaw1 - yaw0)))
+        dense.append(T_route_l[-1])
+        w.set_odometry(np.linspace(0, len(T_route_l) - 1, len(dense)), np.array(dense))
+        w.finalize({})
+
+
+class TruthRegistration:
+    """A registration that returns the true ``T_l_r`` (plus optional noise); it reads the node
+    from the frame's stamp (the route stores stamp = node index) and the robot's true pose
+    from ``world.T_route_base``."""
+
+    name = "truth"
+
+    def __init__(self, T_route_l: np.ndarray, world: SimpleNamespace, noise_m: float = 0.0, seed: int = 0) -> None:
+        self.T_route_l = T_route_l
+        self.world = world
+        self.noise_m = noise_m
+        self.rng = np.random.default_rng(seed)
+        self.fail = False
+
+    def prepare_target(self, frame):
+        return SimpleNamespace(node=int(round(frame.stamp)), ok=True)
+
+    def register(self, target, radar, prior):
+        T_true = invert(self.T_route_l[target.node]) @ self.world.T_route_base @ T_BR
+        if self.noise_m:
+            T_true = T_true @ from_xyz_yaw(*self.rng.normal(0, self.noise_m, 2), 0.0, 0.0)
+        ok = not self.fail and len(radar) >= 8
+        return RegistrationResult(T_l_r=T_true if ok else prior, score=0.8 if ok else 0.0, success=ok, time_ms=1.0,
+                                  method=self.name)
+
+
+def _radar_frame(stamp: float, v_base: float, w_base: float, rng: np.random.Generator, n: int = 150) -> RadarFrame:
+    """Static points ahead of the radar with the Doppler of the base's twist (doppler = -r̂ · v)."""
+    pts = np.column_stack([rng.uniform(4, 30, n), rng.uniform(-12, 12, n), rng.uniform(-1.5, 3, n)])
+    lever = T_BR[:3, 3]
+    v_r = T_BR[:3, :3].T @ (np.array([v_base, 0, 0]) + np.cross([0, 0, w_base], lever))
+    r_hat = pts / np.linalg.norm(pts, axis=1, keepdims=True)
+    dop = -(r_hat @ v_r) + rng.normal(0, 0.02, n)
+    return RadarFrame(stamp=stamp, points=pts, doppler=dop, power_db=rng.uniform(10, 40, n))
+
+
+def _pipeline(tmp_path, cfg: RepeatConfig | None = None, noise_m: float = 0.0):
+    T_route_l = _route_poses()
+    tmp_path.mkdir(parents=True, exist_ok=True)
+    path = tmp_path / "route.db"
+    _write_route(path, T_route_l)
+    route = Route.open(path, require_complete=True)
+    world = SimpleNamespace(T_route_base=T_route_l[0] @ invert(T_BL) @ from_xyz_yaw(-0.5, 0.3, 0.0, 0.1))
+    method = TruthRegistration(T_route_l, world, noise_m)
+    pipe = RepeatPipeline(route, cfg or RepeatConfig(), method, T_BL, T_BR)
+    return pipe, world, method, T_route_l
+
+
+def _drive(pipe, world, rng, steps: int, t0: float = 0.0, hook=None):
+    """Unicycle integration of the pipeline's commands at the radar rate."""
+    v = w = 0.0
+    results = []
+    for k in range(steps):
+        t = t0 + k / RATE
+        frame = _radar_frame(t, v, w, rng)
+        if hook:
+            frame = hook(k, frame)
+        res = pipe.process(frame)
+        results.append(res)
+        if res.command is not None:
+            v, w = res.command.v, res.command.omega
+        dt = 1.0 / RATE
+        world.T_route_base = world.T_route_base @ from_xyz_yaw(v * dt * math.cos(w * dt / 2),
+                                                               v * dt * math.sin(w * dt / 2), 0.0, w * dt)
+        if pipe.finished and abs(v) < 1e-3:
+            break
+    return results
+
+
+# ----------------------------------------------------------------------------- switch and closed loop
+
+
+def test_closed_loop_with_true_registrations_reaches_the_end_and_switches_in_order(tmp_path):
+    pipe, world, _, T_route_l = _pipeline(tmp_path)
+    rng = np.random.default_rng(1)
+    results = _drive(pipe, world, rng, steps=1400)
+    assert results[0].relocalized, "the first frame localizes by place recognition"
+    assert pipe.finished, f"did not reach the end: state {results[-1].status.state} {results[-1].status.reason}"
+    targets = [r.target_node for r in results]
+    assert all(b >= a for a, b in zip(targets, targets[1:], strict=False)), "the target node never goes back"
+    assert targets[-1] == len(T_route_l) - 1
+    # the robot stayed on the taught path (positions of the teach base poses, densely)
+    path_xy = pipe.path.positions[:, :2]
+    xy = world.T_route_base[:2, 3]
+    assert np.min(np.linalg.norm(path_xy - xy, axis=1)) < 0.3
+    assert results[-1].command.v == pytest.approx(0.0, abs=1e-6)
+
+
+def test_switch_with_lateral_offset_larger_than_delta_uses_the_behind_rule(tmp_path):
+    pipe, world, _, T_route_l = _pipeline(tmp_path)
+    # put the robot 0.5 m to the side of node 3 (offset > δ = 0.12 m: the δ rule alone never fires)
+    T_route_base_node3 = T_route_l[3] @ invert(T_BL)
+    world.T_route_base = T_route_base_node3 @ from_xyz_yaw(-1.0, 0.5, 0.0, 0.0)
+    pipe.initialized = True
+    pipe.target = 3
+    pipe.last_T_route_s = world.T_route_base @ T_BR
+    assert not pipe._switch(), "node 3 is still ahead (1 m) of the robot"
+    world.T_route_base = T_route_base_node3 @ from_xyz_yaw(0.05, 0.5, 0.0, 0.0)  # just past it, still 0.5 m aside
+    pipe.last_T_route_s = world.T_route_base @ T_BR
+    assert pipe._switch() and pipe.target == 4
+    # without the behind rule the paper's δ rule alone stalls at a lateral offset > δ
+    pipe2, world2, _, _ = _pipeline(tmp_path / "b", RepeatConfig(switch_when_behind=False))
+    pipe2.initialized, pipe2.target = True, 3
+    pipe2.last_T_route_s = world.T_route_base @ T_BR
+    assert not pipe2._switch() and pipe2.target == 3
+
+
+def test_switch_by_delta_rule_when_on_the_node(tmp_path):
+    pipe, world, _, T_route_l = _pipeline(tmp_path, RepeatConfig(switch_when_behind=False))
+    pipe.initialized, pipe.target = True, 5
+    world.T_route_base = T_route_l[5] @ invert(T_BL) @ from_xyz_yaw(-0.05, 0.05, 0.0, 0.0)  # 7 cm from node 5
+    pipe.last_T_route_s = world.T_route_base @ T_BR
+    assert pipe._switch() and pipe.target == 6
+
+
+# ----------------------------------------------------------------------------- bad input
+
+
+def test_nan_points_are_dropped_and_the_frame_still_localizes(tmp_path):
+    pipe, world, _, _ = _pipeline(tmp_path)
+    rng = np.random.default_rng(2)
+
+    def with_nans(k, f):
+        pts = f.points.copy()
+        pts[::7] = np.nan
+        return RadarFrame(f.stamp, pts, f.doppler, f.power_db)
+
+    results = _drive(pipe, world, rng, steps=40, hook=with_nans)
+    assert all(r.T_route_base is None or np.all(np.isfinite(r.T_route_base)) for r in results)
+    assert results[-1].status.state in (HealthState.OK, HealthState.DEGRADED)
+    assert results[-1].command.v > 0.1
+
+
+def test_radar_dropout_goes_lost_and_stops_then_relocalizes(tmp_path):
+    pipe, world, method, _ = _pipeline(tmp_path)
+    rng = np.random.default_rng(3)
+    _drive(pipe, world, rng, steps=60)
+    assert pipe.health.status().may_drive
+
+    def empty(k, f):  # the radar returns nothing useful
+        return RadarFrame(f.stamp, f.points[:3], f.doppler[:3], f.power_db[:3])
+
+    res = _drive(pipe, world, rng, steps=12, t0=60 / RATE, hook=empty)
+    assert res[-1].status.state == HealthState.LOST
+    assert res[-1].command.v == 0.0 and res[-1].command.omega == 0.0
+    res = _drive(pipe, world, rng, steps=10, t0=72 / RATE)
+    assert any(r.relocalized for r in res), "good frames again: relocalization"
+    assert res[-1].status.may_drive
+
+
+def test_time_jump_backwards_stops_the_robot(tmp_path):
+    pipe, world, _, _ = _pipeline(tmp_path)
+    rng = np.random.default_rng(4)
+    _drive(pipe, world, rng, steps=30)
+    res = pipe.process(_radar_frame(0.5, 1.0, 0.0, rng))  # 1.6 s back in time
+    assert res.status.state == HealthState.STOPPED and "back" in res.status.reason
+    assert res.command.v == 0.0 and res.command.omega == 0.0
+    # and it stays stopped (latched) on the next normal frame
+    res = pipe.process(_radar_frame(30 / RATE + 0.1, 1.0, 0.0, rng))
+    assert not res.status.may_drive
+
+
+def test_stale_radar_stops(tmp_path):
+    pipe, world, _, _ = _pipeline(tmp_path)
+    rng = np.random.default_rng(5)
+    _drive(pipe, world, rng, steps=20)
+    status = pipe.check_stale(20 / RATE + 1.0)
+    assert status.state == HealthState.STOPPED and "stale" in status.reason and not status.may_drive
+
+
+def test_gross_registration_outlier_does_not_move_the_estimate(tmp_path):
+    pipe, world, method, _ = _pipeline(tmp_path)
+    rng = np.random.default_rng(6)
+    _drive(pipe, world, rng, steps=40)
+    true = world.T_route_base.copy()
+    good = method.register
+
+    def bad(target, radar, prior):  # 2 m off: the correction gate and the robust graph reject it
+        r = good(target, radar, prior)
+        r.T_l_r = r.T_l_r @ from_xyz_yaw(2.0, 1.0, 0.0, 0.3)
+        return r
+
+    method.register = bad
+    res = pipe.process(_radar_frame(40 / RATE, 1.0, 0.0, rng))
+    method.register = good
+    assert not res.registration_ok
+    assert np.linalg.norm(res.T_route_base[:2, 3] - true[:2, 3]) < 0.3
+
+
+def test_route_of_another_sensor_setup_is_refused(tmp_path):
+    T_route_l = _route_poses()
+    path = tmp_path / "other.db"
+    _write_route(path, T_route_l, extrinsics=(T_BL, from_xyz_yaw(0.0, 0.4, 0.3, math.pi / 2)))
+    with Route.open(path) as route, pytest.raises(RepeatError, match="another sensor setup: T_base_radar"):
+        check_route_sensors(route, T_BL, T_BR)
+
+
+def test_missing_checkpoint_is_a_clear_error(tmp_path):
+    from ltr2_cmr.registration import build_registration
+
+    with pytest.raises(FileNotFoundError, match="checkpoint not found"):
+        build_registration("cmr", None, checkpoint=str(tmp_path / "nope.pt"))
