@@ -35,7 +35,7 @@ def main() -> None:
     ap.add_argument("--scenarios", nargs="+", required=True)
     ap.add_argument("--methods", nargs="+", default=["cmr"])
     ap.add_argument("--seed", type=int, default=100)
-    ap.add_argument("--length", type=float, default=300.0, help="metres (capped at each scenario's own length)")
+    ap.add_argument("--length", type=float, default=300.0, help="route length of newly recorded teach bags, m")
     ap.add_argument("--odometry", default=None, help="teach odometry source (default: config)")
     ap.add_argument("--out", type=Path, default=Path("runs/bench/closed_loop"))
     ap.add_argument("--keep-bags", action="store_true")
@@ -44,8 +44,7 @@ def main() -> None:
     res_path = args.out / "results.json"
     runs = json.loads(res_path.read_text())["runs"] if res_path.exists() else []
     for sc in args.scenarios:
-        _, length = validate(sc, None, "teach")
-        length = min(length, args.length)
+        _, length = validate(sc, args.length, "teach")
         d = args.out / sc
         d.mkdir(parents=True, exist_ok=True)
         bag = d / f"{sc}_s{args.seed}_teach.bag"
@@ -61,7 +60,8 @@ def main() -> None:
             teach_ground_truth(route, bag)
         ordered = sorted(args.methods, key=lambda m: m not in RADAR_TEACH_METHODS)  # bag-needing ones first
         for m in ordered:
-            cfg = ClosedLoopConfig(route=str(route), scenario=sc, seed=args.seed, length_m=length, method=m)
+            # length from the teach bag's metadata (a reused bag may be longer than --length)
+            cfg = ClosedLoopConfig(route=str(route), scenario=sc, seed=args.seed, length_m=None, method=m)
             r = run_closed_loop(cfg, d / m, progress=False)
             row = {"scenario": sc, "method": m, **{k: r[k] for k in FIELDS}, "failure": r["failure"],
                    "route_nodes": r["route_nodes"], "wall_seconds": r["wall_seconds"]}
