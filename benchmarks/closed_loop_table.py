@@ -30,6 +30,16 @@ FIELDS = ("success", "route_length_m", "max_run_distance_m", "ate_m", "ate_std_m
           "localization_error_m", "registration_hz", "latency_ms_median", "latency_ms_p95")
 
 
+def _complete(route: Path) -> bool:
+    from ltr2_gtsam.route_db import Route, RouteError
+
+    try:
+        with Route.open(route) as r:
+            return r.complete
+    except RouteError:
+        return False
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scenarios", nargs="+", required=True)
@@ -49,7 +59,7 @@ def main() -> None:
         d.mkdir(parents=True, exist_ok=True)
         bag = d / f"{sc}_s{args.seed}_teach.bag"
         route = d / "route.db"
-        if not route.exists():
+        if not _complete(route):
             if not bag.with_name(bag.name + ".meta.json").exists():
                 record(sc, args.seed, bag, "teach", length, compression="lz4", progress=False)
             over = {"odometry.source": args.odometry} if args.odometry else {}

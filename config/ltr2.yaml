@@ -96,6 +96,10 @@ teach:                 # Sec. III-C, Alg. 1; read by ltr2_ros.teach.TeachConfig
     stage1_max_error_deg: 3.0
     stage1_stride: 2            # test every 2nd LiDAR frame (5 Hz at 10 Hz)
     stage1_min_gap_frames: 1
+  radar_topic_form: pcl         # pcl (sensor_msgs/PointCloud) | pcl2
+  lidar_topic: null             # null: config/sensors topics
+  radar_topic: null
+  base_frame: base_link
   stage1_confirm: 3             # (L_i, R_j) fails when it and the next 2 tested frames fail (CMR error tail)
   stage1_prior:                 # the prior stage 1 registers from: truth moved by N(0, sigma), seeded
     sigma_t_m: 0.1
@@ -116,7 +120,10 @@ repeat:                # Sec. III-D; read by ltr2_ros.repeat.RepeatConfig
   prefetch_nodes: 2
   place_recognition:
     node_stride: 1
-    local_window: 10
+    local_behind: 2             # relocalization after a loss: nodes around the target, from the
+    local_ahead: 3              # dead-reckoned pose; global search only beyond max_dead_reckoning_m
+    max_local_correction_m: 1.0
+    max_dead_reckoning_m: 10.0
     min_score: 0.3
     max_offset_m: 3.0
   graph:                        # ltr2_gtsam.repeat_graph.RepeatGraphConfig

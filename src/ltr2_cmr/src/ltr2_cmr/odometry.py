@@ -184,9 +184,12 @@ def odometry_from_topic(stamps_odom: np.ndarray, T_odom_base: np.ndarray, lidar_
     if gaps.max() > max_gap_s:
         k = int(gaps.argmax())
         raise OdometryError(f"{source}: odometry gap of {gaps[k]:.2f} s at t={stamps_odom[k]:.3f}")
-    inside = (lidar_stamps >= stamps_odom[0]) & (lidar_stamps <= stamps_odom[-1])
+    # a LiDAR frame up to max_gap_s before the first (after the last) odometry message takes
+    # the end pose (the recorder catches the topics in any order); farther ones are an error
+    inside = (lidar_stamps >= stamps_odom[0] - max_gap_s) & (lidar_stamps <= stamps_odom[-1] + max_gap_s)
     if not inside.all():
-        raise OdometryError(f"{source}: {int((~inside).sum())} LiDAR frames lie outside the odometry's time span")
-    T_odom_lidar = interpolate_pose(stamps_odom, T_odom_base, lidar_stamps) @ T_base_lidar
+        raise OdometryError(f"{source}: {int((~inside).sum())} LiDAR frames lie more than {max_gap_s} s outside "
+                            f"the odometry's time span")
+    T_odom_lidar = interpolate_pose(stamps_odom, T_odom_base, lidar_stamps, clamp_s=max_gap_s) @ T_base_lidar
     T = np.einsum("ij,njk->nik", invert(T_odom_lidar[0]), T_odom_lidar)
     return OdometryTrack(lidar_stamps.copy(), T, source)

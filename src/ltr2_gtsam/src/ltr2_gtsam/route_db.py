@@ -472,10 +472,16 @@ def _connect_readonly(path: Path) -> sqlite3.Connection:
     (a writer is running, or one was killed) it is used as is, so the committed transactions
     in it are seen. Without one (finalized or cleanly closed route, WAL checkpointed) the file
     is opened ``immutable``, so SQLite creates no -wal/-shm next to it.
+
+    The connection may be used from any thread (``check_same_thread=False``): a ROS node opens
+    the route in its main thread and reads scans in its callbacks' threads. That is safe for
+    this read-only use: Python's sqlite3 runs SQLite in serialized mode (``threadsafety`` 3),
+    and the route is never written through it.
     """
     wal = _sidecars(path)[0]
     query = "?mode=ro" if wal.exists() else "?mode=ro&immutable=1"
-    conn = sqlite3.connect(path.absolute().as_uri() + query, uri=True, isolation_level=None)
+    conn = sqlite3.connect(path.absolute().as_uri() + query, uri=True, isolation_level=None,
+                           check_same_thread=False)
     conn.text_factory = lambda b: b.decode("utf-8", "surrogateescape")  # damaged text must not raise here
     return conn
 

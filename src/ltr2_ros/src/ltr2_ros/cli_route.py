@@ -116,8 +116,12 @@ def cmd_route_info(args: argparse.Namespace) -> int:
     try:
         with Route.open(args.route) as route:
             info = route.info()
-            info["selection_report"] = route.metadata.get("selection_report")
-            info["odometry_source"] = route.metadata.get("odometry_source")
+            meta = route.metadata
+            summary = meta.get("summary") or {}  # build_route finalizes with the report in the summary
+            info["selection_report"] = summary.get("selection_report")
+            if "build_s" in summary:
+                info["build_s"] = summary["build_s"]
+            info["odometry_source"] = meta.get("odometry_source")
     except RouteError as exc:
         raise ToolError(str(exc)) from exc
     if args.json:

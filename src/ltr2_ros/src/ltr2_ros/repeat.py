@@ -51,7 +51,10 @@ class RepeatError(RuntimeError):
 class PlaceRecognitionConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
     node_stride: int = 1  #: test every k-th node (1: all, as the paper)
-    local_window: int = 10  #: relocalization tries nodes within this many of the last target first
+    local_behind: int = 2  #: local relocalization tries these nodes behind the target ...
+    local_ahead: int = 3  #: ... and these ahead, from the dead-reckoned pose
+    max_local_correction_m: float = 1.0  #: a local relocalization may move the estimate this far
+    max_dead_reckoning_m: float = 10.0  #: beyond this since the last fix: global place recognition
     min_score: float = 0.3  #: a candidate needs at least this registration score
     max_offset_m: float = 3.0  #: and to land within this distance of the node
 
@@ -272,14 +275,16 @@ class RepeatPipeline:
 
     # -- place recognition ------------------------------------------------------------------
 
-    def place_recognition(self, frame: RadarFrame, around: int | None = None) -> tuple[int, Any] | None:
-        """Register the frame against the teach nodes; the best (node, result) or None."""
+    def place_recognition(self, frame: RadarFrame, around: int | None = None, window: int = 10
+                          ) -> tuple[int, Any] | None:
+        """Register the frame against the teach nodes (all, or ``window`` around ``around``)
+        from the "robot at the node" prior; the best (node, result) or None."""
         pr = self.cfg.place_recognition
         K = len(self.targets)
         if around is None:
             candidates = list(range(0, K, max(pr.node_stride, 1)))
         else:
-            candidates = list(range(max(0, around - pr.local_window), min(K, around + pr.local_window + 1)))
+            candidates = list(range(max(0, around - window), min(K, around + window + 1)))
         T_nominal = invert(self.T_bl) @ self.T_bs
         best = None
         for n in candidates:
@@ -299,6 +304,23 @@ class RepeatPipeline:
         if best is None:
             return None
         return best[1], best[2]
+
+    def relocalize_local(self, frame: RadarFrame, T_route_pred: np.ndarray) -> tuple[int, Any] | None:
+        """Relocalize around the current target from the dead-reckoned pose (not the "robot at
+        the node" prior, which is metres off when the robot is between nodes)."""
+        pr = self.cfg.place_recognition
+        K = len(self.targets)
+        best = None
+        for n in range(max(0, self.target - pr.local_behind), min(K, self.target + pr.local_ahead + 1)):
+            prior = invert(self.targets.T_route_l[n]) @ T_route_pred
+            res = self.method.register(self.targets.target(n), frame, prior)
+            corr = float(np.linalg.norm((invert(prior) @ res.T_l_r)[:3, 3]))
+            if not res.success or res.score < pr.min_score or corr > pr.max_local_correction_m:
+                continue
+            key = (-round(res.score, 3), corr)
+            if best is None or key < best[0]:
+                best = (key, n, res)
+        return None if best is None else (best[1], best[2])
 
     # -- one frame ---------------------------------------------------------------------------
 
@@ -350,8 +372,14 @@ class RepeatPipeline:
         # first frame / relocalization: place recognition
         if not self.initialized or self.health.status().request_relocalization:
             t0 = time.perf_counter()
-            found = self.place_recognition(frame, None if not self.initialized else self.target)
-            if found is None and self.initialized:
+            pr = self.cfg.place_recognition
+            if self.initialized and self.dead_reckoning_m <= pr.max_dead_reckoning_m:
+                # lost a moment ago: the dead-reckoned estimate is still the best prior
+                motion = D if D is not None else np.eye(4)
+                self.last_T_route_s = self.last_T_route_s @ motion
+                self.dead_reckoning_m += float(np.linalg.norm(motion[:3, 3]))
+                found = self.relocalize_local(frame, self.last_T_route_s)
+            else:
                 found = self.place_recognition(frame, None)
             times["place_recognition"] = (time.perf_counter() - t0) * 1e3
             if found is None:

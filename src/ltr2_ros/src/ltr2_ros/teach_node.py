@@ -119,7 +119,10 @@ def _topic_list(v: Any) -> list[str]:
     if isinstance(v, str):
         import yaml
 
-        v = yaml.safe_load(v) if v.strip().startswith("[") else v.replace(",", " ").split()
+        try:
+            v = yaml.safe_load(v) if v.strip().startswith("[") else v.replace(",", " ").split()
+        except yaml.YAMLError as exc:
+            raise ValueError(f"~topics is not a YAML list: {' '.join(str(exc).split())}") from None
     if not isinstance(v, list | tuple) or not all(isinstance(t, str) for t in v):
         raise ValueError(f"~topics must be a list of topic names (got {v!r})")
     return [t.strip() for t in v if t.strip()]
@@ -132,7 +135,10 @@ def flatten_overrides(v: Any, prefix: str = "") -> dict[str, Any]:
     if isinstance(v, str):
         import yaml
 
-        v = yaml.safe_load(v)
+        try:
+            v = yaml.safe_load(v)
+        except yaml.YAMLError as exc:
+            raise ValueError(f"~overrides is not YAML: {' '.join(str(exc).split())}") from None
         if v is None:
             return {}
     if not isinstance(v, dict):
@@ -157,6 +163,15 @@ def nest_overrides(flat: dict[str, Any]) -> dict[str, Any]:
             node = node.setdefault(key, {})
         node[leaf] = value
     return out
+
+
+def _is_default_config(path: str) -> bool:
+    from ltr2_sim.config import default_config_dir
+
+    try:
+        return Path(path).resolve() == (Path(default_config_dir()) / "ltr2.yaml").resolve()
+    except OSError:
+        return False
 
 
 def default_bag_path(now: datetime.datetime | None = None) -> Path:
@@ -191,7 +206,7 @@ class TeachNodeParams:
         if not str(self.route).strip():
             raise ValueError("~route is required: the route database to write, e.g. "
                              f"roslaunch {LAUNCH_FILE} route:=$HOME/routes/campus.db")
-        self.route = str(Path(os.path.expanduser(str(self.route).strip())).absolute())
+        self.route = os.path.abspath(os.path.expanduser(str(self.route).strip()))
         if Path(self.route).is_dir():
             raise ValueError(f"~route {self.route} is a directory; give the route file, e.g. {self.route}/route.db")
         bag = str(self.bag).strip()
@@ -204,7 +219,9 @@ class TeachNodeParams:
             bag = bag[: -len(".active")]
         if not bag.endswith(".bag"):
             bag += ".bag"  # what rosbag record -O would make of it anyway
-        self.bag = str(Path(bag).absolute())
+        self.bag = os.path.abspath(bag)
+        if str(self.config).strip():
+            self.config = os.path.abspath(os.path.expanduser(str(self.config).strip()))
         if self.bag == self.route:
             raise ValueError(f"~bag and ~route are the same file ({self.bag})")
         if not self.topics:
@@ -261,7 +278,7 @@ class TeachNodeParams:
             if value.strip():
                 launch.append(f"{key}:={value.strip()}")
                 cli += [flag, value.strip()]
-        if self.config:
+        if self.config and not _is_default_config(self.config):
             launch.append(f"config:={self.config}")
             cli += ["--config", self.config]
         if self.overrides:
@@ -277,11 +294,19 @@ class TeachNodeParams:
 # ---------------------------------------------------------------------------------- recorder
 
 
-def _die_with_parent() -> None:  # runs in the child between fork and exec
-    try:
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGINT)  # PR_SET_PDEATHSIG
-    except OSError:
-        pass
+try:  # loaded here, not in the forked child (which should only call into it)
+    _PRCTL = ctypes.CDLL(None, use_errno=True).prctl
+except (OSError, AttributeError):  # not Linux
+    _PRCTL = None
+_PR_SET_PDEATHSIG = 1
+_SIGINT = int(signal.SIGINT)
+
+
+def _die_with_parent() -> None:
+    """In the recorder's process between fork and exec: SIGINT it when this node dies (even
+    by SIGKILL), so the recorder closes its bag instead of recording forever."""
+    if _PRCTL is not None:
+        _PRCTL(_PR_SET_PDEATHSIG, _SIGINT)
 
 
 def _record_executable() -> list[str]:
@@ -429,8 +454,11 @@ class TeachNode:
     def _preflight(self) -> None:
         """Everything that would make the build fail for sure, before anybody drives."""
         p = self.p
-        if self.route.exists() and not p.overwrite and not self._incomplete_route():
-            raise ValueError(f"route {self.route} already exists (overwrite:=true replaces it)")
+        if self.route.exists() and not self._incomplete_route():
+            if not p.overwrite:
+                raise ValueError(f"route {self.route} already exists (overwrite:=true replaces it)")
+            if not self._is_route_or_empty():
+                raise ValueError(f"{self.route} exists and is not an LTR2 route; refusing to overwrite it")
         try:
             self.route.parent.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
@@ -464,6 +492,18 @@ class TeachNode:
         if p.overwrite:
             for f in (self.bag, active):
                 f.unlink(missing_ok=True)
+
+    def _is_route_or_empty(self) -> bool:
+        """What the route database agrees to replace (``overwrite``): a route or an empty file."""
+        from ltr2_gtsam.route_db import Route, RouteError
+
+        try:
+            if self.route.is_file() and self.route.stat().st_size == 0:
+                return True
+            with Route.open(self.route):
+                return True
+        except (RouteError, OSError):
+            return False
 
     def _incomplete_route(self) -> bool:
         """An LTR2 route left incomplete by an interrupted build: replacing it loses nothing."""
@@ -503,16 +543,16 @@ class TeachNode:
 
     def _on_finish(self, _req: Any) -> TriggerResponse:
         state = self.state
-        if state in ("starting", "recording") and not self._finish.is_set():
-            self._finish_reason = "~finish called"
-            self._finish.set()
-            return TriggerResponse(success=True, message=f"building the route {self.route} from {self.bag} "
-                                                         f"(watch {rospy.resolve_name('~status')})")
+        if state in ("done", "failed"):
+            with self._lock:
+                message = self._status["message"]
+            return TriggerResponse(success=state == "done", message=f"{state}: {message}")
         if state == "building" or self._finish.is_set():
             return TriggerResponse(success=True, message=f"building: already building {self.route}")
-        with self._lock:
-            message = self._status["message"]
-        return TriggerResponse(success=state == "done", message=f"{state}: {message}")
+        self._finish_reason = "~finish called"
+        self._finish.set()
+        return TriggerResponse(success=True, message=f"building the route {self.route} from {self.bag} "
+                                                     f"(watch {rospy.resolve_name('~status')})")
 
     # ------------------------------------------------------------------ recording
 
@@ -557,8 +597,9 @@ class TeachNode:
         while not self._finish.wait(0.2):
             now = time.monotonic()
             if not self.recorder.running:
-                raise TeachNodeError(f"rosbag record exited unexpectedly (exit status {self.recorder.returncode}); "
-                                     f"{self.bag} holds what was recorded")
+                why = f"rosbag record exited unexpectedly (exit status {self.recorder.returncode})"
+                self._ensure_indexed(why)
+                raise TeachNodeError(f"{why}; {self.bag} holds what was recorded")
             if p.idle_finish_s > 0.0 and self._lidar_count > 0 and now - self._lidar_last > p.idle_finish_s:
                 self._finish_reason = f"no LiDAR message on {self.lidar_topic} for {p.idle_finish_s:g} s"
                 self._finish.set()
@@ -680,7 +721,7 @@ class TeachNode:
             return 0 if state == "done" else 1
         active = self.bag.with_name(self.bag.name + ".active")
         if self._build_started:
-            cmds = self.p.rebuild_commands(True)
+            cmds = self.p.rebuild_commands(self.route.exists())
             message = f"interrupted while building: {self.route} is incomplete or missing; the bag is kept"
             self.set_status("failed", message)
             rospy.logwarn("ltr2 teach: %s. Rebuild the route with\n    %s\n  or\n    %s", message, *cmds)

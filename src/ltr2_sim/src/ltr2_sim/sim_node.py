@@ -20,6 +20,10 @@ Private parameters (launch ``<arg>``s of ``launch/sim.launch``):
 ``~lockstep_settle_s``       ``0.005``   wall pause after an ack (see the contract)
 ``~exit_on_finish``          ``false``   shut the node down when the route is done
 ``~stream_after_finish``     ``true``    keep simulating the stopped robot after the end
+``~hold_on_finish``          ``true``    ``cmd_vel`` driver: stop the base at the route's end and
+                                         ignore ``/cmd_vel`` from then on; ``false``: the base
+                                         keeps following ``/cmd_vel`` (and lockstep goes on), so
+                                         the controller decides where the repeat ends
 ``~clock_hz``                ``100``     sim-time step and ``/clock`` rate (Hz of sim time)
 ``~lidar_layout``            ``""``      ``XYZIRT`` / ``XYZI``; ``""``: the sim's config
 ``~lidar_width_is_rings``    (config)    rslidar_sdk ``ros_send_by_rows: false`` layout
@@ -107,6 +111,7 @@ class SimNodeParams:
     lockstep_settle_s: float = 0.005
     exit_on_finish: bool = False
     stream_after_finish: bool = True
+    hold_on_finish: bool = True
     clock_hz: float = 100.0
     lidar_layout: str = ""
     lidar_width_is_rings: bool | None = None
@@ -145,6 +150,7 @@ class SimNodeParams:
             stream_after_finish=_as_bool(
                 rospy.get_param("~stream_after_finish", d.stream_after_finish)
             ),
+            hold_on_finish=_as_bool(rospy.get_param("~hold_on_finish", d.hold_on_finish)),
             clock_hz=float(rospy.get_param("~clock_hz", d.clock_hz)),
             lidar_layout=str(rospy.get_param("~lidar_layout", d.lidar_layout)),
             lidar_width_is_rings=None if width in (None, "") else _as_bool(width),
@@ -325,7 +331,7 @@ class SimNode:
                 lidar_width_is_rings=self.lidar_width_is_rings,
             ):
                 self._pubs[topic].publish(msg)
-            if self.p.lockstep and isinstance(ev, RadarScan) and not self.finished:
+            if self.p.lockstep and isinstance(ev, RadarScan) and not self._holding:
                 self._wait_for_ack(rm.stamp_from_sim(ev.stamp, self.epoch))
 
     # ------------------------------------------------------------------ lockstep
@@ -383,14 +389,19 @@ class SimNode:
             return
         with self._cmd_lock:
             cmd, self._cmd = self._cmd, None
-        if self.finished:
+        if self._holding:
             return
         if cmd is not None:
             self.sim.set_command(*cmd)
 
+    @property
+    def _holding(self) -> bool:
+        """After the end, with ``~hold_on_finish`` (or the pilot): the base stays stopped."""
+        return self.finished and (self.p.hold_on_finish or not self.external)
+
     def _on_finish(self) -> None:
         self.finished = True
-        if self.external:
+        if self._holding and self.external:
             self.sim.set_command(0.0, 0.0)
         self._set_status("finished")
         rospy.loginfo("ltr2 sim: route finished at sim t=%.2f s", float(self.sim.time))
@@ -438,7 +449,8 @@ class SimNode:
                 if self.p.exit_on_finish:
                     rospy.signal_shutdown("route finished")
                     break
-                self._sim_stopped = not self.p.stream_after_finish
+                # a base still following /cmd_vel must keep being simulated
+                self._sim_stopped = self._holding and not self.p.stream_after_finish
                 anchor_wall, anchor_sim = time.monotonic(), self._clock_t
             self._apply_command()
             t = self._step()
@@ -452,7 +464,7 @@ class SimNode:
                 report_wall, report_sim = now, t
 
             # after the end there is nothing to hurry for: keep /clock at real time
-            rate = self.p.rate if (self.p.rate > 0.0 or not self.finished) else 1.0
+            rate = self.p.rate if (self.p.rate > 0.0 or not self._holding) else 1.0
             if rate <= 0.0:
                 continue
             target = anchor_wall + (t - anchor_sim) / rate

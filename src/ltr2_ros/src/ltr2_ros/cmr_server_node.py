@@ -1,0 +1,238 @@
+"""The registration server: a teach route's registration method behind the ``~register`` service.
+
+``cmr_server_node`` loads a route (``Route.open``, complete routes only) and a registration
+method (the CMR by default), and answers ``ltr2_ros/Register`` requests: the radar frame is
+decoded, the teach node's target is prepared once and kept in an LRU cache
+(:class:`ltr2_ros.repeat.RouteTargets`, the repeat pipeline's own cache), the frame is
+registered from the request's prior and the estimate returned. The repeat node uses it with
+``~registration: service`` (client: :class:`ltr2_ros.registration_client.ServiceRegistration`),
+so the network can run on another host (a GPU machine) than the robot's controller.
+
+Private parameters (``launch/cmr_server.launch``):
+
+=====================  ===========  ==========================================================
+``~route``             (required)   route database (``ltr2 teach`` output)
+``~wait_for_route_s``  ``0``        wait this long for the route to appear complete; 0: at once
+``~method``            ``cmr``      registration method (``ltr2_cmr.registration.ALL_METHODS``)
+``~checkpoint``        ``""``       CMR checkpoint; ``""``: the repeat config's, else shipped
+``~config``            ``""``       ``ltr2.yaml`` (or its directory); ``""``: the repository's
+``~cache_nodes``       ``0``        prepared node targets kept; ``0``: ``repeat.target_cache_nodes``
+``~prefetch_nodes``    ``-1``       after a request for node n, prepare n+1.. in the background;
+                                    ``-1``: ``repeat.prefetch_nodes``
+``~device``            ``cpu``      torch device of the CMR (``cuda`` on a GPU host)
+``~torch_threads``     ``1``        torch CPU threads (1: no oversubscription on a shared CPU)
+=====================  ===========  ==========================================================
+
+Errors never escape a request: a node out of range, an empty or malformed cloud, a bad
+prior or a server that could not load its route or method give ``success=False`` and a
+one-line ``message``; ``T_l_r`` is then the prior (identity when the prior is unusable).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from typing import Any
+
+import numpy as np
+
+from ltr2_cmr.registration.base import check_rigid
+
+IDENTITY16 = [float(v) for v in np.eye(4).reshape(16)]
+
+
+class RegistrationServer:
+    """The service's logic, without rospy: ``serve(request, response)`` fills the response.
+
+    ``route`` and ``method`` may be None when loading failed; ``error`` then says why and
+    every request is answered with it.
+    """
+
+    def __init__(self, route: Any, method: Any, cache_nodes: int = 12, prefetch_nodes: int = 0,
+                 error: str = "") -> None:
+        from ltr2_ros.repeat import RouteTargets
+
+        self.route = route
+        self.method = method
+        self.error = error
+        self.targets = RouteTargets(route, method, cache_nodes) if route is not None and method is not None else None
+        self.prefetch_nodes = max(int(prefetch_nodes), 0)
+        self._lock = threading.Lock()  # the cache and the method: one request (or prefetch) at a time
+        self._wake = threading.Condition()
+        self._prefetch_after: int | None = None
+        self._worker: threading.Thread | None = None
+        self._stop = False
+        self.requests = 0
+        self.failures = 0
+
+    @property
+    def nodes(self) -> int:
+        return len(self.targets) if self.targets is not None else 0
+
+    # -- requests ----------------------------------------------------------------------
+
+    def serve(self, req: Any, resp: Any) -> Any:
+        """Answer one request into ``resp`` (a RegisterResponse). Never raises."""
+        t0 = time.perf_counter()
+        self.requests += 1
+        prior16 = _prior16(getattr(req, "T_l_r_prior", None))
+        resp.T_l_r = list(prior16) if prior16 is not None else list(IDENTITY16)
+        resp.success, resp.score, resp.fitness, resp.message = False, 0.0, 0.0, ""
+        try:
+            self._serve(req, resp, prior16)
+        except Exception as exc:  # noqa: BLE001 - a request never takes the server down
+            resp.success = False
+            resp.T_l_r = list(prior16) if prior16 is not None else list(IDENTITY16)
+            resp.message = f"internal error: {type(exc).__name__}: {' '.join(str(exc).split())}"
+        if not resp.success:
+            self.failures += 1
+        resp.time_ms = float((time.perf_counter() - t0) * 1e3)
+        return resp
+
+    def _serve(self, req: Any, resp: Any, prior16: list[float] | None) -> None:
+        from ltr2_cmr.frames import FrameError
+        from ltr2_ros.registration_client import radar_frame_from_cloud
+
+        if self.error or self.targets is None:
+            resp.message = f"server not ready: {self.error or 'no route/method loaded'}"
+            return
+        node = int(getattr(req, "node", -1))
+        if not 0 <= node < self.nodes:
+            resp.message = f"node {node} out of range: the route has {self.nodes} nodes (0..{self.nodes - 1})"
+            return
+        if prior16 is None:
+            resp.message = "T_l_r_prior must be 16 finite numbers (row-major 4x4)"
+            return
+        prior = np.asarray(prior16, dtype=np.float64).reshape(4, 4)
+        why = check_rigid(prior)
+        if why:
+            resp.message = why
+            return
+        cloud = getattr(req, "radar", None)
+        if cloud is None or int(getattr(cloud, "width", 0)) * int(getattr(cloud, "height", 0)) == 0:
+            resp.message = "empty radar cloud"
+            return
+        try:
+            frame = radar_frame_from_cloud(cloud)
+        except FrameError as exc:
+            resp.message = f"bad radar cloud: {exc}"
+            return
+        if len(frame) == 0:
+            resp.message = "radar cloud has no finite points"
+            return
+        with self._lock:
+            target = self.targets.target(node)
+            res = self.method.register(target, frame, prior)
+        resp.success = bool(res.success)
+        resp.T_l_r = [float(v) for v in np.asarray(res.T_l_r, dtype=np.float64).reshape(16)]
+        resp.score = float(res.score) if np.isfinite(res.score) else 0.0
+        resp.fitness = float(res.fitness) if np.isfinite(res.fitness) else 0.0
+        resp.message = str(res.message)
+        self._schedule_prefetch(node)
+
+    # -- background prefetch of the next nodes ---------------------------------------------
+
+    def _schedule_prefetch(self, node: int) -> None:
+        if self.prefetch_nodes <= 0 or self.targets is None:
+            return
+        with self._wake:
+            self._prefetch_after = node
+            if self._worker is None:
+                self._worker = threading.Thread(target=self._prefetch_loop, name="ltr2-prefetch", daemon=True)
+                self._worker.start()
+            self._wake.notify()
+
+    def _prefetch_loop(self) -> None:
+        while True:
+            with self._wake:
+                while self._prefetch_after is None and not self._stop:
+                    self._wake.wait()
+                if self._stop:
+                    return
+                node, self._prefetch_after = self._prefetch_after, None
+            for k in range(1, self.prefetch_nodes + 1):
+                n = node + k
+                if n >= self.nodes:
+                    break
+                with self._lock:  # one node at a time: a request waits at most one preparation
+                    if n not in self.targets._cache:
+                        try:
+                            self.targets.target(n)
+                        except Exception:  # noqa: BLE001 - the request for it will report the problem
+                            pass
+
+    def shutdown(self) -> None:
+        with self._wake:
+            self._stop = True
+            self._wake.notify_all()
+
+
+def _prior16(values: Any) -> list[float] | None:
+    try:
+        a = np.asarray(list(values), dtype=np.float64)
+    except (TypeError, ValueError):
+        return None
+    if a.shape != (16,) or not np.all(np.isfinite(a)):
+        return None
+    return [float(v) for v in a]
+
+
+def load_server(route_path: str, method_name: str = "cmr", checkpoint: str = "", config: str = "",
+                cache_nodes: int = 0, prefetch_nodes: int = -1, device: str = "cpu") -> RegistrationServer:
+    """Open the route and build the method; a failure gives a server that reports it."""
+    from ltr2_cmr.registration import build_registration, load_registration_config
+    from ltr2_gtsam.route_db import Route
+    from ltr2_ros.repeat import load_repeat_config
+
+    try:
+        rcfg = load_repeat_config(config or None)
+        if not route_path:
+            raise ValueError("~route is not set (path of the route database)")
+        route = Route.open(route_path, require_complete=True)
+        method = build_registration(method_name or rcfg.method, load_registration_config(config or None),
+                                    checkpoint=checkpoint or rcfg.checkpoint, device=device)
+    except Exception as exc:  # noqa: BLE001 - reported to every client, and logged once
+        return RegistrationServer(None, None, error=" ".join(f"{type(exc).__name__}: {exc}".split()))
+    cache = cache_nodes if cache_nodes > 0 else rcfg.target_cache_nodes
+    prefetch = prefetch_nodes if prefetch_nodes >= 0 else rcfg.prefetch_nodes
+    return RegistrationServer(route, method, cache, prefetch)
+
+
+def main() -> None:
+    """Entry point of ``rosrun ltr2_ros cmr_server_node``."""
+    import rospy
+
+    rospy.init_node("cmr_server")
+    from ltr2_ros.srv import Register, RegisterResponse
+
+    threads = int(rospy.get_param("~torch_threads", 1))
+    if threads > 0:
+        import torch
+
+        torch.set_num_threads(threads)
+    route = str(rospy.get_param("~route", ""))
+    method = str(rospy.get_param("~method", "cmr"))
+    wait_s = float(rospy.get_param("~wait_for_route_s", 0.0))
+    t0 = time.monotonic()
+    while True:
+        server = load_server(route, method, str(rospy.get_param("~checkpoint", "") or ""),
+                             str(rospy.get_param("~config", "") or ""), int(rospy.get_param("~cache_nodes", 0)),
+                             int(rospy.get_param("~prefetch_nodes", -1)), str(rospy.get_param("~device", "cpu")))
+        # a route still being built (or copied) appears later: only a missing/incomplete one is waited for
+        waiting = "RouteError" in server.error and ("not found" in server.error or "incomplete" in server.error)
+        if not waiting or time.monotonic() - t0 >= wait_s or rospy.is_shutdown():
+            break
+        time.sleep(0.5)
+    if server.error:
+        rospy.logerr("ltr2 cmr_server: %s (answering every request with this error)", server.error)
+    else:
+        rospy.loginfo("ltr2 cmr_server: %s on %s (%d nodes), cache %d, prefetch %d; ready in %.1f s",
+                      server.method.name, route, server.nodes, server.targets.cache_nodes, server.prefetch_nodes,
+                      time.monotonic() - t0)
+
+    def handle(req: Any) -> Any:
+        return server.serve(req, RegisterResponse())
+
+    rospy.Service("~register", Register, handle)
+    rospy.on_shutdown(server.shutdown)
+    rospy.spin()

@@ -1,0 +1,821 @@
+"""The live repeat: radar frames in, the localized pose and ``/cmd_vel`` out.
+
+A thin adapter over :class:`ltr2_ros.repeat.RepeatPipeline` (paper Sec. III-D, DESIGN.md §5
+"Repeat"): each radar message is decoded (``ltr2_cmr.adapters``), processed by the pipeline
+in the subscriber callback (``queue_size=1``: a slow frame makes the node drop stale frames
+instead of lagging) and its command published. The registration runs in process, or in
+``cmr_server_node`` through the ``ltr2_ros/Register`` service
+(:class:`ltr2_ros.registration_client.ServiceRegistration`).
+
+Private parameters (``launch/repeat.launch``):
+
+=======================  ======================  ==================================================
+``~route``               (required)              route database (``ltr2 teach`` output)
+``~wait_for_route_s``    ``0``                   wait this long for the route to appear complete
+                                                 (a teach still being built); 0: fail at once
+``~method``              ``""``                  registration method; ``""``: ``repeat.method``
+``~checkpoint``          ``""``                  CMR checkpoint; ``""``: ``repeat.checkpoint``/shipped
+``~config``              ``""``                  ``ltr2.yaml`` (or its directory); ``""``: the repo's
+``~overrides``           ``{}``                  ``repeat.*`` keys, e.g. ``{tracking.speed_mps: 1.0}``
+``~registration``        ``inprocess``           ``inprocess`` or ``service``
+``~service_name``        ``/ltr2/cmr_server/``   the server's ``~register`` (``service`` only)
+                         ``register``
+``~service_timeout_s``   ``5.0``                 wall seconds per service call
+``~radar_topic``         ``/radar_enhanced_pcl``
+``~radar_form``          ``pcl``                 ``pcl`` (sensor_msgs/PointCloud) or ``pcl2``
+``~odom_topic``          ``/odom``               wheel odometry, fused as a between factor
+``~use_wheel_odometry``  ``true``
+``~cmd_vel_topic``       ``/cmd_vel``
+``~base_frame``          ``base_link``
+``~route_frame``         ``route``               the teach odometry frame
+``~odom_frame``          ``odom``                parent of base_link (``tf_mode: route_to_odom``)
+``~tf_mode``             ``base_to_route``       how the pose goes on ``/tf`` (see below)
+``~extrinsics``          ``tf``                  ``tf`` (``/tf_static``), ``config`` (config/sensors)
+                                                 or ``tf_or_config`` (config when tf times out)
+``~tf_timeout_s``        ``30``                  wall seconds to wait for the extrinsics
+``~stale_check_hz``      ``10``                  timer calling ``pipeline.check_stale`` (ROS time)
+``~lockstep_ack``        ``true``                ack each frame on ``/ltr2/frame_ack`` (sim lockstep)
+``~publish_covariance``  ``true``                pose covariance from the repeat graph's marginals
+``~frame_log``           ``""``                  JSON-lines per-frame log file; ``""``: none
+``~idle_rate_hz``        ``2``                   zero ``/cmd_vel`` rate after a failed start
+``~torch_threads``       ``1``                   torch CPU threads (1: no oversubscription)
+=======================  ======================  ==================================================
+
+Topics. In: the radar, ``/odom``, ``/tf_static``. Out: ``/cmd_vel`` (Twist; zero whenever the
+health forbids driving, on a stale radar, at the route's end, after a fault and after a
+failed start), ``~pose`` (Odometry in ``route``, child ``base_link``), ``~target_node`` (Int32),
+``~status`` (String, JSON: ``state`` one of ``starting``, ``waiting_for_route``,
+``waiting_for_extrinsics``, ``ready`` (no frame yet), ``ok``, ``degraded``, ``lost``,
+``stopped``, ``done`` (route end), ``fault`` (an exception while processing; latched: the
+robot stays stopped until the node restarts), ``failed`` (could not start); plus reason,
+target node, registration ok/score, latency), ``~teach_path`` (Path, latched),
+``~graph`` (MarkerArray, latched: node spheres and the edge line strip) and
+``/ltr2/frame_ack`` (Header with the radar frame's stamp, after its ``/cmd_vel``).
+
+TF. ``base_link`` already has a parent (``odom``, from the base driver), and a frame can have
+only one, so by default (``tf_mode: base_to_route``) the node publishes ``base_link -> route``
+(the inverse of ``T_route_base``): ``lookup_transform('route', 'base_link', t)`` gives the pose
+all the same, and route-frame displays work in any fixed frame of the tree.
+``route_to_odom`` publishes REP 105's ``route -> odom`` (``T_route_base · T_odom_base⁻¹``, the
+odometry from ``~odom_topic`` at the frame's stamp; not in the simulator, whose ``world ->
+odom`` already parents odom), ``route_to_base`` the literal ``route -> base_link`` (only
+where nothing else publishes base_link's parent), ``none`` nothing.
+"""
+
+from __future__ import annotations
+
+import collections
+import inspect
+import json
+import math
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+TF_MODES = ("base_to_route", "route_to_odom", "route_to_base", "none")
+EXTRINSICS_SOURCES = ("tf", "config", "tf_or_config")
+REGISTRATIONS = ("inprocess", "service")
+RADAR_FORMS = ("pcl", "pcl2")
+#: wheel odometry noise per radar frame: roll pitch yaw (rad), x y z (m); as ``ltr2 repeat``
+WHEEL_SIGMAS = (0.02, 0.02, 0.005, 0.01, 0.01, 0.02)
+
+
+# ----------------------------------------------------------------------------- parameters
+
+
+def _as_bool(v: Any) -> bool:
+    if isinstance(v, str):
+        s = v.strip().lower()
+        if s in ("1", "true", "yes", "on"):
+            return True
+        if s in ("0", "false", "no", "off", ""):
+            return False
+        raise ValueError(f"not a boolean: {v!r}")
+    return bool(v)
+
+
+def flatten_overrides(value: Any, prefix: str = "") -> dict[str, Any]:
+    """``~overrides`` as dotted keys: a mapping (nested or dotted) or its YAML text."""
+    if value is None or value == "":
+        return {}
+    if isinstance(value, str):
+        import yaml
+
+        value = yaml.safe_load(value)
+        if value is None:
+            return {}
+    if not isinstance(value, dict):
+        raise ValueError(f"~overrides must be a mapping of repeat.* keys, got {type(value).__name__}")
+    out: dict[str, Any] = {}
+    for k, v in value.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict) and v:
+            out.update(flatten_overrides(v, key + "."))
+        else:
+            out[key] = v
+    return out
+
+
+@dataclass
+class RepeatNodeParams:
+    """The node's parameters (module doc); :meth:`from_ros` reads them."""
+
+    route: str = ""
+    wait_for_route_s: float = 0.0
+    method: str = ""
+    checkpoint: str = ""
+    config: str = ""
+    overrides: dict[str, Any] = field(default_factory=dict)
+    registration: str = "inprocess"
+    service_name: str = "/ltr2/cmr_server/register"
+    service_timeout_s: float = 5.0
+    radar_topic: str = "/radar_enhanced_pcl"
+    radar_form: str = "pcl"
+    odom_topic: str = "/odom"
+    use_wheel_odometry: bool = True
+    cmd_vel_topic: str = "/cmd_vel"
+    ack_topic: str = "/ltr2/frame_ack"
+    base_frame: str = "base_link"
+    route_frame: str = "route"
+    odom_frame: str = "odom"
+    tf_mode: str = "base_to_route"
+    extrinsics: str = "tf"
+    tf_timeout_s: float = 30.0
+    stale_check_hz: float = 10.0
+    lockstep_ack: bool = True
+    publish_covariance: bool = True
+    frame_log: str = ""
+    idle_rate_hz: float = 2.0
+    torch_threads: int = 1
+
+    def __post_init__(self) -> None:
+        checks = (("registration", REGISTRATIONS), ("radar_form", RADAR_FORMS), ("tf_mode", TF_MODES),
+                  ("extrinsics", EXTRINSICS_SOURCES))
+        for name, allowed in checks:
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"~{name} must be one of {', '.join(allowed)} (got {getattr(self, name)!r})")
+        if not self.service_timeout_s > 0:
+            raise ValueError(f"~service_timeout_s must be > 0 (got {self.service_timeout_s})")
+        self.overrides = flatten_overrides(self.overrides)
+
+    @classmethod
+    def from_ros(cls) -> RepeatNodeParams:
+        import rospy
+
+        d = cls()
+        kw: dict[str, Any] = {}
+        for name, default in vars(d).items():
+            v = rospy.get_param(f"~{name}", default)
+            if isinstance(default, bool):
+                v = _as_bool(v)
+            elif isinstance(default, float):
+                v = float(v)
+            elif isinstance(default, int):
+                v = int(v)
+            elif isinstance(default, str):
+                v = "" if v is None else str(v)
+            kw[name] = v
+        return cls(**kw)
+
+
+# ----------------------------------------------------------------------------- pure helpers
+
+
+def pose_covariance_ros(cov_sensor: np.ndarray, T_route_sensor: np.ndarray, T_base_sensor: np.ndarray) -> np.ndarray:
+    """The base pose's 6x6 covariance as ROS wants it: order x y z rx ry rz, axes of ``route``.
+
+    ``cov_sensor`` is GTSAM's marginal of the sensor pose (order rx ry rz tx ty tz, in the
+    pose's own tangent: ``T Exp(ξ)``). Moving it to the base, ``T_rs Exp(ξ) T_sb =
+    T_rb Exp(Ad(T_bs) ξ)``; then rotating the body-axis perturbation into the route frame.
+    """
+    C = np.asarray(cov_sensor, dtype=np.float64).reshape(6, 6)
+    T_bs = np.asarray(T_base_sensor, dtype=np.float64)
+    R, t = T_bs[:3, :3], T_bs[:3, 3]
+    tx = np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
+    Ad = np.zeros((6, 6))
+    Ad[:3, :3] = R
+    Ad[3:, 3:] = R
+    Ad[3:, :3] = tx @ R
+    C_base = Ad @ C @ Ad.T
+    R_rb = (np.asarray(T_route_sensor, dtype=np.float64) @ np.linalg.inv(T_bs))[:3, :3]
+    B = np.zeros((6, 6))
+    B[:3, :3] = R_rb
+    B[3:, 3:] = R_rb
+    C_route = B @ C_base @ B.T
+    perm = [3, 4, 5, 0, 1, 2]
+    out = C_route[np.ix_(perm, perm)]
+    return 0.5 * (out + out.T)
+
+
+def _finite(x: Any, nd: int = 4) -> float | None:
+    try:
+        v = float(x)
+    except (TypeError, ValueError):
+        return None
+    return round(v, nd) if math.isfinite(v) else None
+
+
+def status_dict(state: str, reason: str, *, result: Any = None, target_node: int | None = None,
+                nodes: int | None = None, latency_ms: float | None = None, frames: int = 0,
+                method: str = "", registration: str = "", may_drive: bool = False) -> dict[str, Any]:
+    """The ``~status`` JSON: the node's state, and the last frame's result when there is one."""
+    d: dict[str, Any] = {"state": state, "reason": reason, "may_drive": bool(may_drive),
+                         "target_node": target_node, "nodes": nodes, "frames": frames,
+                         "method": method, "registration": registration,
+                         "latency_ms": _finite(latency_ms, 2)}
+    if result is not None:
+        T = result.T_route_base
+        d.update({
+            "health_state": str(result.status.state), "stamp": _finite(result.stamp, 4),
+            "frame": result.frame_index, "registration_ok": bool(result.registration_ok),
+            "score": _finite(result.registration_score), "correction_m": _finite(result.correction_m),
+            "relocalized": bool(result.relocalized), "switched": bool(result.switched),
+            "doppler": result.doppler_status, "speed_mps": _finite(result.speed_mps),
+            "message": result.message,
+            "pose": None if T is None else [round(float(T[0, 3]), 4), round(float(T[1, 3]), 4),
+                                            round(math.atan2(T[1, 0], T[0, 0]), 5)],
+            "cmd": None if result.command is None else [round(result.command.v, 4),
+                                                        round(result.command.omega, 4)],
+        })
+    return d
+
+
+def node_state(result: Any, finished: bool, fault: str) -> tuple[str, str]:
+    """The reported state and reason of a processed frame."""
+    if fault:
+        return "fault", fault
+    if finished:
+        return "done", "route end reached"
+    return str(result.status.state), result.status.reason
+
+
+class OdomBuffer:
+    """Recent wheel odometry poses (``T_odom_base``) for the wheel factor and ``route_to_odom``."""
+
+    def __init__(self, max_samples: int = 1000, max_extrapolation_s: float = 0.1) -> None:
+        self._buf: collections.deque[tuple[float, np.ndarray]] = collections.deque(maxlen=max_samples)
+        self._lock = threading.Lock()
+        self.max_extrapolation_s = max_extrapolation_s
+
+    def add(self, stamp: float, T_odom_base: np.ndarray) -> None:
+        with self._lock:
+            if self._buf and stamp <= self._buf[-1][0]:
+                if stamp < self._buf[-1][0] - 1.0:  # time went back (a bag restarted): start over
+                    self._buf.clear()
+                else:
+                    return
+            self._buf.append((float(stamp), np.asarray(T_odom_base, dtype=np.float64)))
+
+    def at(self, t: float) -> np.ndarray | None:
+        """Pose at ``t``: interpolated inside the samples, the nearest end within the tolerance."""
+        from ltr2_cmr.bagio import interpolate_pose
+
+        with self._lock:
+            if not self._buf:
+                return None
+            stamps = np.array([s for s, _ in self._buf])
+            if t < stamps[0] - self.max_extrapolation_s or t > stamps[-1] + self.max_extrapolation_s:
+                return None
+            k = int(np.searchsorted(stamps, t))
+            lo, hi = max(k - 1, 0), min(k + 1, len(stamps))
+            sel = list(self._buf)[lo:hi]
+        st = np.array([s for s, _ in sel])
+        Ts = np.stack([T for _, T in sel])
+        return interpolate_pose(st, Ts, float(t), clamp_s=self.max_extrapolation_s)
+
+
+# ----------------------------------------------------------------------------- ROS messages
+
+
+def stamp_msg(t: float) -> Any:
+    import rospy
+
+    ns = round(float(t) * 1e9)
+    return rospy.Time(ns // 1_000_000_000, ns % 1_000_000_000)
+
+
+def odometry_msg(T_route_base: np.ndarray, stamp: Any, frame_id: str, child_frame_id: str,
+                 covariance: np.ndarray | None = None, speed_mps: float | None = None) -> Any:
+    """``nav_msgs/Odometry`` of the localized base pose (twist: the Doppler forward speed)."""
+    from nav_msgs.msg import Odometry
+    from std_msgs.msg import Header
+
+    from ltr2_sim.ros_messages import pose_msg
+
+    msg = Odometry(header=Header(stamp=stamp, frame_id=frame_id), child_frame_id=child_frame_id)
+    msg.pose.pose = pose_msg(T_route_base)
+    if covariance is not None:
+        msg.pose.covariance = [float(v) for v in np.asarray(covariance, dtype=np.float64).reshape(36)]
+    if speed_mps is not None and math.isfinite(speed_mps):
+        msg.twist.twist.linear.x = float(speed_mps)
+    return msg
+
+
+def tf_message(mode: str, T_route_base: np.ndarray, stamp: Any, route_frame: str, base_frame: str,
+               odom_frame: str, T_odom_base: np.ndarray | None = None) -> Any:
+    """The ``/tf`` message of one pose for ``tf_mode`` (None when there is nothing to publish)."""
+    from geometry_msgs.msg import Quaternion, Transform, TransformStamped, Vector3
+    from std_msgs.msg import Header
+    from tf2_msgs.msg import TFMessage
+
+    from ltr2_gtsam.se3 import invert
+    from ltr2_sim.ros_messages import quaternion_from_matrix
+
+    T_route_base = np.asarray(T_route_base, dtype=np.float64)
+    if mode == "base_to_route":
+        parent, child, T = base_frame, route_frame, invert(T_route_base)
+    elif mode == "route_to_base":
+        parent, child, T = route_frame, base_frame, T_route_base
+    elif mode == "route_to_odom":
+        if T_odom_base is None:
+            return None
+        parent, child, T = route_frame, odom_frame, T_route_base @ invert(np.asarray(T_odom_base, float))
+    else:
+        return None
+    x, y, z, w = quaternion_from_matrix(T)
+    tr = Transform(translation=Vector3(x=float(T[0, 3]), y=float(T[1, 3]), z=float(T[2, 3])),
+                   rotation=Quaternion(x=x, y=y, z=z, w=w))
+    return TFMessage(transforms=[TransformStamped(header=Header(stamp=stamp, frame_id=parent),
+                                                  child_frame_id=child, transform=tr)])
+
+
+def teach_path_msg(T_route_base: np.ndarray, frame_id: str) -> Any:
+    """``nav_msgs/Path`` of the teach base poses (stamp 0: rviz uses the latest transform)."""
+    from ltr2_sim.ros_messages import path_msg
+
+    xyz = np.asarray(T_route_base, dtype=np.float64).reshape(-1, 4, 4)[:, :3, 3]
+    return path_msg(xyz, 0.0, epoch=0.0, frame_id=frame_id)
+
+
+def graph_markers(T_route_nodes: np.ndarray, frame_id: str, ns: str = "ltr2_route_graph") -> Any:
+    """``visualization_msgs/MarkerArray``: the teach nodes as spheres and the edges as a line strip."""
+    import rospy
+    from geometry_msgs.msg import Point
+    from std_msgs.msg import ColorRGBA, Header
+    from visualization_msgs.msg import Marker, MarkerArray
+
+    xyz = np.asarray(T_route_nodes, dtype=np.float64).reshape(-1, 4, 4)[:, :3, 3]
+    pts = [Point(x=float(p[0]), y=float(p[1]), z=float(p[2])) for p in xyz]
+    hdr = Header(stamp=rospy.Time(0), frame_id=frame_id)
+    nodes = Marker(header=hdr, ns=ns, id=0, type=Marker.SPHERE_LIST, action=Marker.ADD, points=pts,
+                   color=ColorRGBA(r=1.0, g=0.55, b=0.0, a=0.9))
+    nodes.scale.x = nodes.scale.y = nodes.scale.z = 0.3
+    nodes.pose.orientation.w = 1.0
+    edges = Marker(header=hdr, ns=ns, id=1, type=Marker.LINE_STRIP, action=Marker.ADD, points=pts,
+                   color=ColorRGBA(r=0.2, g=0.6, b=1.0, a=0.8))
+    edges.scale.x = 0.05
+    edges.pose.orientation.w = 1.0
+    return MarkerArray(markers=[nodes, edges])
+
+
+def transform_matrix(tf: Any) -> np.ndarray:
+    """4x4 of a ``geometry_msgs/Transform``(Stamped)."""
+    from scipy.spatial.transform import Rotation
+
+    tr = getattr(tf, "transform", tf)
+    q = tr.rotation
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_quat([q.x, q.y, q.z, q.w]).as_matrix()
+    T[:3, 3] = [tr.translation.x, tr.translation.y, tr.translation.z]
+    return T
+
+
+def twist_msg(v: float = 0.0, omega: float = 0.0) -> Any:
+    from geometry_msgs.msg import Twist
+
+    msg = Twist()
+    msg.linear.x, msg.angular.z = float(v), float(omega)
+    return msg
+
+
+# ----------------------------------------------------------------------------- the node
+
+
+class SetupError(RuntimeError):
+    """The repeat cannot start; the message is one line."""
+
+
+class RepeatNode:
+    """ROS adapter of one RepeatPipeline (module doc). ``start()`` sets up and subscribes."""
+
+    def __init__(self, p: RepeatNodeParams) -> None:
+        import rospy
+        from geometry_msgs.msg import Twist
+        from nav_msgs.msg import Odometry, Path
+        from std_msgs.msg import Int32, String
+        from tf2_msgs.msg import TFMessage
+        from visualization_msgs.msg import MarkerArray
+
+        self.p = p
+        self.pipeline: Any = None
+        self.route: Any = None
+        self.method_name = ""
+        self._lock = threading.Lock()
+        self._fault = ""
+        self._failed = ""
+        self._frames = 0
+        self._faults = 0
+        self._last_odom_T: np.ndarray | None = None
+        self._last_stamp: float | None = None  #: newest radar stamp processed
+        self._odom = OdomBuffer()
+        self._wheel_ok = False
+        self._log: Any = None
+        self._stale_timer: Any = None
+        self._ack_pub: Any = None
+        self._T_bs: np.ndarray | None = None
+        self._status_pub = rospy.Publisher("~status", String, queue_size=10, latch=True)
+        self._cmd_pub = rospy.Publisher(p.cmd_vel_topic, Twist, queue_size=10, tcp_nodelay=True)
+        self._pose_pub = rospy.Publisher("~pose", Odometry, queue_size=10)
+        self._target_pub = rospy.Publisher("~target_node", Int32, queue_size=10, latch=True)
+        self._path_pub = rospy.Publisher("~teach_path", Path, queue_size=1, latch=True)
+        self._graph_pub = rospy.Publisher("~graph", MarkerArray, queue_size=1, latch=True)
+        self._tf_pub = rospy.Publisher("/tf", TFMessage, queue_size=100) if p.tf_mode != "none" else None
+        self._publish_status(status_dict("starting", "loading the route and the registration method",
+                                         registration=p.registration))
+
+    # -- start -------------------------------------------------------------------------
+
+    def start(self) -> bool:
+        """Set up the pipeline and subscribe; False (status ``failed``, zero /cmd_vel) on failure."""
+        import rospy
+
+        t0 = time.monotonic()
+        try:
+            self._setup()
+        except rospy.ROSInterruptException:
+            raise
+        except Exception as exc:  # noqa: BLE001 - every setup problem ends as one line and a stop
+            msg = " ".join(str(exc).split()) if isinstance(exc, SetupError) else \
+                " ".join(f"{type(exc).__name__}: {exc}".split())
+            self._fail(msg)
+            return False
+        self._subscribe()
+        rospy.loginfo("ltr2 repeat: %s (%s) on %s, %d nodes, %.1f m; extrinsics from %s; tf %s; ready in %.1f s",
+                      self.method_name, self.p.registration, self.p.route, len(self.pipeline.targets),
+                      self.pipeline.path.length, self._extrinsics_source, self.p.tf_mode, time.monotonic() - t0)
+        return True
+
+    def _setup(self) -> None:
+        from ltr2_cmr.doppler import load_doppler_config
+        from ltr2_gtsam.route_db import Route, RouteError
+        from ltr2_gtsam.se3 import invert
+        from ltr2_ros.repeat import RepeatPipeline, check_route_sensors, load_repeat_config
+
+        p = self.p
+        try:
+            cfg = load_repeat_config(p.config or None, p.overrides)
+        except KeyError as exc:
+            raise SetupError(f"~overrides: {exc.args[0] if exc.args else exc}") from None
+        self.method_name = p.method or cfg.method
+        if not p.route:
+            raise SetupError("~route is not set (path of the route database built by ltr2 teach)")
+        self.route = self._open_route(Route, RouteError)
+        method = self._build_method(cfg)
+        T_bl, T_br = self._extrinsics()
+        check_route_sensors(self.route, T_bl, T_br)
+        node_frames = None
+        if p.registration == "service":
+            from ltr2_ros.registration_client import NodeRefs
+
+            node_frames = NodeRefs(self.route)
+        self.pipeline = RepeatPipeline(self.route, cfg, method, T_bl, T_br, load_doppler_config(),
+                                       node_frames=node_frames)
+        self._T_bs = self.pipeline.T_bs
+        self._process_takes_wheel = "wheel" in inspect.signature(self.pipeline.process).parameters
+        if p.frame_log:
+            Path(p.frame_log).parent.mkdir(parents=True, exist_ok=True)
+            self._log = open(p.frame_log, "w", buffering=1)  # noqa: SIM115 - closed on shutdown
+        # latched displays of the route
+        T_rb_nodes = self.pipeline.targets.T_route_l @ invert(self.pipeline.T_bl)
+        try:
+            _, odo = self.route.odometry()
+            dense = odo @ invert(self.pipeline.T_bl) if len(odo) > 1 else T_rb_nodes
+        except Exception:  # noqa: BLE001 - an old route without odometry: nodes only
+            dense = T_rb_nodes
+        self._path_pub.publish(teach_path_msg(dense, p.route_frame))
+        self._graph_pub.publish(graph_markers(self.pipeline.targets.T_route_l, p.route_frame))
+
+    def _open_route(self, Route: Any, RouteError: type[Exception]) -> Any:
+        import rospy
+
+        deadline = time.monotonic() + max(self.p.wait_for_route_s, 0.0)
+        announced = False
+        while True:
+            try:
+                return Route.open(self.p.route, require_complete=True)
+            except RouteError as exc:
+                # only a route not there yet (or still being written) is worth waiting for
+                pending = "not found" in str(exc) or "incomplete" in str(exc)
+                if not pending or time.monotonic() >= deadline or rospy.is_shutdown():
+                    raise SetupError(f"route: {exc}") from None
+                if not announced:
+                    rospy.loginfo("ltr2 repeat: waiting up to %.0f s for the route %s (%s)",
+                                  self.p.wait_for_route_s, self.p.route, exc)
+                    self._publish_status(status_dict("waiting_for_route", str(exc), registration=self.p.registration))
+                    announced = True
+                time.sleep(0.5)
+
+    def _build_method(self, cfg: Any) -> Any:
+        p = self.p
+        if p.registration == "service":
+            from ltr2_ros.registration_client import ServiceRegistration
+
+            return ServiceRegistration(p.service_name, p.service_timeout_s, name=self.method_name)
+        from ltr2_cmr.registration import build_registration, load_registration_config
+
+        try:
+            return build_registration(self.method_name, load_registration_config(p.config or None),
+                                      checkpoint=p.checkpoint or cfg.checkpoint)
+        except FileNotFoundError as exc:
+            raise SetupError(str(exc)) from None
+        except ValueError as exc:
+            raise SetupError(f"~method: {exc}") from None
+
+    def _extrinsics(self) -> tuple[np.ndarray, np.ndarray]:
+        """``T_base_lidar``, ``T_base_radar`` from /tf_static (or the sensor config)."""
+        import rospy
+
+        sensors = (self.route.metadata.get("sensors") or {}) if self.route is not None else {}
+        from ltr2_sim.config import load_sim_config
+
+        sim = load_sim_config()
+        base = self.p.base_frame or sensors.get("base_frame") or sim.base.base_frame
+        lidar = sensors.get("lidar_frame") or sim.lidar.frame_id
+        radar = sensors.get("radar_frame") or sim.radar.frame_id
+        self._radar_frame_id = radar
+        if self.p.extrinsics != "config":
+            self._publish_status(status_dict("waiting_for_extrinsics", f"waiting for /tf_static {base} -> {lidar}, "
+                                             f"{radar}", registration=self.p.registration))
+            try:
+                T = self._lookup_static(base, [lidar, radar], self.p.tf_timeout_s)
+                self._extrinsics_source = "/tf_static"
+                return T[lidar], T[radar]
+            except SetupError as exc:
+                if self.p.extrinsics == "tf":
+                    raise
+                rospy.logwarn("ltr2 repeat: %s; using config/sensors (~extrinsics: tf_or_config)", exc)
+        ext = sim.base.extrinsics
+        self._extrinsics_source = "config/sensors"
+        return ext.lidar.matrix(), ext.radar.matrix()
+
+    def _lookup_static(self, base: str, children: list[str], timeout_s: float) -> dict[str, np.ndarray]:
+        """Wall-clock wait for tf: with /use_sim_time the clock may not run yet (a sim in lockstep
+        waits for this node), so no tf2 call that sleeps in ROS time is used."""
+        import rospy
+
+        try:
+            import tf2_ros
+        except ImportError:
+            raise SetupError("python3-tf2-ros is not installed (make setup), or set ~extrinsics: config") from None
+        buf = tf2_ros.Buffer()
+        listener = tf2_ros.TransformListener(buf)
+        deadline = time.monotonic() + max(timeout_s, 0.0)
+        out: dict[str, np.ndarray] = {}
+        try:
+            while True:
+                for c in children:
+                    if c in out:
+                        continue
+                    try:
+                        out[c] = transform_matrix(buf.lookup_transform(base, c, rospy.Time(0)))
+                    except (tf2_ros.LookupException, tf2_ros.ConnectivityException, tf2_ros.ExtrapolationException):
+                        pass
+                if len(out) == len(children):
+                    return out
+                if time.monotonic() > deadline or rospy.is_shutdown():
+                    missing = ", ".join(f"{base} -> {c}" for c in children if c not in out)
+                    raise SetupError(f"no extrinsics on /tf_static within {timeout_s:g} s: {missing}")
+                time.sleep(0.05)
+        finally:
+            listener.unregister()
+
+    def _subscribe(self) -> None:
+        import rospy
+        from nav_msgs.msg import Odometry
+        from sensor_msgs.msg import PointCloud, PointCloud2
+        from std_msgs.msg import Header
+
+        p = self.p
+        if p.use_wheel_odometry or p.tf_mode == "route_to_odom":
+            rospy.Subscriber(p.odom_topic, Odometry, self._on_odom, queue_size=200, tcp_nodelay=True)
+        msg_type = PointCloud if p.radar_form == "pcl" else PointCloud2
+        # the radar first, then the ack topic: the sim's lockstep contract
+        rospy.Subscriber(p.radar_topic, msg_type, self._on_radar, queue_size=1, buff_size=1 << 24,
+                         tcp_nodelay=True)
+        if p.lockstep_ack:
+            self._ack_pub = rospy.Publisher(p.ack_topic, Header, queue_size=10, tcp_nodelay=True)
+        if p.stale_check_hz > 0:
+            self._stale_timer = rospy.Timer(rospy.Duration(1.0 / p.stale_check_hz), self._on_timer)
+        self._publish_status(status_dict("ready", f"waiting for radar frames on {p.radar_topic}",
+                                         nodes=len(self.pipeline.targets), method=self.method_name,
+                                         registration=p.registration, target_node=self.pipeline.target))
+
+    def _fail(self, msg: str) -> None:
+        import rospy
+
+        self._failed = msg
+        rospy.logerr("ltr2 repeat: %s", msg)
+        self._publish_status(status_dict("failed", msg, method=self.method_name or self.p.method,
+                                         registration=self.p.registration))
+        threading.Thread(target=self._idle_loop, name="ltr2-repeat-idle", daemon=True).start()
+
+    def _idle_loop(self) -> None:
+        """After a failed start: zero /cmd_vel (and the status) at a low wall-clock rate."""
+        import rospy
+
+        period = 1.0 / max(self.p.idle_rate_hz, 0.1)
+        while not rospy.is_shutdown():
+            self._cmd_pub.publish(twist_msg())
+            self._publish_status(status_dict("failed", self._failed, method=self.method_name or self.p.method,
+                                             registration=self.p.registration))
+            time.sleep(period)
+
+    # -- callbacks ---------------------------------------------------------------------
+
+    def _on_odom(self, msg: Any) -> None:
+        T = transform_matrix(_PoseAsTransform(msg.pose.pose))
+        self._odom.add(msg.header.stamp.to_sec(), T)
+
+    def _decode(self, msg: Any) -> Any:
+        from ltr2_cmr.adapters import radar_from_pointcloud, radar_from_pointcloud2
+        from ltr2_sim.config import load_sim_config
+
+        if not hasattr(self, "_radar_cfg"):
+            self._radar_cfg = load_sim_config().radar
+        if self.p.radar_form == "pcl":
+            return radar_from_pointcloud(msg, self._radar_cfg, topic=self.p.radar_topic)
+        return radar_from_pointcloud2(msg, self._radar_cfg, topic=self.p.radar_topic)
+
+    def _wheel(self, stamp: float) -> tuple[np.ndarray, np.ndarray] | None:
+        if not self.p.use_wheel_odometry:
+            return None
+        T_now = self._odom.at(stamp)
+        prev, self._last_odom_T = self._last_odom_T, T_now
+        if T_now is None or prev is None:
+            return None
+        from ltr2_gtsam.se3 import invert
+
+        return invert(prev) @ T_now, np.diag(np.square(WHEEL_SIGMAS))
+
+    def _on_radar(self, msg: Any) -> None:
+        import rospy
+
+        from ltr2_cmr.frames import FrameError
+
+        t_in = time.perf_counter()
+        with self._lock:
+            if self.pipeline is None:
+                return
+            res = None
+            transient = ""
+            try:
+                frame = self._decode(msg)
+            except FrameError as exc:
+                transient = f"bad radar message: {exc}"
+                rospy.logwarn_throttle(5.0, f"ltr2 repeat: {transient}")
+            if not transient:
+                stamp = float(frame.stamp)
+                self._last_stamp = stamp if self._last_stamp is None else max(self._last_stamp, stamp)
+                try:
+                    wheel = self._wheel(float(frame.stamp))
+                    kw = {"wheel": wheel} if self._process_takes_wheel else {}
+                    res = self.pipeline.process(frame, **kw)
+                except Exception as exc:  # noqa: BLE001 - a bug must stop the robot, not the node
+                    self._faults += 1
+                    self._fault = self._fault or " ".join(f"fault: {type(exc).__name__}: {exc}".split())
+                    rospy.logerr("ltr2 repeat: exception while processing the frame at %.3f s: %s: %s; stopping",
+                                 msg.header.stamp.to_sec(), type(exc).__name__, exc)
+                    try:
+                        self.pipeline.health.stop(self._fault, float(frame.stamp))
+                    except Exception:  # noqa: BLE001
+                        pass
+            self._frames += 1
+            cmd = res.command if res is not None else None
+            drive = cmd is not None and not self._fault and not transient
+            self._cmd_pub.publish(twist_msg(cmd.v, cmd.omega) if drive else twist_msg())
+            if self._ack_pub is not None:  # after its /cmd_vel (the lockstep contract)
+                from std_msgs.msg import Header
+
+                self._ack_pub.publish(Header(stamp=msg.header.stamp, frame_id=msg.header.frame_id))
+            latency = (time.perf_counter() - t_in) * 1e3
+            try:
+                self._publish_frame(msg, res, transient, latency)
+            except Exception as exc:  # noqa: BLE001 - display problems never stop the loop
+                rospy.logwarn_throttle(10.0, f"ltr2 repeat: publishing the frame's outputs failed: {exc}")
+
+    def _publish_frame(self, msg: Any, res: Any, transient: str, latency_ms: float) -> None:
+        from std_msgs.msg import Int32
+
+        pl = self.pipeline
+        common = {"nodes": len(pl.targets), "frames": self._frames, "method": self.method_name,
+                  "registration": self.p.registration, "latency_ms": latency_ms}
+        if res is None:
+            state, reason = ("fault", self._fault) if self._fault else ("fault", transient)
+            self._publish_status(status_dict(state, reason, target_node=pl.target, **common))
+            return
+        state, reason = node_state(res, pl.finished, self._fault)
+        may_drive = bool(res.status.may_drive and not self._fault and not pl.finished)
+        self._publish_status(status_dict(state, reason, result=res, target_node=res.target_node,
+                                         may_drive=may_drive, **common))
+        self._target_pub.publish(Int32(data=int(res.target_node)))
+        if res.T_route_base is not None and pl.initialized:
+            cov = None
+            if self.p.publish_covariance and res.T_route_radar is not None:
+                try:
+                    cov = pose_covariance_ros(pl.graph.covariance(res.frame_index), res.T_route_radar, self._T_bs)
+                except Exception:  # noqa: BLE001 - the window may not hold the frame (a restart)
+                    cov = None
+            self._pose_pub.publish(odometry_msg(res.T_route_base, msg.header.stamp, self.p.route_frame,
+                                                self.p.base_frame, cov, res.speed_mps))
+            if self._tf_pub is not None:
+                T_ob = self._odom.at(msg.header.stamp.to_sec()) if self.p.tf_mode == "route_to_odom" else None
+                tfm = tf_message(self.p.tf_mode, res.T_route_base, msg.header.stamp, self.p.route_frame,
+                                 self.p.base_frame, self.p.odom_frame, T_ob)
+                if tfm is not None:
+                    self._tf_pub.publish(tfm)
+        if self._log is not None:
+            row = res.log_row()
+            row.update({"node_latency_ms": round(latency_ms, 2), "node_state": state})
+            self._log.write(json.dumps(row) + "\n")
+
+    def _on_timer(self, event: Any) -> None:
+        """Stale radar: the pipeline stops the robot; publish the zero command and the status."""
+        import rospy
+
+        now = rospy.get_time()
+        if now <= 0.0:
+            return
+        with self._lock:
+            if self.pipeline is None:
+                return
+            # /clock and the radar come over different connections: a frame can be processed
+            # before this node's clock has reached its stamp. That frame is fresh, not a jump
+            # back in time (which the health monitor would latch as a stop).
+            if self._last_stamp is not None:
+                now = max(now, self._last_stamp)
+            status = self.pipeline.check_stale(now)
+            if status.state == "stopped" and "stale" in status.reason:
+                self._cmd_pub.publish(twist_msg())
+                self._publish_status(status_dict("stopped", status.reason, target_node=self.pipeline.target,
+                                                 nodes=len(self.pipeline.targets), frames=self._frames,
+                                                 method=self.method_name, registration=self.p.registration))
+
+    def _publish_status(self, d: dict[str, Any]) -> None:
+        from std_msgs.msg import String
+
+        self._status_pub.publish(String(data=json.dumps(d)))
+
+    def shutdown(self) -> None:
+        try:
+            self._cmd_pub.publish(twist_msg())
+        except Exception:  # noqa: BLE001 - shutting down
+            pass
+        if self._log is not None:
+            self._log.close()
+            self._log = None
+
+
+@dataclass
+class _PoseAsTransform:
+    """A geometry_msgs/Pose seen as a Transform (for :func:`transform_matrix`)."""
+
+    pose: Any
+
+    @property
+    def transform(self) -> Any:
+        return self
+
+    @property
+    def translation(self) -> Any:
+        return self.pose.position
+
+    @property
+    def rotation(self) -> Any:
+        return self.pose.orientation
+
+
+def main() -> None:
+    """Entry point of ``rosrun ltr2_ros repeat_node``."""
+    import rospy
+
+    rospy.init_node("repeat")
+    try:
+        params = RepeatNodeParams.from_ros()
+    except ValueError as exc:
+        rospy.logfatal("ltr2 repeat: %s", exc)
+        raise SystemExit(2) from None
+    if params.torch_threads > 0:
+        try:
+            import torch
+
+            torch.set_num_threads(params.torch_threads)
+        except ImportError:
+            pass
+    node = RepeatNode(params)
+    rospy.on_shutdown(node.shutdown)
+    node.start()
+    rospy.spin()
