@@ -16,7 +16,9 @@
   <arg name="rate" default="1.0" doc="realtime factor; 0: as fast as possible"/>
   <arg name="lockstep" default="false" doc="after each radar frame wait for /ltr2/frame_ack"/>
   <arg name="lockstep_timeout_s" default="5.0" doc="wall seconds to wait for one ack"/>
+  <arg name="lockstep_startup_s" default="30.0" doc="wall seconds to wait for a lockstep consumer at start"/>
   <arg name="exit_on_finish" default="false" doc="shut the node down at the route's end"/>
+  <arg name="hold_on_finish" default="true" doc="cmd_vel driver: stop the base at the route's end; false: keep following /cmd_vel"/>
   <arg name="use_sim_time" default="true" doc="the sim node publishes /clock and is the clock"/>
   <arg name="rviz" default="false" doc="start rviz with config/rviz/ltr2.rviz"/>
   <arg name="rviz_config" default="$(dirname)/../config/rviz/ltr2.rviz"/>
@@ -34,7 +36,9 @@
     <param name="rate" value="$(arg rate)"/>
     <param name="lockstep" value="$(arg lockstep)"/>
     <param name="lockstep_timeout_s" value="$(arg lockstep_timeout_s)"/>
+    <param name="lockstep_startup_s" value="$(arg lockstep_startup_s)"/>
     <param name="exit_on_finish" value="$(arg exit_on_finish)"/>
+    <param name="hold_on_finish" value="$(arg hold_on_finish)"/>
   </node>
 
   <group if="$(arg rviz)">

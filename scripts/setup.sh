@@ -23,13 +23,14 @@ STAMPS="$ROOT/.stamps"
 PKGS=(ltr2_cmr ltr2_gtsam ltr2_sim ltr2_ros)
 
 # Debian 12 packages: ROS 1 core (rospy, roslaunch, rosbag, message packages, catkin),
-# rostest, message generation, the venv, and the shared libraries the pip wheels load
-# (open3d: libusb, libGL/EGL, X11; torch/open3d: libgomp).
+# rostest, message generation, tf2_ros (the repeat node reads the extrinsics from /tf_static),
+# the venv, and the shared libraries the pip wheels load (open3d: libusb, libGL/EGL, X11;
+# torch/open3d: libgomp).
 APT_PACKAGES=(
     ros-core-python-dev ros-core-dev catkin ros-message-generation
     python3-rospy python3-roslaunch python3-rosbag python3-rostest librostest-dev
     python3-rosgraph-msgs python3-std-msgs python3-sensor-msgs python3-nav-msgs
-    python3-geometry-msgs python3-visualization-msgs python3-tf2-msgs ros-tf2-msgs
+    python3-geometry-msgs python3-visualization-msgs python3-tf2-msgs ros-tf2-msgs python3-tf2-ros
     python3-catkin-pkg python3-venv python3-dev python3-setuptools
     libusb-1.0-0 libgomp1 libgl1 libegl1 libx11-6
     cmake g++ make

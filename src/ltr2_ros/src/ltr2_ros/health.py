@@ -275,10 +275,13 @@ class HealthMonitor:
         if ref is None:
             self._watch_start = now
             return self.status(now)
-        if now < ref - cfg.max_time_jump_back_s:
+        # The timer's clock and the frames arrive on different connections: a clock a little
+        # behind the last frame's stamp is a zero gap, not a jump. Only a clock far behind
+        # (a restarted bag or simulator) latches; frame stamps going back latch in update_frame.
+        if now < ref - max(cfg.stale_sensor_s, cfg.max_time_jump_back_s):
             return self._latch(f"stopped: time jump backwards: clock {now:.3f} s is {ref - now:.3f} s before "
                                f"the last frame {ref:.3f} s; reset required", now)
-        gap = now - ref
+        gap = max(now - ref, 0.0)
         if gap > cfg.stale_sensor_s:
             none_yet = " (none received yet)" if self._last_received is None else ""
             self._stop_kind, self._stop_reason = _STALE, f"stale radar: no frame for {gap:.2f} s{none_yet}"

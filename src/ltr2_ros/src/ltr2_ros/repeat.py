@@ -408,7 +408,15 @@ class RepeatPipeline:
 
         # prior (eq. 12 / eq. 9 through the graph's last estimate) and registration
         n = self.target
-        motion = D if D is not None else (self.last_motion if self.last_motion is not None else np.eye(4))
+        if D is not None:
+            motion = D
+        elif wheel is not None:  # no Doppler motion (a gap, a failed fit): the wheels say how far
+            motion = invert(self.T_bs) @ wheel[0] @ self.T_bs
+        elif self.last_motion is not None and dt is not None and dt > 0:  # constant velocity over the gap
+            steps = max(1, min(int(round(dt * self.cfg.radar_rate_hz)), 50))
+            motion = np.linalg.matrix_power(self.last_motion, steps)
+        else:
+            motion = np.eye(4)
         T_route_pred = self.last_T_route_s @ motion
         prior = invert(self.targets.T_route_l[n]) @ T_route_pred
         t0 = time.perf_counter()

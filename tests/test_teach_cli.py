@@ -1,0 +1,263 @@
+"""``ltr2 teach`` and ``ltr2 route info|export`` on a tiny simulated teach bag (no ROS master).
+
+The CLI runs in a subprocess, as in tests/test_cli.py, so exit statuses and stderr are the
+real ones. One 10 m teach drive (smoke, seed 7) is recorded once for the module; the fixed
+selection route with ground-truth odometry is built once and inspected by several tests;
+the adaptive run (stage 1 with the shipped CMR) is the slow one.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+LTR2 = [sys.executable, "-m", "ltr2_ros.cli"]
+LIDAR = "/rslidar_points"
+FIXED = "fixed:1.0,10"
+GT_ODOM = "topic:/ground_truth/odom"
+LENGTH_M = 10.0
+
+
+def run(*args: str, timeout: float = 600) -> subprocess.CompletedProcess:
+    return subprocess.run([*LTR2, *args], capture_output=True, text=True, timeout=timeout)
+
+
+def one_line_error(out: subprocess.CompletedProcess, *needles: str) -> str:
+    """A known failure: exit status 2 (the CLI's, see ltr2_sim.cli.report_error), one stderr line."""
+    assert out.returncode == 2, (out.returncode, out.stdout, out.stderr)
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1, out.stderr
+    assert lines[0].startswith("ltr2: error: "), lines[0]
+    for needle in needles:
+        assert needle in lines[0], lines[0]
+    return lines[0]
+
+
+@pytest.fixture(scope="module")
+def tiny_bag(tmp_path_factory) -> tuple[Path, object]:
+    from ltr2_sim.record import record
+
+    out = tmp_path_factory.mktemp("teach_cli") / "tiny_teach.bag"
+    summary = record("smoke", 7, out, "teach", LENGTH_M, progress=False)
+    assert summary.reached_end
+    return out, summary
+
+
+@pytest.fixture(scope="module")
+def fixed_route(tiny_bag, tmp_path_factory) -> tuple[Path, subprocess.CompletedProcess]:
+    bag, _ = tiny_bag
+    out = tmp_path_factory.mktemp("fixed") / "fixed.db"
+    proc = run("teach", "--bag", str(bag), "--out", str(out), "--selection", FIXED, "--odometry", GT_ODOM, "--quiet")
+    assert proc.returncode == 0, proc.stderr
+    return out, proc
+
+
+def _lidar_frames(summary) -> int:
+    return int(summary.counts[LIDAR])
+
+
+# ----------------------------------------------------------------------------- teach, fixed
+
+
+def test_teach_fixed_selection_writes_a_complete_route(tiny_bag, fixed_route):
+    from ltr2_gtsam.route_db import Route
+
+    bag, summary = tiny_bag
+    route_path, proc = fixed_route
+    assert "complete      True" in proc.stdout
+    assert proc.stderr == ""  # --quiet: no progress bars, no log lines
+    n = _lidar_frames(summary)
+    with Route.open(route_path, require_complete=True) as route:
+        info = route.info()
+        meta = route.metadata
+        frames = route.frame_indices.copy()
+        scans = [route.scan(int(i)) for i in route.node_ids]
+        edges = route.edges
+    # one node per metre (or 10 deg) along ~10 m, the first and the last frame always
+    assert 5 <= info["nodes"] <= 20, info
+    assert len(edges) == info["nodes"] - 1
+    assert frames[0] == 0 and frames[-1] == n - 1
+    assert np.all(np.diff(frames) > 0)
+    assert info["odometry_samples"] == n
+    # ground-truth odometry: the LiDAR's path is the drive (the sensor sits near the base centre)
+    assert info["odometry_length_m"] == pytest.approx(summary.distance_m, rel=0.1)
+    assert info["length_m"] == pytest.approx(summary.distance_m, rel=0.15)
+    assert meta["source_bag"] == str(bag.resolve())
+    assert meta["selection_method"] == FIXED
+    assert meta["odometry_source"] == GT_ODOM
+    assert meta["registration_method"] is None  # fixed selection registers nothing
+    assert meta["parameters"]["teach"]["selection"] == FIXED
+    assert all(s is not None and s.n_points > 1000 for s in scans)
+
+
+def test_route_info_text(tiny_bag, fixed_route):
+    route_path, _ = fixed_route
+    out = run("route", "info", str(route_path))
+    assert out.returncode == 0, out.stderr
+    text = out.stdout
+    assert text.splitlines()[0] == f"route {route_path}"
+    assert "complete      True" in text
+    assert f"selection     {FIXED}" in text
+    assert f"odometry      {GT_ODOM}" in text
+    assert "MB/km" in text and "built in" in text
+    assert "stage 1" not in text  # only adaptive routes have stages
+
+
+def test_route_info_json(tiny_bag, fixed_route):
+    from ltr2_gtsam.route_db import Route
+
+    _, summary = tiny_bag
+    route_path, _ = fixed_route
+    out = run("route", "info", "--json", str(route_path))
+    assert out.returncode == 0, out.stderr
+    info = json.loads(out.stdout)
+    with Route.open(route_path) as route:
+        nodes = len(route.node_ids)
+    assert info["complete"] is True
+    assert info["nodes"] == nodes and info["edges"] == nodes - 1
+    assert info["odometry_samples"] == _lidar_frames(summary)
+    assert info["selection"] == FIXED
+    assert info["odometry_source"] == GT_ODOM
+    assert info["selection_report"] == {"selection": FIXED, "nodes": nodes}
+    assert info["storage_mb"] > 0 and info["length_m"] > 0
+    assert {"schema_version", "created_utc", "metadata_keys", "mb_per_km"} <= set(info)
+
+
+def test_route_export_g2o_and_png(fixed_route, tmp_path):
+    route_path, _ = fixed_route
+    g2o, png = tmp_path / "out" / "route.g2o", tmp_path / "route.png"
+    out = run("route", "export", str(route_path), "--g2o", str(g2o), "--png", str(png))
+    assert out.returncode == 0, out.stderr
+    info = json.loads(run("route", "info", "--json", str(route_path)).stdout)
+    lines = g2o.read_text().splitlines()
+    vertices = [ln for ln in lines if ln.startswith("VERTEX_SE3")]
+    edges = [ln for ln in lines if ln.startswith("EDGE_SE3")]
+    assert len(vertices) == info["nodes"]
+    assert len(edges) == info["nodes"] - 1
+    assert len(vertices[0].split()) == 2 + 7  # tag, id, x y z qx qy qz qw
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
+    one_line_error(run("route", "export", str(route_path)), "--g2o")
+
+
+# ----------------------------------------------------------------------------- one-line errors
+
+
+def _bag_without_lidar(src: Path, out: Path) -> Path:
+    """A copy of the teach bag with /odom and /tf_static only."""
+    from rosbags.rosbag1 import Reader, Writer
+
+    with Reader(src) as reader, Writer(out) as writer:
+        conns = [c for c in reader.connections if c.topic in ("/odom", "/tf_static")]
+        new = {c.id: writer.add_connection(c.topic, c.msgtype, msgdef=c.msgdef.data, md5sum=c.digest,
+                                           latching=c.ext.latching) for c in conns}
+        for conn, t, raw in reader.messages(connections=conns):
+            writer.write(new[conn.id], t, raw)
+    return out
+
+
+def test_teach_errors_are_one_line(tiny_bag, tmp_path):
+    bag, _ = tiny_bag
+    route = tmp_path / "r.db"
+
+    def teach(bag_path: Path, *extra: str) -> subprocess.CompletedProcess:
+        return run("teach", "--bag", str(bag_path), "--out", str(route), "--odometry", GT_ODOM, "--quiet", *extra)
+
+    one_line_error(teach(tmp_path / "missing.bag"), "teach bag not found", "missing.bag")
+    text = tmp_path / "notes.bag"
+    text.write_text("this is not a bag\n")
+    one_line_error(teach(text), "cannot read bag")
+    no_lidar = _bag_without_lidar(bag, tmp_path / "odom_only.bag")
+    one_line_error(teach(no_lidar, "--selection", FIXED), "missing topic(s)", LIDAR)
+    one_line_error(teach(bag, "--selection", "fixed:abc"), "fixed:abc", "expected fixed:DIST_M,YAW_DEG")
+    one_line_error(teach(bag, "--selection", "sometimes"), "expected 'adaptive' or 'fixed:DIST_M,YAW_DEG'")
+    one_line_error(teach(bag, "--set", "nonsense=1"), "unknown config key 'teach.nonsense'")
+    assert not route.exists()  # no failure leaves a route behind
+
+
+def test_route_info_errors_are_one_line(tmp_path):
+    text = tmp_path / "notes.txt"
+    text.write_text("hello\n")
+    one_line_error(run("route", "info", str(text)), "not an SQLite database")
+    one_line_error(run("route", "info", str(tmp_path / "none.db")), "not found")
+
+
+def test_route_killed_half_way_reads_as_incomplete(tiny_bag, tmp_path):
+    """A build killed between transactions (SIGKILL, WAL not folded in) stays readable,
+    says complete False, and ``ltr2 teach --overwrite`` replaces it."""
+    from ltr2_gtsam.route_db import Route, RouteError
+
+    path = tmp_path / "half.db"
+    script = textwrap.dedent(f"""
+        import os, signal
+        import numpy as np
+        from ltr2_gtsam.route_db import RouteWriter
+        w = RouteWriter.create({str(path)!r}, {{"kind": "ltr2-route", "selection_method": "fixed:1.0,10"}})
+        w.set_odometry(np.array([0.0, 0.1, 0.2]), np.tile(np.eye(4), (3, 1, 1)))
+        T = np.eye(4)
+        w.add_node(0, 0, 0.0, T.copy(), kind="start")
+        T[0, 3] = 1.0
+        w.add_node(1, 2, 0.2, T)
+        os.kill(os.getpid(), signal.SIGKILL)
+    """)
+    killed = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert killed.returncode == -9, killed.stderr
+    out = run("route", "info", str(path))
+    assert out.returncode == 0, out.stderr
+    assert "complete      False" in out.stdout
+    info = json.loads(run("route", "info", "--json", str(path)).stdout)
+    assert info["complete"] is False and info["nodes"] == 2 and info["odometry_samples"] == 3
+    with pytest.raises(RouteError, match="incomplete"):
+        Route.open(path, require_complete=True)
+
+    bag, _ = tiny_bag
+    one_line_error(run("teach", "--bag", str(bag), "--out", str(path), "--selection", FIXED, "--odometry", GT_ODOM,
+                       "--quiet"), "already exists")
+    rebuilt = run("teach", "--bag", str(bag), "--out", str(path), "--selection", FIXED, "--odometry", GT_ODOM,
+                  "--quiet", "--overwrite")
+    assert rebuilt.returncode == 0, rebuilt.stderr
+    with Route.open(path, require_complete=True) as route:
+        assert route.complete and len(route.node_ids) > 2
+
+
+# ----------------------------------------------------------------------------- teach, adaptive
+
+
+@pytest.mark.slow
+def test_teach_adaptive_selection_with_the_shipped_cmr(tiny_bag, tmp_path):
+    from ltr2_gtsam.route_db import Route
+
+    bag, summary = tiny_bag
+    n = _lidar_frames(summary)
+    route_path = tmp_path / "adaptive.db"
+    # stage 1 tests every 4th LiDAR frame instead of every 2nd: half the CMR registrations
+    # (~50 instead of ~100 for the ~80 frames; on a busy 2-core machine 1-3 s each)
+    proc = run("teach", "--bag", str(bag), "--out", str(route_path), "--selection", "adaptive", "--odometry",
+               GT_ODOM, "--set", "node_selection.stage1_stride=4", "--quiet")
+    assert proc.returncode == 0, proc.stderr
+    assert "stage 1" in proc.stdout and "stage 2" in proc.stdout
+    out = run("route", "info", "--json", str(route_path))
+    assert out.returncode == 0, out.stderr
+    info = json.loads(out.stdout)
+    rep = info["selection_report"]
+    assert rep["selection"] == "adaptive" and rep["registration_method"] == "cmr"
+    for key in ("stage1_nodes", "stage2_nodes", "stage1_registrations", "stage1_failures", "stage1_s", "stage2_s"):
+        assert isinstance(rep[key], int | float), (key, rep)
+    assert rep["stage1_registrations"] > 0 and 0 <= rep["stage1_failures"] <= rep["stage1_registrations"]
+    assert 2 <= rep["stage1_nodes"] <= rep["stage2_nodes"] == info["nodes"]
+    assert {"rounds", "converged", "inserted"} <= set(rep["refinement"])
+    assert "stage 1" in run("route", "info", str(route_path)).stdout
+    with Route.open(route_path, require_complete=True) as route:
+        frames = route.frame_indices.copy()
+        meta = route.metadata
+    assert frames[0] == 0 and frames[-1] == n - 1
+    assert meta["selection_method"] == "adaptive"
+    assert meta["registration_method"] == "cmr" and meta["checkpoint_hash"]
+    assert Path(meta["checkpoint"]).name == "cmr_small.pt"
+    assert meta["parameters"]["teach"]["node_selection"]["stage1_stride"] == 4
+    print(f"adaptive: {info['nodes']} nodes, {rep['stage1_registrations']} registrations, {rep['stage1_s']} s")
