@@ -111,15 +111,17 @@ repeat:                # Sec. III-D; read by ltr2_ros.repeat.RepeatConfig
   checkpoint: null              # null: models/cmr_small.pt
   switch_delta_m: 0.12          # delta: keep the target node while the base offset >= delta
   switch_when_behind: true      # beyond the paper: switch once the node is behind the robot
+  max_switch_per_frame: 2       # a heading error must not make the target skip down the route
   radar_rate_hz: 14.0
   min_radar_points: 20
   max_frame_gap_s: 0.5
   max_correction_m: 0.6         # registrations farther than this from the motion prediction are rejected
-  max_correction_deg: 8.0
+  max_correction_deg: 5.0
   target_cache_nodes: 12
   prefetch_nodes: 2
   place_recognition:
     node_stride: 1
+    start_window: 8             # first localization tries the route's first nodes, then all (null: all at once)
     local_behind: 2             # relocalization after a loss: nodes around the target, from the
     local_ahead: 3              # dead-reckoned pose; global search only beyond max_dead_reckoning_m
     max_local_correction_m: 1.0

@@ -51,6 +51,7 @@ class RepeatError(RuntimeError):
 class PlaceRecognitionConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
     node_stride: int = 1  #: test every k-th node (1: all, as the paper)
+    start_window: int | None = 8  #: first localization: try nodes 0..N first (None: the whole route at once)
     local_behind: int = 2  #: local relocalization tries these nodes behind the target ...
     local_ahead: int = 3  #: ... and these ahead, from the dead-reckoned pose
     max_local_correction_m: float = 1.0  #: a local relocalization may move the estimate this far
@@ -68,6 +69,7 @@ class RepeatConfig(BaseModel):
     checkpoint: str | None = None  #: CMR checkpoint (default models/cmr_small.pt)
     switch_delta_m: float = 0.12  #: δ (paper Tab. param), between base poses
     switch_when_behind: bool = True  #: also switch once the node lies behind the robot
+    max_switch_per_frame: int = 2  #: nodes the target may advance per radar frame
     radar_rate_hz: float = 14.0  #: nominal; the motion uses the measured frame interval
     min_radar_points: int = 20  #: fewer finite points: no registration, no Doppler
     max_frame_gap_s: float = 0.5  #: a longer gap: the motion prior is not trusted (loose between)
@@ -380,7 +382,13 @@ class RepeatPipeline:
                 self.dead_reckoning_m += float(np.linalg.norm(motion[:3, 3]))
                 found = self.relocalize_local(frame, self.last_T_route_s)
             else:
-                found = self.place_recognition(frame, None)
+                found = None
+                if not self.initialized and pr.start_window is not None:
+                    # a repeat starts where the teach started (the operator puts the robot there):
+                    # the first nodes first, the whole route only if none of them registers
+                    found = self.place_recognition(frame, 0, window=pr.start_window)
+                if found is None:
+                    found = self.place_recognition(frame, None)
             times["place_recognition"] = (time.perf_counter() - t0) * 1e3
             if found is None:
                 self.health.relocalized(False, stamp)
@@ -476,7 +484,10 @@ class RepeatPipeline:
         """Advance the target node by the δ rule and the behind rule; prefetch ahead."""
         switched = False
         K = len(self.targets)
-        while self.target < K - 1 and self.last_T_route_s is not None:
+        steps = 0
+        # at most max_switch_per_frame nodes a frame: a wrong heading estimate puts every node
+        # "behind" the robot, and an unbounded loop would skip to the end of the route
+        while self.target < K - 1 and self.last_T_route_s is not None and steps < self.cfg.max_switch_per_frame:
             T_ln_s = invert(self.targets.T_route_l[self.target]) @ self.last_T_route_s
             off = self._base_offset(T_ln_s)  # repeat base in the teach node's base frame
             close = float(np.linalg.norm(off[:2, 3])) < self.cfg.switch_delta_m
@@ -484,6 +495,7 @@ class RepeatPipeline:
             if not (close or behind):
                 break
             self.target += 1
+            steps += 1
             switched = True
         self.switched_last = switched
         for k in range(1, self.cfg.prefetch_nodes + 1):  # keep the next targets warm
