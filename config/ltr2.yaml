@@ -115,6 +115,7 @@ repeat:                # Sec. III-D; read by ltr2_ros.repeat.RepeatConfig
   radar_rate_hz: 14.0
   min_radar_points: 20
   max_frame_gap_s: 0.5
+  doppler_yaw_sigma_floor_deg: 1.5   # per frame: the yaw rate from a 0.3 m lever arm is weak (crowds)
   max_correction_m: 0.6         # registrations farther than this from the motion prediction are rejected
   max_correction_deg: 5.0
   target_cache_nodes: 12

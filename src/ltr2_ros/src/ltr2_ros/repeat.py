@@ -73,6 +73,7 @@ class RepeatConfig(BaseModel):
     radar_rate_hz: float = 14.0  #: nominal; the motion uses the measured frame interval
     min_radar_points: int = 20  #: fewer finite points: no registration, no Doppler
     max_frame_gap_s: float = 0.5  #: a longer gap: the motion prior is not trusted (loose between)
+    doppler_yaw_sigma_floor_deg: float = 1.5  #: per frame, the Doppler yaw-rate's floor (see _motion)
     max_correction_m: float = 0.6  #: a registration farther than this from the motion prediction is rejected
     max_correction_deg: float = 8.0
     target_cache_nodes: int = 12  #: prepared node targets kept (LRU); CMR features are ~MB each
@@ -262,7 +263,10 @@ class RepeatPipeline:
         cov = np.zeros((6, 6))
         cov[3:, 3:] = np.asarray(ego.covariance) * dt * dt
         yaw_var = tw.yaw_rate_var if math.isfinite(tw.yaw_rate_var) else 0.05
-        cov[2, 2] = yaw_var * dt * dt
+        # The yaw rate comes from the lateral velocity at a 0.3 m lever arm: 0.1 m/s of error
+        # (a crowd walking across, a bad fit) is 0.3 rad/s. Its covariance does not know that,
+        # so floor it; the wheels and the registrations carry the heading.
+        cov[2, 2] = max(yaw_var * dt * dt, math.radians(self.cfg.doppler_yaw_sigma_floor_deg) ** 2)
         cov[0, 0] = cov[1, 1] = (0.002) ** 2  # roll/pitch over one frame (not observed by the Doppler)
         return D, cov, ego
 
