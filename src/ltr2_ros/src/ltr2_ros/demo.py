@@ -113,7 +113,11 @@ def run_demo(out: Path, scenario: str = "smoke", seed: int = 0, length: float | 
     # Repeat: closed loop, radar only, through the smoke; and the LiDAR-only baseline.
     repeats = {}
     for method in ("cmr", "lidar-gicp"):
-        cl = ClosedLoopConfig(route=str(route_path), scenario=scenario, seed=seed, length_m=length, method=method)
+        # the LiDAR baseline crawls through the smoke (early returns, relocalization attempts):
+        # a shorter time budget keeps the demo short; its failure is the point
+        budget = {} if method == "cmr" else {"timeout_factor": 1.2, "max_stop_s": 10.0}
+        cl = ClosedLoopConfig(route=str(route_path), scenario=scenario, seed=seed, length_m=length, method=method,
+                              **budget)
         repeats[method] = run_closed_loop(cl, out / f"repeat_{method}", progress=progress)
         r = repeats[method]
         print(f"repeat {method}: success {r['success']} {r['failure']}, ATE {r['ate_m']} m, YAE {r['yae_deg']} deg")
