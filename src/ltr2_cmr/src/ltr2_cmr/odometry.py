@@ -102,9 +102,9 @@ def _kiss_config(cfg: TeachOdometryConfig):
 class KissOdometry:
     """kiss-icp over a stream of LiDAR frames; ``T_route_lidar`` at every frame's header stamp.
 
-    kiss-icp's pose of a frame refers to the sweep's reference time of its deskewing; our
-    LiDAR header stamp is the sweep start (the rslidar driver and the simulator), which
-    ``tests/test_teach.py`` checks against ground truth.
+    The pose is the one kiss-icp reports after registering the frame (its deskewing
+    reference); the LiDAR header stamp is the time of the sweep's last column (rslidar_sdk's
+    default and the simulator's). Drift against ground truth: benchmarks/teach_odometry.py.
     """
 
     def __init__(self, cfg: TeachOdometryConfig | None = None) -> None:
