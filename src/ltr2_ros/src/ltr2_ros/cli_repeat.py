@@ -6,7 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-from ltr2_ros.cli_tools import ToolError
+from ltr2_ros.cli_tools import ToolError, parse_set
 
 DESCRIPTION = """Repeat a taught route closed loop on the simulator, radar only (or a baseline).
 
@@ -20,15 +20,6 @@ nodes), lidar-gicp (LiDAR-teach LiDAR-repeat), radar-gicp, radar-ndt (radar-teac
 radar-repeat). Writes DIR/results.json, DIR/frames.jsonl and DIR/repeat.png."""
 
 
-def _set(text: str) -> tuple[str, object]:
-    import yaml
-
-    if "=" not in text:
-        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
-    key, value = text.split("=", 1)
-    return key.strip(), yaml.safe_load(value) if value.strip() else None
-
-
 def add_repeat_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("repeat", help="closed-loop repeat of a route on the simulator", description=DESCRIPTION,
                        formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -40,7 +31,7 @@ def add_repeat_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--checkpoint", default=None)
     p.add_argument("--no-wheel", action="store_true", help="do not fuse the wheel odometry (/odom)")
     p.add_argument("--out", type=Path, required=True)
-    p.add_argument("--set", dest="overrides", type=_set, action="append", default=[], metavar="repeat.KEY=VALUE",
+    p.add_argument("--set", dest="overrides", type=parse_set, action="append", default=[], metavar="repeat.KEY=VALUE",
                    help="override a repeat setting, e.g. --set tracking.speed_mps=1.0")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_repeat)

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ltr2_ros.cli_tools import ToolError
+from ltr2_ros.cli_tools import ToolError, parse_set
 
 TEACH_DESCRIPTION = """Build a route database from a teach bag (LiDAR + radar + /tf_static).
 
@@ -22,15 +22,6 @@ marked incomplete; run the command again to rebuild). The effective config is st
 the route's metadata."""
 
 
-def _set(text: str) -> tuple[str, object]:
-    import yaml
-
-    if "=" not in text:
-        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
-    key, value = text.split("=", 1)
-    return key.strip(), yaml.safe_load(value) if value.strip() else None
-
-
 def add_route_parsers(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("teach", help="build a route database from a teach bag", description=TEACH_DESCRIPTION,
                        formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -41,7 +32,7 @@ def add_route_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--method", default=None, help="registration method of stage 1 (default cmr)")
     p.add_argument("--checkpoint", default=None, help="CMR checkpoint (default models/cmr_small.pt)")
     p.add_argument("--config", type=Path, default=None, help="config file (default config/ltr2.yaml)")
-    p.add_argument("--set", dest="overrides", type=_set, action="append", default=[], metavar="teach.KEY=VALUE",
+    p.add_argument("--set", dest="overrides", type=parse_set, action="append", default=[], metavar="teach.KEY=VALUE",
                    help="override a teach setting, e.g. --set node_selection.stage1_stride=4")
     p.add_argument("--overwrite", action="store_true", help="replace an existing route file")
     p.add_argument("--quiet", action="store_true", help="no progress bars")

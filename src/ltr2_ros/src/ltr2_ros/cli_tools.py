@@ -12,6 +12,20 @@ class ToolError(RuntimeError):
     """A known failure of a tool subcommand (one-line message for the CLI)."""
 
 
+def parse_set(text: str) -> tuple[str, object]:
+    """``--set KEY=VALUE`` (repeatable): the value is YAML (numbers, lists, null), else a string."""
+    import yaml
+
+    if "=" not in text:
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
+    key, value = text.split("=", 1)
+    try:
+        parsed = yaml.safe_load(value) if value.strip() else None
+    except yaml.YAMLError:
+        parsed = value
+    return key.strip(), parsed
+
+
 def _floats(text: str) -> list[float]:
     try:
         return [float(x) for x in text.split(",") if x.strip()]
