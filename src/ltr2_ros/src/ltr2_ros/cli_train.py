@@ -7,9 +7,7 @@ import argparse
 import os
 from pathlib import Path
 
-import yaml
-
-from ltr2_ros.cli_tools import ToolError
+from ltr2_ros.cli_tools import ToolError, parse_set
 
 DESCRIPTION = """Pre-train the CMR network (paper Sec. III-B) on bags.
 
@@ -21,17 +19,6 @@ Validation runs every epoch on the --val bags, or on held-out sequences of --dat
 Writes DIR/{config.json,train.log,history.json,curves.png,last.pt,best.pt}; the preprocessed
 pairs are cached in DIR/cache (or --cache). Under torchrun --nproc_per_node=N it trains with DDP.
 """
-
-
-def _set(text: str) -> tuple[str, object]:
-    if "=" not in text:
-        raise argparse.ArgumentTypeError(f"expected train.key=value, got '{text}'")
-    key, value = text.split("=", 1)
-    try:
-        parsed = yaml.safe_load(value) if value.strip() else None
-    except yaml.YAMLError:
-        parsed = value
-    return key.strip(), parsed
 
 
 def add_train_parser(sub: argparse._SubParsersAction) -> None:
@@ -46,7 +33,7 @@ def add_train_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--resume", action="store_true", help="continue from DIR/last.pt")
     p.add_argument("--epochs", type=int, default=None)
     p.add_argument("--device", default=None, help="auto, cpu, cuda or cuda:N (default: the config's)")
-    p.add_argument("--set", dest="overrides", type=_set, action="append", default=[], metavar="train.KEY=VALUE",
+    p.add_argument("--set", dest="overrides", type=parse_set, action="append", default=[], metavar="train.KEY=VALUE",
                    help="override a train setting (repeatable), e.g. --set train.batch_size=8")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_train)

@@ -443,6 +443,7 @@ class RepeatPipeline:
 
         t0 = time.perf_counter()
         reg = (self.targets.T_route_l[n], res.T_l_r, None) if accepted else None
+        graph_message = ""
         wheel_s = None
         if wheel is not None:
             wheel_s = (invert(self.T_bs) @ wheel[0] @ self.T_bs, wheel[1])
@@ -456,7 +457,7 @@ class RepeatPipeline:
             self.graph.add_frame(m, stamp, None, None, reg, T_route_pred)
             T_route_s, chi2 = T_route_pred, float("nan")
             times["graph_error"] = 1.0
-            _ = exc
+            graph_message = f"repeat graph restarted: {type(exc).__name__}: {exc}"
         times["graph"] = (time.perf_counter() - t0) * 1e3
         if D is not None:
             self.last_motion = D
@@ -478,7 +479,7 @@ class RepeatPipeline:
         times["control"] = (time.perf_counter() - t0) * 1e3
         return done(status, cmd, switched=switched, registration_ok=accepted, registration_score=res.score,
                     correction_m=corr_m, correction_deg=corr_deg, chi2=chi2, doppler_status=ego.status,
-                    speed_mps=ego.speed, message=res.message if not res.success else "")
+                    speed_mps=ego.speed, message=graph_message or (res.message if not res.success else ""))
 
     def _path_hint(self, n: int) -> int:
         s = self.path.node_s[min(n, len(self.path.node_s) - 1)] if self.path.node_s is not None else 0.0
