@@ -12,6 +12,7 @@ import json
 import signal
 import subprocess
 import tempfile
+import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -85,12 +86,18 @@ def record(
     sim = Simulator(scenario, seed, length, phase, driver="pilot", config=cfg)
     limit = time_limit_s if time_limit_s is not None else length / 0.3 + 60.0
     summary = RecordingSummary()
-    interrupted = False
+    stop: list[int] = []  # signals received
 
-    def _on_term(signum, frame):  # SIGTERM behaves like Ctrl-C: close the bag cleanly
-        raise KeyboardInterrupt
+    def _on_signal(signum, frame):
+        # Ctrl-C / SIGTERM: finish the message being written, then close the bag (indexed). A
+        # KeyboardInterrupt raised inside a write left a truncated chunk that rosbag could not
+        # open. A second signal aborts at once.
+        stop.append(signum)
+        if len(stop) > 1:
+            raise KeyboardInterrupt
 
-    previous = signal.signal(signal.SIGTERM, _on_term)
+    in_main = threading.current_thread() is threading.main_thread()  # signal handlers live there only
+    previous = {sig: signal.signal(sig, _on_signal) for sig in (signal.SIGINT, signal.SIGTERM)} if in_main else {}
     start = time.perf_counter()
     try:
         topics = {"lidar": cfg.lidar.topic, "radar_pcl": cfg.radar.topic, "radar_pcl2": cfg.radar.topic_pcl2,
@@ -101,17 +108,21 @@ def record(
             leave=False, mininterval=1.0,
         ) as bar:
             try:
-                while not sim.finished and sim.time < limit:
+                while not sim.finished and sim.time < limit and not stop:
                     for event in sim.advance(0.1):
                         writer.write(event)
                         if on_event is not None:
                             on_event(event, sim)
+                        if stop:
+                            break
                     bar.update(round(min(sim.progress_m, sim.path.length), 1) - bar.n)  # honours mininterval
-            except KeyboardInterrupt:
-                interrupted = True
+            except KeyboardInterrupt:  # a second signal, or Ctrl-C where no handler could be set
+                stop.append(signal.SIGINT)
             summary.counts = dict(writer.counts)
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    interrupted = bool(stop)
     summary.wall_seconds = time.perf_counter() - start
     summary.sim_seconds = sim.time
     summary.distance_m = sim.distance_m
