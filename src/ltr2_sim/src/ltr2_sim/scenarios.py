@@ -342,6 +342,10 @@ def scenario_spec(name: str) -> ScenarioSpec:
 # --------------------------------------------------------------------------- building
 
 
+#: steepest grade (rise over run) of one ramp wave of the ``ramp`` terrain term
+MAX_RAMP_GRADE = 0.2
+
+
 def _make_terrain(spec: ScenarioSpec, rng: np.random.Generator, length: float) -> Terrain:
     amps, ks, phases = [], [], []
     elevation = spec.terrain.get("elevation", 0.0)
@@ -360,10 +364,13 @@ def _make_terrain(spec: ScenarioSpec, rng: np.random.Generator, length: float) -
         ks.append(2 * np.pi / wl * np.array([np.cos(theta), np.sin(theta)]))
         phases.append(rng.uniform(0, 2 * np.pi))
     ramp = spec.terrain.get("ramp", 0.0)
-    for _ in range(2):  # short steep ramps: slope up to ~2*pi*ramp/wl
+    for _ in range(2):  # short steep ramps: grade up to 2*pi*amp/wl each
         wl = rng.uniform(6.0, 9.0)
         theta = rng.uniform(0, 2 * np.pi)
-        amps.append(ramp)
+        # Capped so each ramp's steepest grade is MAX_RAMP_GRADE (~11 deg): the two together
+        # stay near 20 deg, inside the Scout 2.0's 30 deg climbing limit. Uncapped, 0.45 m
+        # over 6-9 m gave 40 deg of pitch and 38 deg of roll, which no real campus path has.
+        amps.append(min(ramp, MAX_RAMP_GRADE * wl / (2 * np.pi)))
         ks.append(2 * np.pi / wl * np.array([np.cos(theta), np.sin(theta)]))
         phases.append(rng.uniform(0, 2 * np.pi))
     return Terrain(np.array(amps), np.array(ks), np.array(phases))
