@@ -22,6 +22,7 @@ from ltr2_gtsam.node_selection import (
     select_stage1,
     select_two_stage,
 )
+from ltr2_gtsam.se3 import from_xyz_yaw
 
 SPEED = 1.2  # m/s, the teach speed of the synthetic routes
 STEP = 0.12  # m between LiDAR frames (10 Hz at 1.2 m/s)
@@ -354,3 +355,23 @@ def test_ewa_is_nan_where_undefined():
     for args in ((0.0, 100), (-1.0, 100), (0.1, 1), (0.1, 0), (math.nan, 100), (math.inf, 100), (0.1, 100, 0.0)):
         assert math.isnan(ewa(*args))
     assert ewa(0.1, 100, e0=0.5) == pytest.approx(0.5 * ewa(0.1, 100), rel=1e-12)  # error in units of e0
+
+
+def test_stage1_gap_cap_places_nodes_where_registration_would_still_pass():
+    """A registration that never fails (a network regressing to an exact prior) still gets a
+    node every max_node_gap_m along a straight line and every max_node_gap_deg of a turn."""
+    straight = np.array([from_xyz_yaw(0.125 * i, 0.0, 0.0, 0.0) for i in range(100)])  # 12.4 m
+    cfg = NodeSelectionConfig(max_node_gap_m=3.0, max_node_gap_deg=20.0)
+    nodes = select_stage1(100, _radar_at, lambda i, j: True, cfg, poses=straight)
+    assert nodes == [0, 24, 48, 72, 96, 99]  # frame 25 is 3.125 m from node 0: the node is 24 (3.0 m)
+    turn = np.array([from_xyz_yaw(0.0, 0.0, 0.0, np.radians(3.0 * i)) for i in range(50)])  # in place
+    nodes = select_stage1(50, _radar_at, lambda i, j: True, cfg, poses=turn)
+    assert nodes == [*range(0, 43, 6), 49]  # 18 deg passes, 21 deg does not; 49 is the end
+    uncapped = NodeSelectionConfig(max_node_gap_m=None, max_node_gap_deg=None)
+    assert select_stage1(100, _radar_at, lambda i, j: True, uncapped, poses=straight) == [0, 99]
+    assert select_stage1(100, _radar_at, lambda i, j: True, cfg) == [0, 99]  # no poses: no cap
+
+
+def test_stage1_gap_cap_checks_the_poses():
+    with pytest.raises(ValueError):
+        select_stage1(10, _radar_at, lambda i, j: True, NodeSelectionConfig(), poses=np.zeros((9, 4, 4)))

@@ -53,6 +53,13 @@ class NodeSelectionConfig(BaseModel):
     stage1_max_error_deg: float = Field(3.0, gt=0.0)  #: caller's stage-1 test: ... or above this rotation (deg)
     stage1_stride: int = Field(1, ge=1)  #: stage 1 tests every k-th LiDAR frame
     stage1_min_gap_frames: int = Field(1, ge=1)  #: stage 1 never places two nodes closer than this many frames
+    #: Beyond the paper: stage 1 never lets a node's reach exceed this distance (m) or rotation (deg)
+    #: from it (None: no cap). A network that regresses toward its prior passes the stage-1 test
+    #: from an accurate prior far beyond the offsets it was trained on (0-5 m for the small CMR)
+    #: and left 9 m gaps across turns, where the repeat then failed; the cap keeps every repeat
+    #: frame inside the range the network learned.
+    max_node_gap_m: float | None = Field(3.0, gt=0.0)
+    max_node_gap_deg: float | None = Field(20.0, gt=0.0)
 
 
 # --------------------------------------------------------------------------- geometry
@@ -255,6 +262,7 @@ def select_stage1(
     registration_ok: Callable[[int, int], bool],
     cfg: NodeSelectionConfig | None = None,
     progress: Callable[[int], None] | None = None,
+    poses: np.ndarray | None = None,
 ) -> list[int]:
     """Stage 1 of Alg. 1: sparse nodes where cross-modal registration to the reference breaks.
 
@@ -264,12 +272,25 @@ def select_stage1(
     ``stage1_min_gap_frames`` after the current node (with the default 1: if i - stride is the
     current node, i itself), so the walk always advances. The radar frame nearest to the new node
     becomes the reference and the walk goes on from there until N-1. ``progress(i)`` is called
-    with every tested frame. Returns the sorted unique frame indices.
+    with every tested frame. With ``poses`` (N, 4, 4), a frame farther than ``max_node_gap_m`` /
+    ``max_node_gap_deg`` from the current node fails without a registration. Returns the sorted
+    unique frame indices.
     """
     cfg = cfg or NodeSelectionConfig()
     n = int(n_frames)
     if n < 1:
         raise ValueError("n_frames must be at least 1")
+    if poses is not None:
+        poses = _check_poses(poses, n, "poses")
+
+    def beyond_cap(a: int, b: int) -> bool:
+        if poses is None:
+            return False
+        D = np.linalg.inv(poses[a]) @ poses[b]
+        if cfg.max_node_gap_m is not None and float(np.linalg.norm(D[:3, 3])) > cfg.max_node_gap_m:
+            return True
+        angle = float(np.degrees(Rotation.from_matrix(D[:3, :3]).magnitude()))
+        return cfg.max_node_gap_deg is not None and angle > cfg.max_node_gap_deg
     stride, gap = cfg.stage1_stride, cfg.stage1_min_gap_frames
     nodes = {0, n - 1}
     current = 0
@@ -278,7 +299,7 @@ def select_stage1(
     while i < n - 1:
         if progress is not None:
             progress(i)
-        if registration_ok(i, j):
+        if not beyond_cap(current, i) and registration_ok(i, j):
             i += stride
             continue
         node = i - stride

@@ -265,7 +265,8 @@ def select_nodes(cfg: TeachConfig, track: OdometryTrack, stage1: Stage1Context |
     n = len(track)
     t0 = time.perf_counter()
     stage1_nodes = select_stage1(n, stage1.nearest_radar, stage1.registration_ok, cfg.node_selection,
-                                 progress=(lambda i: progress(i, n)) if progress else None)
+                                 progress=(lambda i: progress(i, n)) if progress else None,
+                                 poses=track.T_route_lidar)
     t1 = time.perf_counter()
     nodes, refine = refine_nodes(stage1_nodes, track.stamps, track.T_route_lidar, cfg.node_selection)
     report = {"selection": "adaptive", "stage1_nodes": len(stage1_nodes), "stage2_nodes": len(nodes),
