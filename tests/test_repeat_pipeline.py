@@ -297,3 +297,61 @@ def test_missing_checkpoint_is_a_clear_error(tmp_path):
 
     with pytest.raises(FileNotFoundError, match="checkpoint not found"):
         build_registration("cmr", None, checkpoint=str(tmp_path / "nope.pt"))
+
+
+def test_local_relocalization_refuses_a_large_rotation(tmp_path):
+    """After a loss, a registration that turns the dead-reckoned pose by more than
+    max_local_correction_deg is not a fix (a 40-degree "fix" once drove the robot off the path)."""
+    pipe, world, method, T_route_l = _pipeline(tmp_path)
+    rng = np.random.default_rng(11)
+    _drive(pipe, world, rng, steps=30)
+    frame = _radar_frame(30 / RATE, 0.0, 0.0, rng)
+    truth = world.T_route_base @ T_BR
+    assert pipe.relocalize_local(frame, truth) is not None  # from the true pose: found
+    turned = truth @ from_xyz_yaw(0.0, 0.0, 0.0, math.radians(15.0))
+    assert pipe.relocalize_local(frame, turned) is None  # the fix would turn it by 15 deg > 10
+    pipe.cfg.place_recognition.max_local_correction_deg = 20.0
+    assert pipe.relocalize_local(frame, turned) is not None
+
+
+class _CountingMethod:
+    """prepare_target records the thread it ran on and is slow enough to overlap."""
+
+    name = "counting"
+
+    def __init__(self) -> None:
+        import threading
+
+        self.threads: list[str] = []
+        self.lock = threading.Lock()
+
+    def prepare_target(self, frame):
+        import threading
+        import time
+
+        time.sleep(0.02)
+        with self.lock:
+            self.threads.append(threading.current_thread().name)
+        return SimpleNamespace(node=int(round(frame.stamp)), ok=True)
+
+
+@pytest.mark.parametrize("background", [False, True])
+def test_route_targets_prefetch_gives_the_same_targets(tmp_path, background):
+    from ltr2_ros.repeat import RouteTargets
+
+    T_route_l = _route_poses()
+    _write_route(tmp_path / "route.db", T_route_l)
+    method = _CountingMethod()
+    targets = RouteTargets(Route.open(tmp_path / "route.db", require_complete=True), method, cache_nodes=4,
+                           background=background)
+    assert targets.prefetch(1) and targets.prefetch(2)
+    assert not targets.prefetch(1), "already cached or pending"
+    assert not targets.prefetch(len(targets)), "past the route's end"
+    assert [targets.target(n).node for n in (1, 2, 0, 3)] == [1, 2, 0, 3]
+    targets.close()
+    assert len(method.threads) == 4, "every node prepared exactly once"
+    on_thread = [t.startswith("ltr2-prefetch") for t in method.threads]
+    assert any(on_thread) == background  # prefetches ran on the worker only in background mode
+    for n in (4, 5, 6, 7):
+        targets.target(n)
+    assert not targets.cached(0) and targets.cached(7), "LRU keeps the 4 latest"

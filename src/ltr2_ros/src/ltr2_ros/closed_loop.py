@@ -259,6 +259,7 @@ def run_closed_loop(cfg: ClosedLoopConfig, out: Path, progress: bool = True) -> 
         if failure or (pipeline.finished and abs(sim.base.state.v_wheel) < 1e-3) or sim.time > timeout:
             break
     bar.close()
+    pipeline.close()
     wall = time.perf_counter() - t_wall
     if not failure and not pipeline.finished:
         failure = f"timeout after {sim.time:.0f} s"

@@ -24,8 +24,10 @@ No rospy here: numpy in, numpy out.
 from __future__ import annotations
 
 import math
+import threading
 import time
 from collections import OrderedDict
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -55,6 +57,7 @@ class PlaceRecognitionConfig(BaseModel):
     local_behind: int = 2  #: local relocalization tries these nodes behind the target ...
     local_ahead: int = 3  #: ... and these ahead, from the dead-reckoned pose
     max_local_correction_m: float = 1.0  #: a local relocalization may move the estimate this far
+    max_local_correction_deg: float = 10.0  #: ... and turn it this far (a 40 deg "fix" drove off the path)
     max_dead_reckoning_m: float = 10.0  #: beyond this since the last fix: global place recognition
     min_score: float = 0.3  #: a candidate needs at least this registration score
     max_offset_m: float = 3.0  #: and to land within this distance of the node
@@ -78,6 +81,7 @@ class RepeatConfig(BaseModel):
     max_correction_deg: float = 8.0
     target_cache_nodes: int = 12  #: prepared node targets kept (LRU); CMR features are ~MB each
     prefetch_nodes: int = 2  #: prepare the next nodes ahead of the switch
+    prefetch_background: bool = True  #: prepare upcoming nodes on a thread, outside the frames' latency
     place_recognition: PlaceRecognitionConfig = Field(default_factory=PlaceRecognitionConfig)
     graph: RepeatGraphConfig = Field(default_factory=RepeatGraphConfig)
     health: HealthConfig = Field(default_factory=HealthConfig)
@@ -113,10 +117,13 @@ class RouteTargets:
 
     ``target(n)`` decodes node n's compact scan and runs ``method.prepare_target`` (for the
     CMR: the LiDAR branch of the network), once per node while it stays in the cache.
+    ``prefetch(n)`` prepares a node ahead of need: on a background thread when
+    ``background`` (a switch frame then finds its target ready instead of paying ~30 ms for
+    the LiDAR branch inside the frame's latency), else at once.
     """
 
     def __init__(self, route: Any, method: Any, cache_nodes: int = 12,
-                 node_frames: dict[int, LidarFrame] | None = None) -> None:
+                 node_frames: dict[int, LidarFrame] | None = None, background: bool = False) -> None:
         self.route = route
         self.method = method
         self.T_route_l = np.asarray(route.poses)
@@ -124,6 +131,10 @@ class RouteTargets:
         self.edges = np.einsum("nij,njk->nik", np.linalg.inv(self.T_route_l[:-1]), self.T_route_l[1:])
         self.cache_nodes = max(int(cache_nodes), 2)
         self._cache: OrderedDict[int, Any] = OrderedDict()
+        self._pending: dict[int, Future] = {}
+        self._lock = threading.Lock()  # guards _cache and _pending
+        self._read_lock = threading.Lock()  # one route reader at a time
+        self._executor = ThreadPoolExecutor(1, thread_name_prefix="ltr2-prefetch") if background else None
         self._node_frames = node_frames  #: override (radar-teach baselines): frames by node index
         self.prepare_ms: list[float] = []
 
@@ -135,23 +146,68 @@ class RouteTargets:
 
         if self._node_frames is not None:
             return self._node_frames[n]
-        scan = self.route.scan(int(self.node_ids[n]))
+        with self._read_lock:
+            scan = self.route.scan(int(self.node_ids[n]))
         if scan is None:
             raise RepeatError(f"route node {n} has no stored scan")
         return scan_to_frame(scan, float(self.route.stamps[n]))
 
-    def target(self, n: int) -> Any:
-        n = int(n)
-        if n in self._cache:
-            self._cache.move_to_end(n)
-            return self._cache[n]
+    def _prepare(self, n: int) -> Any:
         t0 = time.perf_counter()
         tgt = self.method.prepare_target(self.frame(n))
         self.prepare_ms.append((time.perf_counter() - t0) * 1e3)
-        self._cache[n] = tgt
-        while len(self._cache) > self.cache_nodes:
-            self._cache.popitem(last=False)
         return tgt
+
+    def _store(self, n: int, tgt: Any) -> None:
+        with self._lock:
+            self._cache[n] = tgt
+            self._cache.move_to_end(n)
+            while len(self._cache) > self.cache_nodes:
+                self._cache.popitem(last=False)
+
+    def cached(self, n: int) -> bool:
+        """Whether node n is prepared or being prepared."""
+        with self._lock:
+            return int(n) in self._cache or int(n) in self._pending
+
+    def target(self, n: int) -> Any:
+        """Node n's prepared target (waits for a prefetch in flight; prepares it otherwise)."""
+        n = int(n)
+        with self._lock:
+            if n in self._cache:
+                self._cache.move_to_end(n)
+                return self._cache[n]
+            fut = self._pending.pop(n, None)
+        tgt = fut.result() if fut is not None else self._prepare(n)
+        self._store(n, tgt)
+        return tgt
+
+    def prefetch(self, n: int) -> bool:
+        """Start preparing node n unless it is cached or pending; True when it started."""
+        n = int(n)
+        if not 0 <= n < len(self) or self.cached(n):
+            return False
+        if self._executor is None:
+            self._store(n, self._prepare(n))
+            return True
+
+        def job() -> Any:
+            tgt = self._prepare(n)
+            with self._lock:
+                if self._pending.pop(n, None) is not None:  # not already taken by target()
+                    self._cache[n] = tgt
+                    while len(self._cache) > self.cache_nodes:
+                        self._cache.popitem(last=False)
+            return tgt
+
+        with self._lock:
+            self._pending[n] = self._executor.submit(job)
+        return True
+
+    def close(self) -> None:
+        """Stop the prefetch thread (pending preparations finish first)."""
+        if self._executor is not None:
+            self._executor.shutdown(wait=True)
 
 
 # ----------------------------------------------------------------------------- results
@@ -218,7 +274,8 @@ class RepeatPipeline:
         #: the repeat sensor (the radar; the LiDAR for the LiDAR-repeat baseline)
         self.T_bs = self.T_br if T_base_sensor is None else np.asarray(T_base_sensor, float)
         self.doppler_cfg = doppler_cfg or DopplerConfig()
-        self.targets = RouteTargets(route, method, cfg.target_cache_nodes, node_frames)
+        self.targets = RouteTargets(route, method, cfg.target_cache_nodes, node_frames,
+                                    background=cfg.prefetch_background)
         if len(self.targets) < 2:
             raise RepeatError(f"the route has {len(self.targets)} node(s); a repeat needs at least 2")
         T_route_base_nodes = self.targets.T_route_l @ invert(self.T_bl)
@@ -320,8 +377,11 @@ class RepeatPipeline:
         for n in range(max(0, self.target - pr.local_behind), min(K, self.target + pr.local_ahead + 1)):
             prior = invert(self.targets.T_route_l[n]) @ T_route_pred
             res = self.method.register(self.targets.target(n), frame, prior)
-            corr = float(np.linalg.norm((invert(prior) @ res.T_l_r)[:3, 3]))
-            if not res.success or res.score < pr.min_score or corr > pr.max_local_correction_m:
+            delta = invert(prior) @ res.T_l_r
+            corr = float(np.linalg.norm(delta[:3, 3]))
+            corr_deg = float(np.degrees(np.arccos(np.clip((np.trace(delta[:3, :3]) - 1) / 2, -1, 1))))
+            if (not res.success or res.score < pr.min_score or corr > pr.max_local_correction_m
+                    or corr_deg > pr.max_local_correction_deg):
                 continue
             key = (-round(res.score, 3), corr)
             if best is None or key < best[0]:
@@ -504,8 +564,8 @@ class RepeatPipeline:
             switched = True
         self.switched_last = switched
         for k in range(1, self.cfg.prefetch_nodes + 1):  # keep the next targets warm
-            if self.target + k < K and (self.target + k) not in self.targets._cache:
-                self.targets.target(self.target + k)
+            # in the foreground, one node a frame (the latency of this frame pays for it)
+            if self.targets.prefetch(self.target + k) and not self.cfg.prefetch_background:
                 break
         return switched
 
@@ -523,6 +583,10 @@ class RepeatPipeline:
             cmd.v *= status.speed_scale
             cmd.omega *= status.speed_scale
         return cmd
+
+    def close(self) -> None:
+        """Stop the background prefetch (call when the repeat ends)."""
+        self.targets.close()
 
     def check_stale(self, now: float) -> HealthStatus:
         """Call from a timer: a stale radar stops the robot."""

@@ -777,6 +777,8 @@ class RepeatNode:
         if self._log is not None:
             self._log.close()
             self._log = None
+        if self.pipeline is not None:
+            self.pipeline.close()
 
 
 @dataclass
