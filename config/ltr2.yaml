@@ -96,6 +96,8 @@ teach:                 # Sec. III-C, Alg. 1; read by ltr2_ros.teach.TeachConfig
     stage1_max_error_deg: 3.0
     stage1_stride: 2            # test every 2nd LiDAR frame (5 Hz at 10 Hz)
     stage1_min_gap_frames: 1
+    max_node_gap_m: 3.0         # beyond the paper: a node reaches at most 3 m / 20 deg (the small CMR's
+    max_node_gap_deg: 20.0      # training offsets are 0-5 m; from an exact prior it "passes" far beyond)
   radar_topic_form: pcl         # pcl (sensor_msgs/PointCloud) | pcl2
   lidar_topic: null             # null: config/sensors topics
   radar_topic: null
@@ -120,12 +122,14 @@ repeat:                # Sec. III-D; read by ltr2_ros.repeat.RepeatConfig
   max_correction_deg: 5.0
   target_cache_nodes: 12
   prefetch_nodes: 2
+  prefetch_background: true     # prepare upcoming nodes on a thread (outside the frames' latency)
   place_recognition:
     node_stride: 1
     start_window: 8             # first localization tries the route's first nodes, then all (null: all at once)
     local_behind: 2             # relocalization after a loss: nodes around the target, from the
     local_ahead: 3              # dead-reckoned pose; global search only beyond max_dead_reckoning_m
     max_local_correction_m: 1.0
+    max_local_correction_deg: 10.0
     max_dead_reckoning_m: 10.0
     min_score: 0.3
     max_offset_m: 3.0
