@@ -76,6 +76,8 @@ def main() -> None:
             row = {"scenario": sc, "method": m, **{k: r[k] for k in FIELDS}, "failure": r["failure"],
                    "route_nodes": r["route_nodes"], "wall_seconds": r["wall_seconds"]}
             print(json.dumps(row), flush=True)
+            # re-read: another invocation may share OUT (one per core, different scenarios)
+            runs = json.loads(res_path.read_text())["runs"] if res_path.exists() else []
             runs = [x for x in runs if not (x["scenario"] == sc and x["method"] == m)] + [row]
             res_path.write_text(json.dumps({"benchmark": "closed_loop_table", "git_revision": git_revision(),
                                             "seed": args.seed, "length_m": args.length, "runs": runs}, indent=2))

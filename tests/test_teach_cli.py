@@ -261,3 +261,47 @@ def test_teach_adaptive_selection_with_the_shipped_cmr(tiny_bag, tmp_path):
     assert Path(meta["checkpoint"]).name == "cmr_small.pt"
     assert meta["parameters"]["teach"]["node_selection"]["stage1_stride"] == 4
     print(f"adaptive: {info['nodes']} nodes, {rep['stage1_registrations']} registrations, {rep['stage1_s']} s")
+
+
+# ----------------------------------------------------------------------------- repeat closed loop
+
+
+def test_repeat_closed_loop_on_the_tiny_route_reaches_the_end(fixed_route, tmp_path):
+    """``ltr2 repeat``: the simulator's repeat world driven by our controller, radar only,
+    localized by the shipped CMR against the route; the robot must reach the end near the
+    taught path (the scenario and seed come from the route's teach bag)."""
+    route, _ = fixed_route
+    out = tmp_path / "repeat"
+    proc = run("repeat", "--route", str(route), "--out", str(out), "--quiet")
+    assert proc.returncode == 0, proc.stderr
+    r = json.loads((out / "results.json").read_text())
+    assert r["scenario"] == "smoke" and r["seed"] == 7 and r["method"] == "cmr"
+    assert r["success"], r["failure"]
+    assert r["max_run_distance_m"] >= 0.9 * r["route_length_m"]
+    assert 0.0 < r["ate_m"] < 0.3 and r["yae_deg"] < 5.0  # localization noise, not a lost robot
+    assert r["latency_ms_median"] > 0 and r["latency_ms_p95"] >= r["latency_ms_median"]
+    rows = [json.loads(line) for line in (out / "frames.jsonl").read_text().splitlines()]
+    assert len(rows) == r["frames"] and rows[-1]["cmd"] == [0.0, 0.0]  # stopped at the route's end
+    assert (out / "repeat.png").stat().st_size > 10_000
+
+
+def test_bench_nodes_with_closed_loop_rows(tiny_bag, tmp_path):
+    """``ltr2 bench nodes --closed-loop`` repeats every route closed loop and reports it."""
+    from ltr2_ros.bench_nodes import NodeBenchConfig, run_node_benchmark
+
+    bag, _ = tiny_bag
+    bag_dir = tmp_path / "bags"
+    bag_dir.mkdir()
+    teach = bag_dir / f"smoke_s7_l{LENGTH_M:g}_teach.bag"  # reuse the module's teach drive
+    teach.symlink_to(bag)
+    teach.with_name(teach.name + ".meta.json").symlink_to(bag.with_name(bag.name + ".meta.json"))
+    cfg = NodeBenchConfig(scenario="smoke", seed=7, length_m=LENGTH_M, odometry=GT_ODOM, stride=5,
+                          selections=["fixed:1,10", "fixed:3,30"], bag_dir=str(bag_dir), closed_loop=True)
+    res = run_node_benchmark(cfg, tmp_path / "out", progress=False)
+    rows = {r["selection"]: r for r in res["methods"]}
+    assert rows["fixed:1,10"]["nodes"] > rows["fixed:3,30"]["nodes"] >= 2
+    for r in rows.values():
+        assert r["cl_success"], r["cl_failure"]
+        assert 0.0 < r["cl_ate_m"] < 0.3 and r["cl_ewa_ate"] > 0
+    assert (tmp_path / "out" / "closed_loop" / "fixed_1_10" / "results.json").exists()
+    assert (tmp_path / "out" / "storage.png").exists()

@@ -43,6 +43,9 @@ class NodeBenchConfig:
     checkpoint: str | None = None
     bag_dir: str | None = None
     compression: str | None = "lz4"
+    #: also repeat each route closed loop (``ltr2 repeat``, CMR) in the scenario's repeat world:
+    #: ``cl_*`` fields (success, ATE / YAE of the driven path, EWA from them)
+    closed_loop: bool = False
 
 
 def _bags(cfg: NodeBenchConfig, bag_dir: Path, progress: bool) -> dict[str, Path]:
@@ -149,6 +152,9 @@ def run_node_benchmark(cfg: NodeBenchConfig, out: Path, progress: bool = True) -
                    "node_spacing_m_median": round(float(np.median(gaps)), 2),
                    "node_spacing_m_max": round(float(np.max(gaps)), 2),
                    "build_s": info.get("build_s"), "selection_report": info.get("selection_report")}
+            if cfg.closed_loop:
+                row.update(_closed_loop_row(cfg, route_path, bags["teach"], out / "closed_loop" / name,
+                                            int(info["nodes"]), progress))
             print(json.dumps({k: v for k, v in row.items() if k != "selection_report"}), flush=True)
             rows.append(row)
 
@@ -191,6 +197,23 @@ def run_node_benchmark(cfg: NodeBenchConfig, out: Path, progress: bool = True) -
     (out / "results.json").write_text(json.dumps(result, indent=2, default=str))
     plot_storage(out / "storage.png", rows, route_plots)
     return result
+
+
+def _closed_loop_row(cfg: NodeBenchConfig, route_path: Path, teach_bag: Path, out: Path, nodes: int,
+                     progress: bool) -> dict:
+    """Repeat one route closed loop with the CMR; the ``cl_*`` fields of its row."""
+    from ltr2_gtsam.node_selection import ewa
+    from ltr2_ros.closed_loop import ClosedLoopConfig, run_closed_loop, teach_ground_truth
+
+    teach_ground_truth(route_path, teach_bag)
+    r = run_closed_loop(ClosedLoopConfig(route=str(route_path), scenario=cfg.scenario, seed=cfg.seed,
+                                         method="cmr", checkpoint=cfg.checkpoint), out, progress=progress)
+    ok = r["ate_m"] is not None and r["yae_deg"] is not None
+    return {"cl_success": r["success"], "cl_failure": r["failure"], "cl_ate_m": r["ate_m"],
+            "cl_yae_deg": r["yae_deg"], "cl_max_run_distance_m": r["max_run_distance_m"],
+            "cl_localization_error_m": r["localization_error_m"],
+            "cl_ewa_ate": round(ewa(r["ate_m"], nodes, 1.0), 3) if ok else None,
+            "cl_ewa_yae": round(ewa(r["yae_deg"], nodes, 1.0), 3) if ok else None}
 
 
 def plot_storage(path: Path, rows: list[dict], route_plots: dict) -> None:

@@ -79,6 +79,8 @@ def add_bench_parser(sub: argparse._SubParsersAction) -> None:
     nd.add_argument("--stride", type=int, default=10)
     nd.add_argument("--checkpoint", default=None)
     nd.add_argument("--bag-dir", type=Path, default=None)
+    nd.add_argument("--closed-loop", action="store_true",
+                    help="also repeat every route closed loop with the CMR (cl_* fields: success, ATE, YAE, EWA)")
     nd.add_argument("--out", type=Path, required=True)
     nd.add_argument("--quiet", action="store_true")
     nd.set_defaults(func=cmd_bench_nodes)
@@ -90,7 +92,7 @@ def cmd_bench_nodes(args: argparse.Namespace) -> int:
 
     cfg = NodeBenchConfig(scenario=args.scenario, seed=args.seed, length_m=args.length, odometry=args.odometry,
                           stride=args.stride, checkpoint=args.checkpoint,
-                          bag_dir=str(args.bag_dir) if args.bag_dir else None)
+                          bag_dir=str(args.bag_dir) if args.bag_dir else None, closed_loop=args.closed_loop)
     if args.selections:
         cfg.selections = [s.strip() for s in args.selections.split(";") if s.strip()]
     try:
