@@ -126,6 +126,7 @@ repeat:                # Sec. III-D; read by ltr2_ros.repeat.RepeatConfig
   place_recognition:
     node_stride: 1
     start_window: 8             # first localization tries the route's first nodes, then all (null: all at once)
+    start_score_margin: 0.1     # ... and takes the first within 0.1 of the best score (corridors alias)
     local_behind: 2             # relocalization after a loss: nodes around the target, from the
     local_ahead: 3              # dead-reckoned pose; global search only beyond max_dead_reckoning_m
     max_local_correction_m: 1.0

@@ -355,3 +355,24 @@ def test_route_targets_prefetch_gives_the_same_targets(tmp_path, background):
     for n in (4, 5, 6, 7):
         targets.target(n)
     assert not targets.cached(0) and targets.cached(7), "LRU keeps the 4 latest"
+
+
+class _AliasedRegistration(TruthRegistration):
+    """Every node "registers" with the prior unchanged (a corridor: no along-track
+    information) and a score that grows down the route."""
+
+    def register(self, target, radar, prior):
+        return RegistrationResult(T_l_r=prior, score=0.6 + 0.01 * target.node, success=True, time_ms=1.0,
+                                  method=self.name)
+
+
+def test_first_localization_in_an_aliased_corridor_takes_the_route_start(tmp_path):
+    pipe, world, _, T_route_l = _pipeline(tmp_path)
+    pipe.method = pipe.targets.method = _AliasedRegistration(T_route_l, world)
+    frame = _radar_frame(0.0, 0.0, 0.0, np.random.default_rng(12))
+    n, _ = pipe.place_recognition(frame, 0, window=8, prefer_first=True)
+    assert n == 0  # node 7 scores 0.07 higher; the operator put the robot at the start
+    n, _ = pipe.place_recognition(frame, 0, window=8)
+    assert n == 8  # without the start rule, the best score wins
+    res = pipe.process(frame)
+    assert res.relocalized and res.target_node in (0, 1)  # node 0, then the switch rule

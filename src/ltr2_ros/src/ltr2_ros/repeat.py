@@ -54,6 +54,9 @@ class PlaceRecognitionConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
     node_stride: int = 1  #: test every k-th node (1: all, as the paper)
     start_window: int | None = 8  #: first localization: try nodes 0..N first (None: the whole route at once)
+    #: in the start window, the first node scoring within this of the best wins: in a corridor
+    #: every node scores alike and the best score put the start 8 m down the route
+    start_score_margin: float = 0.1
     local_behind: int = 2  #: local relocalization tries these nodes behind the target ...
     local_ahead: int = 3  #: ... and these ahead, from the dead-reckoned pose
     max_local_correction_m: float = 1.0  #: a local relocalization may move the estimate this far
@@ -338,10 +341,11 @@ class RepeatPipeline:
 
     # -- place recognition ------------------------------------------------------------------
 
-    def place_recognition(self, frame: RadarFrame, around: int | None = None, window: int = 10
-                          ) -> tuple[int, Any] | None:
+    def place_recognition(self, frame: RadarFrame, around: int | None = None, window: int = 10,
+                          prefer_first: bool = False) -> tuple[int, Any] | None:
         """Register the frame against the teach nodes (all, or ``window`` around ``around``)
-        from the "robot at the node" prior; the best (node, result) or None."""
+        from the "robot at the node" prior; the best (node, result) or None. ``prefer_first``
+        (the route's start): the first node within ``start_score_margin`` of the best score."""
         pr = self.cfg.place_recognition
         K = len(self.targets)
         if around is None:
@@ -349,24 +353,26 @@ class RepeatPipeline:
         else:
             candidates = list(range(max(0, around - window), min(K, around + window + 1)))
         T_nominal = invert(self.T_bl) @ self.T_bs
-        best = None
+        found = []
         for n in candidates:
             res = self.method.register(self.targets.target(n), frame, T_nominal)
             if not res.success or res.score < pr.min_score:
                 continue
             off = float(np.linalg.norm(self._base_offset(res.T_l_r)[:2, 3]))
-            if off > pr.max_offset_m:
-                continue
-            # The paper takes the node with the smallest transformation; a network that
-            # regresses toward small offsets makes every node look close, so the
-            # registration score (agreement of the radar points with the node's LiDAR
-            # points) ranks the candidates and the offset only breaks ties.
-            key = (-round(res.score, 3), off)
-            if best is None or key < best[0]:
-                best = (key, n, res)
-        if best is None:
+            if off <= pr.max_offset_m:
+                found.append((n, res, off))
+        if not found:
             return None
-        return best[1], best[2]
+        if prefer_first:
+            best_score = max(res.score for _, res, _ in found)
+            n, res, _ = next(f for f in found if f[1].score >= best_score - pr.start_score_margin)
+            return n, res
+        # The paper takes the node with the smallest transformation; a network that regresses
+        # toward small offsets makes every node look close, so the registration score
+        # (agreement of the radar points with the node's LiDAR points) ranks the candidates
+        # and the offset only breaks ties.
+        n, res, _ = min(found, key=lambda f: (-round(f[1].score, 3), f[2]))
+        return n, res
 
     def relocalize_local(self, frame: RadarFrame, T_route_pred: np.ndarray) -> tuple[int, Any] | None:
         """Relocalize around the current target from the dead-reckoned pose (not the "robot at
@@ -450,7 +456,7 @@ class RepeatPipeline:
                 if not self.initialized and pr.start_window is not None:
                     # a repeat starts where the teach started (the operator puts the robot there):
                     # the first nodes first, the whole route only if none of them registers
-                    found = self.place_recognition(frame, 0, window=pr.start_window)
+                    found = self.place_recognition(frame, 0, window=pr.start_window, prefer_first=True)
                 if found is None:
                     found = self.place_recognition(frame, None)
             times["place_recognition"] = (time.perf_counter() - t0) * 1e3
