@@ -376,3 +376,14 @@ def test_first_localization_in_an_aliased_corridor_takes_the_route_start(tmp_pat
     assert n == 8  # without the start rule, the best score wins
     res = pipe.process(frame)
     assert res.relocalized and res.target_node in (0, 1)  # node 0, then the switch rule
+
+
+def test_repeat_config_overrides_reach_keys_the_yaml_leaves_out(tmp_path):
+    from ltr2_ros.repeat import load_repeat_config
+
+    (tmp_path / "ltr2.yaml").write_text("repeat:\n  switch_delta_m: 0.2\n")
+    cfg = load_repeat_config(tmp_path / "ltr2.yaml", {"repeat.doppler_roll_pitch_sigma_deg": 1.5,
+                                                      "graph.lag_s": 2.0})
+    assert cfg.switch_delta_m == 0.2 and cfg.doppler_roll_pitch_sigma_deg == 1.5 and cfg.graph.lag_s == 2.0
+    with pytest.raises(KeyError, match="unknown config key 'repeat.nonsense'"):
+        load_repeat_config(tmp_path / "ltr2.yaml", {"nonsense": 1})

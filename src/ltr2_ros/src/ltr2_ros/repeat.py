@@ -80,6 +80,9 @@ class RepeatConfig(BaseModel):
     min_radar_points: int = 20  #: fewer finite points: no registration, no Doppler
     max_frame_gap_s: float = 0.5  #: a longer gap: the motion prior is not trusted (loose between)
     doppler_yaw_sigma_floor_deg: float = 1.5  #: per frame, the Doppler yaw-rate's floor (see _motion)
+    #: per frame, roll and pitch change in the Doppler motion (not observed by the Doppler): the
+    #: registrations carry them. Ramps pitch the robot by ~1 deg a frame at 1.2 m/s.
+    doppler_roll_pitch_sigma_deg: float = 0.115
     max_correction_m: float = 0.6  #: a registration farther than this from the motion prediction is rejected
     max_correction_deg: float = 8.0
     target_cache_nodes: int = 12  #: prepared node targets kept (LRU); CMR features are ~MB each
@@ -94,9 +97,10 @@ class RepeatConfig(BaseModel):
 def load_repeat_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> RepeatConfig:
     from ltr2_sim.config import apply_overrides, read_section
 
-    data = read_section(path, "repeat")
-    apply_overrides(data, overrides, prefix="repeat")
-    return RepeatConfig(**data)
+    # overrides apply to the full tree (defaults included): a key the YAML leaves out is settable too
+    tree = RepeatConfig(**read_section(path, "repeat")).model_dump()
+    apply_overrides(tree, overrides, prefix="repeat")
+    return RepeatConfig(**tree)
 
 
 # ----------------------------------------------------------------------------- priors
@@ -327,7 +331,7 @@ class RepeatPipeline:
         # (a crowd walking across, a bad fit) is 0.3 rad/s. Its covariance does not know that,
         # so floor it; the wheels and the registrations carry the heading.
         cov[2, 2] = max(yaw_var * dt * dt, math.radians(self.cfg.doppler_yaw_sigma_floor_deg) ** 2)
-        cov[0, 0] = cov[1, 1] = (0.002) ** 2  # roll/pitch over one frame (not observed by the Doppler)
+        cov[0, 0] = cov[1, 1] = math.radians(self.cfg.doppler_roll_pitch_sigma_deg) ** 2
         return D, cov, ego
 
     def _clean(self, frame: RadarFrame) -> RadarFrame:

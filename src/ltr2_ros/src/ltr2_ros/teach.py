@@ -75,9 +75,10 @@ def load_teach_config(path: str | Path | None = None, overrides: dict[str, Any] 
     """The ``teach`` section of config/ltr2.yaml (or ``path``) with dotted overrides."""
     from ltr2_sim.config import apply_overrides, read_section
 
-    data = read_section(path, "teach")
-    apply_overrides(data, overrides, prefix="teach")
-    return TeachConfig(**data)
+    # overrides apply to the full tree (defaults included): a key the YAML leaves out is settable too
+    tree = TeachConfig(**read_section(path, "teach")).model_dump()
+    apply_overrides(tree, overrides, prefix="teach")
+    return TeachConfig(**tree)
 
 
 def parse_selection(text: str) -> tuple[str, float | None, float | None]:
