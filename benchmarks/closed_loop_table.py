@@ -50,6 +50,7 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=Path("runs/bench/closed_loop"))
     ap.add_argument("--keep-bags", action="store_true")
     args = ap.parse_args()
+    git_revision()  # cached from now: the code this process imported
     args.out.mkdir(parents=True, exist_ok=True)
     res_path = args.out / "results.json"
     runs = json.loads(res_path.read_text())["runs"] if res_path.exists() else []

@@ -141,6 +141,7 @@ def run_closed_loop(cfg: ClosedLoopConfig, out: Path, progress: bool = True) -> 
     from ltr2_sim.simulator import Simulator
     from ltr2_sim.types import LidarScan, OdomSample, RadarScan
 
+    revision = git_revision()  # now: the code this process runs (the tree may change during the run)
     out.mkdir(parents=True, exist_ok=True)
     route_path = Path(cfg.route)
     route = Route.open(route_path, require_complete=True)
@@ -283,7 +284,7 @@ def run_closed_loop(cfg: ClosedLoopConfig, out: Path, progress: bool = True) -> 
         "latency_ms_median": _stat(lat, np.median), "latency_ms_p95": _stat(lat, lambda a: np.percentile(a, 95)),
         "frames": frames, "sim_seconds": round(sim.time, 2), "wall_seconds": round(wall, 1),
         "states": {s: sum(1 for r in rows if r["state"] == s) for s in sorted({r["state"] for r in rows})},
-        "config": json.loads(rcfg.model_dump_json()), "closed_loop": cfg.__dict__, "git_revision": git_revision(),
+        "config": json.loads(rcfg.model_dump_json()), "closed_loop": cfg.__dict__, "git_revision": revision,
     }
     (out / "results.json").write_text(json.dumps(result, indent=2, default=str))
     with open(out / "frames.jsonl", "w") as f:

@@ -8,6 +8,7 @@ a SIGKILL leaves finished chunks on disk that ``rosbag reindex`` recovers.
 
 from __future__ import annotations
 
+import functools
 import json
 import signal
 import subprocess
@@ -38,12 +39,21 @@ class RecordingInterrupted(RecordError):
         self.summary = summary
 
 
+@functools.lru_cache(maxsize=1)
 def git_revision() -> str:
-    """Short git revision of the workspace, or 'unknown' outside a checkout."""
+    """Short git revision of the workspace (``-dirty`` with uncommitted changes to tracked
+    files), or 'unknown' outside a checkout. Cached: the first call names the code a
+    long-running process imported, not what the tree holds when it writes its results."""
+    here = Path(__file__).resolve().parent
     try:
-        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=Path(__file__).resolve().parent,
-                             capture_output=True, text=True, timeout=5)
-        return out.stdout.strip() or "unknown"
+        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=here, capture_output=True, text=True,
+                             timeout=5)
+        rev = out.stdout.strip()
+        if not rev:
+            return "unknown"
+        status = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=here,
+                                capture_output=True, text=True, timeout=10)
+        return rev + ("-dirty" if status.stdout.strip() else "")
     except (OSError, subprocess.SubprocessError):
         return "unknown"
 
