@@ -66,6 +66,11 @@ registration:          # classical baselines; every method shares the interface
     elevation_sigma_deg: 0.289
     covariance_neighbours: 20   # LiDAR neighbourhood covariances of the target
     use_driver_accuracy: false  # true: per-point rangeAccu/aziAccu/eleAccu from the driver where present
+  cmr_refine:                   # method cmr-gicp (beyond the paper): open3d GICP from the CMR's pose
+    max_correspondence_m: 1.0
+    max_iterations: 30
+    max_correction_m: 0.5       # GICP moving the pose farther is not trusted: the network's pose stands
+    max_correction_deg: 3.0
 
 teach:                 # Sec. III-C, Alg. 1; read by ltr2_ros.teach.TeachConfig
   odometry:                     # ltr2_cmr.odometry.TeachOdometryConfig
@@ -109,7 +114,7 @@ teach:                 # Sec. III-C, Alg. 1; read by ltr2_ros.teach.TeachConfig
     seed: 0
 
 repeat:                # Sec. III-D; read by ltr2_ros.repeat.RepeatConfig
-  method: cmr                   # cmr | cmr-no-intensity | icp | gicp | ndt | gicp_sg | vgicp | adpgicp
+  method: cmr                   # cmr | cmr-gicp | cmr-no-intensity | icp | gicp | ndt | gicp_sg | vgicp | adpgicp
   checkpoint: null              # null: models/cmr_small.pt
   switch_delta_m: 0.12          # delta: keep the target node while the base offset >= delta
   switch_when_behind: true      # beyond the paper: switch once the node is behind the robot

@@ -91,3 +91,33 @@ def test_cmr_method_never_raises_on_bad_input(checkpoint, frames):
 def test_missing_checkpoint_is_a_clear_error(tmp_path):
     with pytest.raises(FileNotFoundError, match="CMR checkpoint not found"):
         build_registration("cmr", checkpoint=str(tmp_path / "none.pt"))
+
+
+def test_cmr_gicp_refines_a_nearby_network_pose_and_gates_a_large_move(checkpoint, frames):
+    """``cmr-gicp``: GICP from the network's pose recovers a known transform when the network
+    lands 0.25 m / 1.5 deg off; a refinement larger than the gate leaves the network's pose."""
+    from ltr2_cmr.registration import load_registration_config
+    from ltr2_cmr.registration.cmr import CMRRegistration
+
+    lidar, _, T_nom = frames
+    T_true = T_nom @ from_xyz_yaw(0.4, -0.2, 0.0, np.radians(2.0))
+    rng = np.random.default_rng(5)
+    # radar points: LiDAR points 3-60 m ahead, seen from the true radar pose (exact correspondences)
+    ahead = lidar.points[(lidar.points[:, 0] > 3.0) & (np.linalg.norm(lidar.points, axis=1) < 60.0)]
+    pick = ahead[rng.choice(len(ahead), 300, replace=False)]
+    pts_r = (pick - T_true[:3, 3]) @ T_true[:3, :3]
+    radar = RadarFrame(lidar.stamp, pts_r, np.zeros(300), np.full(300, 20.0))
+    method = build_registration("cmr-gicp", checkpoint=str(checkpoint))
+    assert method.name == "cmr-gicp"
+    target = method.prepare_target(lidar)
+    assert "refine" in target.payload
+    T_net = T_true @ from_xyz_yaw(0.25, -0.1, 0.0, np.radians(1.5))
+    T = method._refine(target, pts_r, radar, np.arange(300), T_net)
+    assert np.linalg.norm(T[:3, 3] - T_true[:3, 3]) < 0.03
+    assert abs(np.degrees(np.arctan2(T[1, 0], T[0, 0]) - np.arctan2(T_true[1, 0], T_true[0, 0]))) < 0.3
+    tight = load_registration_config(overrides={"cmr_refine.max_correction_m": 0.05})
+    gated = CMRRegistration(tight, checkpoint=checkpoint, refine=True)
+    T = gated._refine(gated.prepare_target(lidar), pts_r, radar, np.arange(300), T_net)
+    assert np.array_equal(T, T_net)
+    res = method.register(target, radar, T_nom)  # end to end through the untrained network
+    assert np.all(np.isfinite(res.T_l_r))

@@ -14,7 +14,7 @@ DESCRIPTION = """Repeat a taught route closed loop on the simulator, radar only 
 
 The simulator runs the scenario's repeat world (parked cars moved, pedestrians, smoke,
 changed buildings) with our controller driving, in lockstep with the localization.
-Scenario, seed and length default to the route's teach bag. Methods: cmr,
+Scenario, seed and length default to the route's teach bag. Methods: cmr, cmr-gicp (the CMR refined by GICP),
 cmr-no-intensity, icp, gicp, ndt, gicp_sg, vgicp, adpgicp (cross-modal, radar to LiDAR
 nodes), lidar-gicp (LiDAR-teach LiDAR-repeat), radar-gicp, radar-ndt (radar-teach
 radar-repeat). Writes DIR/results.json, DIR/frames.jsonl and DIR/repeat.png."""

@@ -6,7 +6,8 @@ before simulated time moves on, so a slow machine gives the same result as a fas
 Ground truth is used for the evaluation only.
 
 Methods (``--method``):
-- ``cmr``, ``cmr-no-intensity``: radar frames against the route's LiDAR nodes (the system).
+- ``cmr``, ``cmr-no-intensity``: radar frames against the route's LiDAR nodes (the system);
+  ``cmr-gicp``: the CMR's pose refined by GICP (beyond the paper).
 - ``icp``, ``gicp``, ``ndt``, ``gicp_sg``, ``vgicp``, ``adpgicp``: cross-modal classical
   registration of the same radar frames to the same LiDAR nodes.
 - ``lidar-gicp``: LiDAR-teach LiDAR-repeat: the simulated LiDAR's sweeps (deskewed with the

@@ -71,7 +71,7 @@ class RepeatConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    method: str = "cmr"  #: registration method (cmr, cmr-no-intensity, icp, gicp, ndt, adpgicp, ...)
+    method: str = "cmr"  #: registration method (cmr, cmr-gicp, cmr-no-intensity, icp, gicp, ndt, adpgicp, ...)
     checkpoint: str | None = None  #: CMR checkpoint (default models/cmr_small.pt)
     switch_delta_m: float = 0.12  #: δ (paper Tab. param), between base poses
     switch_when_behind: bool = True  #: also switch once the node lies behind the robot

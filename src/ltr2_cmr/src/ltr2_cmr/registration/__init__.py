@@ -42,7 +42,8 @@ METHODS: dict[str, type[Registration]] = {
 
 
 #: learned methods -> the checkpoint shipped for them under models/ (override with ``checkpoint``)
-LEARNED_METHODS: dict[str, str] = {"cmr": "cmr_small.pt", "cmr-no-intensity": "cmr_small_no_intensity.pt"}
+LEARNED_METHODS: dict[str, str] = {"cmr": "cmr_small.pt", "cmr-no-intensity": "cmr_small_no_intensity.pt",
+                                   "cmr-gicp": "cmr_small.pt"}  # cmr-gicp: the CMR's pose refined by GICP
 
 #: every method name build_registration accepts
 ALL_METHODS: tuple[str, ...] = tuple(METHODS) + tuple(LEARNED_METHODS)
@@ -59,7 +60,7 @@ def build_registration(name: str, cfg: RegistrationConfig | None = None, checkpo
         from ltr2_cmr.registration.cmr import SHIPPED_CHECKPOINT, CMRRegistration
 
         path = checkpoint or SHIPPED_CHECKPOINT.with_name(LEARNED_METHODS[key])
-        return CMRRegistration(cfg, checkpoint=path, device=device, name=key)
+        return CMRRegistration(cfg, checkpoint=path, device=device, name=key, refine=key == "cmr-gicp")
     if key not in METHODS:
         raise ValueError(f"unknown registration method '{name}'; known: {', '.join(sorted(ALL_METHODS))}")
     return METHODS[key](cfg)

@@ -103,6 +103,17 @@ class AdpgicpConfig(_Model):
     min_sigma_m: float = Field(0.02, gt=0.0)  #: floor of the lateral sigmas r*sigma at very short range
 
 
+class CmrRefineConfig(_Model):
+    """GICP from the CMR's pose (method ``cmr-gicp``; beyond the paper). The network is robust
+    but ~0.3 m off per frame; GICP is precise once it starts that close. A refinement that moves
+    the pose farther than the limits is not trusted and the network's pose stands."""
+
+    max_correspondence_m: float = Field(1.0, gt=0.0)
+    max_iterations: int = Field(30, ge=1)
+    max_correction_m: float = Field(0.5, gt=0.0)
+    max_correction_deg: float = Field(3.0, gt=0.0)
+
+
 class RegistrationConfig(_Model):
     """``registration:`` section of ``config/ltr2.yaml`` (shared keys + one sub-model per method)."""
 
@@ -123,6 +134,7 @@ class RegistrationConfig(_Model):
     gicp_sg: SmallGicpConfig = SmallGicpConfig()
     vgicp: VgicpConfig = VgicpConfig()
     adpgicp: AdpgicpConfig = AdpgicpConfig()
+    cmr_refine: CmrRefineConfig = CmrRefineConfig()
 
 
 def load_registration_config(

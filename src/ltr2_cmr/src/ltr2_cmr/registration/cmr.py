@@ -1,4 +1,5 @@
-"""The CMR network behind the common registration interface (methods ``cmr``, ``cmr-no-intensity``).
+"""The CMR network behind the common registration interface (methods ``cmr``, ``cmr-no-intensity``,
+``cmr-gicp``: the network's pose refined by GICP, beyond the paper).
 
 ``prepare_target`` crops the LiDAR frame with the *nominal* radar pose (the extrinsic
 ``T_l_r`` of the robot, widened to θ_mask), projects it and runs the LiDAR side of the
@@ -19,7 +20,7 @@ import numpy as np
 import torch
 
 from ltr2_cmr.frames import LidarFrame, RadarFrame
-from ltr2_cmr.registration.base import PreparedTarget, Registration, RegistrationConfig
+from ltr2_cmr.registration.base import PreparedTarget, Registration, RegistrationConfig, pose_delta
 
 #: The checkpoint shipped in the repository (trained on simulator data; see README).
 SHIPPED_CHECKPOINT = Path(__file__).resolve().parents[5] / "models" / "cmr_small.pt"
@@ -39,7 +40,8 @@ class CMRRegistration(Registration):
     name = "cmr"
 
     def __init__(self, cfg: RegistrationConfig | None = None, checkpoint: str | Path | None = None,
-                 T_l_r_nominal: np.ndarray | None = None, device: str = "cpu", name: str | None = None):
+                 T_l_r_nominal: np.ndarray | None = None, device: str = "cpu", name: str | None = None,
+                 refine: bool = False):
         super().__init__(cfg)
         from ltr2_cmr.cmr.data import load_data_preprocess_config
         from ltr2_cmr.cmr.train import TrainConfig, load_model
@@ -58,6 +60,14 @@ class CMRRegistration(Registration):
         self.projector = CylindricalProjector.from_config(self.pre)
         self.T_crop = nominal_T_l_r() if T_l_r_nominal is None else np.asarray(T_l_r_nominal, float)
         self.device = torch.device(device)
+        #: method ``cmr-gicp``: open3d GICP from the network's pose (see CmrRefineConfig)
+        self._refiner = None
+        if refine:
+            from ltr2_cmr.registration.classical import GicpRegistration
+
+            rc = self.cfg.cmr_refine
+            self._refiner = GicpRegistration(self.cfg.model_copy(update={
+                "max_correspondence_m": rc.max_correspondence_m, "max_iterations": rc.max_iterations}))
 
     # -- target: LiDAR images and cached network features ------------------------------
 
@@ -86,6 +96,8 @@ class CMRRegistration(Registration):
         with torch.inference_mode():  # ~10 % faster than no_grad on the 2-core CPU (measured)
             features = self.model.encode_lidar(batch)
         target.payload = {"batch": batch, "features": features}
+        if self._refiner is not None:  # GICP's target: the downsampled cloud with its normals
+            target.payload["refine"] = self._refiner._prepare(target.points, target.points)
         target.prepare_ms = (time.perf_counter() - t0) * 1e3
         return target
 
@@ -126,4 +138,18 @@ class CMRRegistration(Registration):
         # Re-orthonormalise (float32 network output) so the pose is rigid to machine precision.
         u, _, vt = np.linalg.svd(T[:3, :3])
         T[:3, :3] = u @ np.diag([1.0, 1.0, np.linalg.det(u @ vt)]) @ vt
+        if self._refiner is not None:
+            T = self._refine(target, radar, radar_frame, radar_idx, T)
         return T, len(out.poses), True
+
+    def _refine(self, target: PreparedTarget, radar: np.ndarray, radar_frame: RadarFrame, radar_idx: np.ndarray,
+                T_net: np.ndarray) -> np.ndarray:
+        """GICP from the network's pose; the network's pose when GICP moves it too far."""
+        rc = self.cfg.cmr_refine
+        ref = PreparedTarget(method="gicp", points=target.points, tree=None, payload=target.payload["refine"])
+        T_ref, _, _ = self._refiner._align(ref, radar, radar_frame, radar_idx, T_net)
+        T_ref = np.asarray(T_ref, dtype=np.float64)
+        if not np.all(np.isfinite(T_ref)):
+            return T_net
+        dt, dang = pose_delta(T_net, T_ref)
+        return T_ref if dt <= rc.max_correction_m and dang <= rc.max_correction_deg else T_net
