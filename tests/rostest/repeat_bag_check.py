@@ -45,18 +45,9 @@ from std_msgs.msg import String
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 import repeat_test_util as util  # noqa: E402
+from rostest_util import wait_wall  # noqa: E402
 
 NAME = "repeat_bag_check"
-
-
-def wait_wall(pred, timeout: float, what: str) -> None:
-    deadline = time.time() + timeout
-    while not pred():
-        if rospy.is_shutdown():
-            raise AssertionError(f"shut down while waiting for {what}")
-        if time.time() > deadline:
-            raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}")
-        time.sleep(0.1)
 
 
 class RepeatBagTest(unittest.TestCase):

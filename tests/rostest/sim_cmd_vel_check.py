@@ -35,6 +35,8 @@ from nav_msgs.msg import Odometry
 NAME = "sim_cmd_vel_check"
 HERE = os.path.dirname(os.path.abspath(__file__))
 DEFAULT_BASE_CONFIG = os.path.join(HERE, "..", "..", "config", "sensors", "scout2.yaml")
+sys.path.insert(0, HERE)
+from rostest_util import wait_wall  # noqa: E402
 
 
 class OdomLog:
@@ -53,16 +55,6 @@ class OdomLog:
         with self.lock:
             a = np.array(self.rows, dtype=np.float64).reshape(-1, 3)
         return a[(a[:, 0] >= t0) & (a[:, 0] <= t1)]
-
-
-def wait_wall(pred, timeout: float, what: str) -> None:
-    deadline = time.time() + timeout
-    while not pred():
-        if rospy.is_shutdown():
-            raise AssertionError(f"shut down while waiting for {what}")
-        if time.time() > deadline:
-            raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}")
-        time.sleep(0.05)
 
 
 def sleep_sim_until(t: float) -> None:
@@ -94,9 +86,9 @@ class CmdVelTest(unittest.TestCase):
         odom = OdomLog("/odom")
         truth = OdomLog("/ground_truth/odom")
         pub = rospy.Publisher("/cmd_vel", Twist, queue_size=10)
-        wait_wall(lambda: rospy.get_time() > 0.0, startup_s, "/clock")
-        wait_wall(lambda: len(odom.window(0.0, 1e12)) > 0, startup_s, "/odom")
-        wait_wall(lambda: pub.get_num_connections() > 0, startup_s, "a /cmd_vel subscriber")
+        wait_wall(lambda: rospy.get_time() > 0.0, startup_s, "/clock", poll_s=0.05)
+        wait_wall(lambda: len(odom.window(0.0, 1e12)) > 0, startup_s, "/odom", poll_s=0.05)
+        wait_wall(lambda: pub.get_num_connections() > 0, startup_s, "a /cmd_vel subscriber", poll_s=0.05)
 
         # 1. still before any command
         t = rospy.get_time()

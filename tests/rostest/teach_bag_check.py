@@ -49,6 +49,8 @@ from std_msgs.msg import String
 NAME = "teach_bag_check"
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent.parent
+sys.path.insert(0, str(HERE))
+from rostest_util import wait_wall as wait_for  # noqa: E402
 
 
 class StatusLog:
@@ -73,16 +75,6 @@ class StatusLog:
                 if not out or out[-1] != r.get("state"):
                     out.append(r.get("state"))
             return out
-
-
-def wait_for(pred, timeout: float, what: str) -> None:
-    deadline = time.time() + timeout
-    while not pred():
-        if rospy.is_shutdown():
-            raise AssertionError(f"shut down while waiting for {what}")
-        if time.time() > deadline:
-            raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}")
-        time.sleep(0.1)
 
 
 def node_alive(name: str) -> bool:

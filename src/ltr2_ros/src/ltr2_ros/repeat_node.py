@@ -99,25 +99,10 @@ def _as_bool(v: Any) -> bool:
 
 
 def flatten_overrides(value: Any, prefix: str = "") -> dict[str, Any]:
-    """``~overrides`` as dotted keys: a mapping (nested or dotted) or its YAML text."""
-    if value is None or value == "":
-        return {}
-    if isinstance(value, str):
-        import yaml
+    """``~overrides`` as dotted keys (one implementation: ``ltr2_sim.config.flatten_overrides``)."""
+    from ltr2_sim.config import flatten_overrides as flatten
 
-        value = yaml.safe_load(value)
-        if value is None:
-            return {}
-    if not isinstance(value, dict):
-        raise ValueError(f"~overrides must be a mapping of repeat.* keys, got {type(value).__name__}")
-    out: dict[str, Any] = {}
-    for k, v in value.items():
-        key = f"{prefix}{k}"
-        if isinstance(v, dict) and v:
-            out.update(flatten_overrides(v, key + "."))
-        else:
-            out[key] = v
-    return out
+    return flatten(value, prefix, what="repeat.* keys")
 
 
 @dataclass

@@ -128,29 +128,11 @@ def _topic_list(v: Any) -> list[str]:
     return [t.strip() for t in v if t.strip()]
 
 
-def flatten_overrides(v: Any, prefix: str = "") -> dict[str, Any]:
-    """Nested or dotted override dicts (or their YAML text) -> ``{"a.b": value}``."""
-    if v is None or v == "":
-        return {}
-    if isinstance(v, str):
-        import yaml
+def flatten_overrides(value: Any, prefix: str = "") -> dict[str, Any]:
+    """``~overrides`` as dotted keys (one implementation: ``ltr2_sim.config.flatten_overrides``)."""
+    from ltr2_sim.config import flatten_overrides as flatten
 
-        try:
-            v = yaml.safe_load(v)
-        except yaml.YAMLError as exc:
-            raise ValueError(f"~overrides is not YAML: {' '.join(str(exc).split())}") from None
-        if v is None:
-            return {}
-    if not isinstance(v, dict):
-        raise ValueError(f"~overrides must be a mapping of teach settings (got {v!r})")
-    out: dict[str, Any] = {}
-    for key, value in v.items():
-        name = f"{prefix}{key}"
-        if isinstance(value, dict) and value:
-            out.update(flatten_overrides(value, name + "."))
-        else:
-            out[name] = value
-    return out
+    return flatten(value, prefix, what="teach settings")
 
 
 def nest_overrides(flat: dict[str, Any]) -> dict[str, Any]:

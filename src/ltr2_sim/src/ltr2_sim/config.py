@@ -198,6 +198,31 @@ def read_section(path: Path | str | None, section: str, filename: str = "ltr2.ya
     return data
 
 
+def flatten_overrides(value: Any, prefix: str = "", what: str = "config keys") -> dict[str, Any]:
+    """Nested or dotted override mappings (or their YAML text, as a ROS ``~overrides``
+    parameter holds them) -> ``{"a.b": value}`` for :func:`apply_overrides`. ``what`` names
+    the keys in the error of anything that is not a mapping."""
+    if value is None or value == "":
+        return {}
+    if isinstance(value, str):
+        try:
+            value = yaml.safe_load(value)
+        except yaml.YAMLError as exc:
+            raise ValueError(f"~overrides is not YAML: {' '.join(str(exc).split())}") from None
+        if value is None:
+            return {}
+    if not isinstance(value, dict):
+        raise ValueError(f"~overrides must be a mapping of {what} (got {value!r})")
+    out: dict[str, Any] = {}
+    for key, v in value.items():
+        name = f"{prefix}{key}"
+        if isinstance(v, dict) and v:
+            out.update(flatten_overrides(v, name + ".", what))
+        else:
+            out[name] = v
+    return out
+
+
 def apply_overrides(tree: dict[str, Any], overrides: dict[str, Any] | None, prefix: str | None = None) -> None:
     """Set dotted keys (``"radar.fading_sigma_db"``) in a config tree; unknown keys raise
     KeyError. With ``prefix``, keys may also carry it (``"registration.voxel_m"``)."""
