@@ -128,7 +128,8 @@ repeat:                # Sec. III-D; read by ltr2_ros.repeat.RepeatConfig
   max_correction_deg: 5.0
   target_cache_nodes: 12
   prefetch_nodes: 2
-  prefetch_background: true     # prepare upcoming nodes on a thread (outside the frames' latency)
+  prefetch_background: true     # prepare upcoming nodes outside the frames' latency ...
+  prefetch_worker: process      # ... in a second process for the CMR (a thread slowed the frames 2.5x: GIL)
   place_recognition:
     node_stride: 1
     start_window: 8             # first localization tries the route's first nodes, then all (null: all at once)
@@ -140,6 +141,15 @@ repeat:                # Sec. III-D; read by ltr2_ros.repeat.RepeatConfig
     max_dead_reckoning_m: 10.0
     min_score: 0.3
     max_offset_m: 3.0
+  degeneracy:                   # ltr2_cmr.degeneracy.DegeneracyConfig (beyond the paper): corridors
+    enabled: true               # along a direction a node's scan does not constrain, a registration
+    voxel_m: 0.3                # keeps the prior's translation and its sigma grows to sigma_degenerate_m
+    normal_radius_m: 1.0
+    max_range_m: 40.0
+    min_normals: 50             # fewer structure normals: no verdict
+    ratio_degenerate: 0.05      # weak/strong eigenvalue of sum(n n^T): corridor nodes 0.03-0.12,
+    ratio_observed: 0.10        # every other scenario's nodes 0.10-0.99 (measured)
+    sigma_degenerate_m: 10.0
   graph:                        # ltr2_gtsam.repeat_graph.RepeatGraphConfig
     lag_s: 3.0
     registration_sigma_t_m: 0.20      # the small CMR's error at node offsets (measured, README)

@@ -71,9 +71,11 @@ def _route_poses(n_straight: int = 12, spacing: float = 2.0) -> np.ndarray:
     return np.array([T @ T_BL for T in poses])
 
 
-def _write_route(path, T_route_l: np.ndarray, extrinsics: tuple[np.ndarray, np.ndarray] = (T_BL, T_BR)) -> None:
-    scan = CompactScan.from_pixels((32, 675), np.array([0, 1, 2]), np.array([0, 1, 2]),
-                                   np.array([[5.0, 0, 0], [0, 5.0, 0], [-5.0, 0, 1.0]]), np.array([10.0, 20, 30]))
+def _write_route(path, T_route_l: np.ndarray, extrinsics: tuple[np.ndarray, np.ndarray] = (T_BL, T_BR),
+                 scan: CompactScan | None = None) -> None:
+    if scan is None:
+        scan = CompactScan.from_pixels((32, 675), np.array([0, 1, 2]), np.array([0, 1, 2]),
+                                       np.array([[5.0, 0, 0], [0, 5.0, 0], [-5.0, 0, 1.0]]), np.array([10.0, 20, 30]))
     meta = {"extrinsics": {"T_base_lidar": extrinsics[0].tolist(), "T_base_radar": extrinsics[1].tolist()},
             "selection_method": "synthetic"}
     with RouteWriter.create(path, meta) as w:

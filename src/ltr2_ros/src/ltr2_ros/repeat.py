@@ -23,18 +23,21 @@ No rospy here: numpy in, numpy out.
 
 from __future__ import annotations
 
+import logging
 import math
+import multiprocessing
 import threading
 import time
 from collections import OrderedDict
-from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import dataclass, field
+from concurrent.futures import Future, ProcessPoolExecutor, ThreadPoolExecutor
+from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from ltr2_cmr.degeneracy import Degeneracy, DegeneracyConfig, analyse_scan, registration_covariance, remap_translation
 from ltr2_cmr.doppler import DopplerConfig
 from ltr2_cmr.frames import LidarFrame, RadarFrame
 from ltr2_gtsam.repeat_graph import RepeatGraph, RepeatGraphConfig
@@ -87,8 +90,14 @@ class RepeatConfig(BaseModel):
     max_correction_deg: float = 8.0
     target_cache_nodes: int = 12  #: prepared node targets kept (LRU); CMR features are ~MB each
     prefetch_nodes: int = 2  #: prepare the next nodes ahead of the switch
-    prefetch_background: bool = True  #: prepare upcoming nodes on a thread, outside the frames' latency
+    prefetch_background: bool = True  #: prepare upcoming nodes in the background, outside the frames' latency
+    #: where: "process" for methods whose preparation holds the GIL (the CMR's LiDAR branch: on a
+    #: thread it made the frame's own registration 2.5x slower, measured), a thread for the rest
+    prefetch_worker: Literal["process", "thread"] = "process"
     place_recognition: PlaceRecognitionConfig = Field(default_factory=PlaceRecognitionConfig)
+    #: along a direction a node's scan does not constrain (corridors), registrations keep the
+    #: prior's translation and count as no information (``ltr2_cmr.degeneracy``)
+    degeneracy: DegeneracyConfig = Field(default_factory=DegeneracyConfig)
     graph: RepeatGraphConfig = Field(default_factory=RepeatGraphConfig)
     health: HealthConfig = Field(default_factory=HealthConfig)
     tracking: TrackingConfig = Field(default_factory=TrackingConfig)
@@ -119,6 +128,28 @@ def prior_after_switch(T_ln_lnext: np.ndarray, T_ln_rm: np.ndarray, T_rm_rnext: 
 # ----------------------------------------------------------------------------- route targets
 
 
+_LOG = logging.getLogger(__name__)
+_WORKER: dict[str, Any] = {}  # the prefetch process's own RouteTargets
+
+
+def _worker_init(route_path: str, method: Any, node_frames: dict[int, LidarFrame] | None,
+                 degeneracy: DegeneracyConfig | None) -> None:
+    """Prefetch process: open the route and keep the method (one CPU thread: it runs beside the frames)."""
+    import torch
+
+    torch.set_num_threads(1)
+    from ltr2_gtsam.route_db import Route
+
+    _WORKER["targets"] = RouteTargets(Route.open(route_path, require_complete=True), method,
+                                      node_frames=node_frames, degeneracy=degeneracy)
+
+
+def _worker_prepare(n: int) -> tuple[Any, Degeneracy | None, float]:
+    targets: RouteTargets = _WORKER["targets"]
+    tgt = targets._prepare(n)
+    return tgt, targets.degeneracy(n), targets.prepare_ms[-1]
+
+
 class RouteTargets:
     """Teach nodes of a route and their prepared registration targets (LRU cache).
 
@@ -126,11 +157,19 @@ class RouteTargets:
     CMR: the LiDAR branch of the network), once per node while it stays in the cache.
     ``prefetch(n)`` prepares a node ahead of need: on a background thread when
     ``background`` (a switch frame then finds its target ready instead of paying ~30 ms for
-    the LiDAR branch inside the frame's latency), else at once.
+    the LiDAR branch inside the frame's latency), else at once. ``worker="process"`` prepares in
+    a separate process for a method that says its preparation holds the GIL
+    (``prefetch_in_process``, the CMR): a thread then slows the frame's own registration; a
+    target the process has not finished when it is needed is prepared at once instead of
+    waited for. If the process cannot be used (a method or target that does not pickle, a
+    crash) the thread takes over, with a warning. With a ``degeneracy`` config
+    each prepared node also gets its scan's degeneracy (``degeneracy(n)``), kept for the whole
+    route (a few numbers a node).
     """
 
     def __init__(self, route: Any, method: Any, cache_nodes: int = 12,
-                 node_frames: dict[int, LidarFrame] | None = None, background: bool = False) -> None:
+                 node_frames: dict[int, LidarFrame] | None = None, background: bool = False,
+                 degeneracy: DegeneracyConfig | None = None, worker: str = "thread") -> None:
         self.route = route
         self.method = method
         self.T_route_l = np.asarray(route.poses)
@@ -141,9 +180,22 @@ class RouteTargets:
         self._pending: dict[int, Future] = {}
         self._lock = threading.Lock()  # guards _cache and _pending
         self._read_lock = threading.Lock()  # one route reader at a time
-        self._executor = ThreadPoolExecutor(1, thread_name_prefix="ltr2-prefetch") if background else None
         self._node_frames = node_frames  #: override (radar-teach baselines): frames by node index
         self.prepare_ms: list[float] = []
+        self.degeneracy_cfg = degeneracy if degeneracy is not None and degeneracy.enabled else None
+        self._degeneracy: dict[int, Degeneracy] = {}
+        self._executor: ThreadPoolExecutor | ProcessPoolExecutor | None = None
+        self.worker = "inline"
+        if background:
+            route_path = getattr(route, "path", None)
+            if worker == "process" and getattr(method, "prefetch_in_process", False) and route_path is not None:
+                self._executor = ProcessPoolExecutor(
+                    1, mp_context=multiprocessing.get_context("spawn"), initializer=_worker_init,
+                    initargs=(str(route_path), method, node_frames, self.degeneracy_cfg))
+                self.worker = "process"
+            else:
+                self._executor = ThreadPoolExecutor(1, thread_name_prefix="ltr2-prefetch")
+                self.worker = "thread"
 
     def __len__(self) -> int:
         return int(self.T_route_l.shape[0])
@@ -161,9 +213,19 @@ class RouteTargets:
 
     def _prepare(self, n: int) -> Any:
         t0 = time.perf_counter()
-        tgt = self.method.prepare_target(self.frame(n))
+        frame = self.frame(n)
+        tgt = self.method.prepare_target(frame)
+        if self.degeneracy_cfg is not None and n not in self._degeneracy:
+            deg = analyse_scan(frame.points, self.degeneracy_cfg)
+            with self._lock:
+                self._degeneracy[n] = deg
         self.prepare_ms.append((time.perf_counter() - t0) * 1e3)
         return tgt
+
+    def degeneracy(self, n: int) -> Degeneracy | None:
+        """Node n's scan degeneracy (None when disabled or the node was never prepared)."""
+        with self._lock:
+            return self._degeneracy.get(int(n))
 
     def _store(self, n: int, tgt: Any) -> None:
         with self._lock:
@@ -185,9 +247,27 @@ class RouteTargets:
                 self._cache.move_to_end(n)
                 return self._cache[n]
             fut = self._pending.pop(n, None)
-        tgt = fut.result() if fut is not None else self._prepare(n)
+        if fut is not None and (self.worker == "thread" or fut.done()):
+            try:
+                tgt = fut.result()
+            except Exception as exc:  # noqa: BLE001 - the process failed: prepare here, use a thread from now on
+                self._fall_back_to_thread(exc)
+                tgt = self._prepare(n)
+        else:  # not prefetched, or the process is still on it: waiting could take a whole start-up
+            tgt = self._prepare(n)
         self._store(n, tgt)
         return tgt
+
+    def _fall_back_to_thread(self, exc: BaseException) -> None:
+        if self.worker != "process":
+            return
+        _LOG.warning("node prefetch process failed (%s: %s); preparing on a thread from now on",
+                     type(exc).__name__, exc)
+        old, self._executor = self._executor, ThreadPoolExecutor(1, thread_name_prefix="ltr2-prefetch")
+        self.worker = "thread"
+        with self._lock:
+            self._pending.clear()
+        old.shutdown(wait=False, cancel_futures=True)
 
     def prefetch(self, n: int) -> bool:
         """Start preparing node n unless it is cached or pending; True when it started."""
@@ -196,6 +276,27 @@ class RouteTargets:
             return False
         if self._executor is None:
             self._store(n, self._prepare(n))
+            return True
+
+        if self.worker == "process":
+            def collect(fut: Future) -> None:  # the executor's thread: file the process's result
+                if fut.cancelled() or fut.exception() is not None:
+                    return  # target() falls back when it meets the failed future
+                tgt, deg, ms = fut.result()
+                with self._lock:
+                    if deg is not None:
+                        self._degeneracy.setdefault(n, deg)
+                    self.prepare_ms.append(ms)
+                    if self._pending.get(n) is fut:  # not already taken by target()
+                        del self._pending[n]
+                        self._cache[n] = tgt
+                        while len(self._cache) > self.cache_nodes:
+                            self._cache.popitem(last=False)
+
+            fut = self._executor.submit(_worker_prepare, n)
+            with self._lock:
+                self._pending[n] = fut
+            fut.add_done_callback(collect)
             return True
 
         def job() -> Any:
@@ -282,7 +383,9 @@ class RepeatPipeline:
         self.T_bs = self.T_br if T_base_sensor is None else np.asarray(T_base_sensor, float)
         self.doppler_cfg = doppler_cfg or DopplerConfig()
         self.targets = RouteTargets(route, method, cfg.target_cache_nodes, node_frames,
-                                    background=cfg.prefetch_background)
+                                    background=cfg.prefetch_background, worker=cfg.prefetch_worker,
+                                    # radar-teach baselines: a radar node scan is too sparse for normals
+                                    degeneracy=cfg.degeneracy if node_frames is None else None)
         if len(self.targets) < 2:
             raise RepeatError(f"the route has {len(self.targets)} node(s); a repeat needs at least 2")
         T_route_base_nodes = self.targets.T_route_l @ invert(self.T_bl)
@@ -345,6 +448,27 @@ class RepeatPipeline:
 
     # -- place recognition ------------------------------------------------------------------
 
+    def _register(self, n: int, frame: RadarFrame, prior: np.ndarray) -> Any:
+        """Register ``frame`` to node n from ``prior``; along a direction node n's scan does not
+        constrain, the result keeps the prior's translation (``ltr2_cmr.degeneracy``)."""
+        target = self.targets.target(n)
+        res = self.method.register(target, frame, prior)
+        deg = self.targets.degeneracy(n)
+        if deg is not None and deg.degenerate and res.success:
+            res = replace(res, T_l_r=remap_translation(res.T_l_r, prior, deg))
+        return res
+
+    def _registration_factor(self, n: int, T_l_r: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """The repeat graph's registration input; a degenerate node's covariance is inflated
+        along its weak direction (None: the graph's configured sigmas)."""
+        deg = self.targets.degeneracy(n)
+        cov = None
+        if deg is not None and deg.degenerate:
+            g = self.cfg.graph
+            cov = registration_covariance(T_l_r, deg, math.radians(g.registration_sigma_rot_deg),
+                                          g.registration_sigma_t_m, self.cfg.degeneracy)
+        return self.targets.T_route_l[n], T_l_r, cov
+
     def place_recognition(self, frame: RadarFrame, around: int | None = None, window: int = 10,
                           prefer_first: bool = False) -> tuple[int, Any] | None:
         """Register the frame against the teach nodes (all, or ``window`` around ``around``)
@@ -359,7 +483,7 @@ class RepeatPipeline:
         T_nominal = invert(self.T_bl) @ self.T_bs
         found = []
         for n in candidates:
-            res = self.method.register(self.targets.target(n), frame, T_nominal)
+            res = self._register(n, frame, T_nominal)
             if not res.success or res.score < pr.min_score:
                 continue
             off = float(np.linalg.norm(self._base_offset(res.T_l_r)[:2, 3]))
@@ -386,7 +510,7 @@ class RepeatPipeline:
         best = None
         for n in range(max(0, self.target - pr.local_behind), min(K, self.target + pr.local_ahead + 1)):
             prior = invert(self.targets.T_route_l[n]) @ T_route_pred
-            res = self.method.register(self.targets.target(n), frame, prior)
+            res = self._register(n, frame, prior)
             delta = invert(prior) @ res.T_l_r
             corr = float(np.linalg.norm(delta[:3, 3]))
             corr_deg = float(np.degrees(np.arccos(np.clip((np.trace(delta[:3, :3]) - 1) / 2, -1, 1))))
@@ -477,7 +601,7 @@ class RepeatPipeline:
             T_route_s = self.targets.T_route_l[n] @ res.T_l_r
             self.graph = RepeatGraph(self.cfg.graph)  # a fresh graph: the old estimates are not trusted
             self.m = m = 0
-            self.graph.add_frame(0, stamp, None, None, (self.targets.T_route_l[n], res.T_l_r, None), T_route_s)
+            self.graph.add_frame(0, stamp, None, None, self._registration_factor(n, res.T_l_r), T_route_s)
             self.initialized = True
             self.health.relocalized(True, stamp)
             self.dead_reckoning_m = 0.0
@@ -502,9 +626,9 @@ class RepeatPipeline:
         T_route_pred = self.last_T_route_s @ motion
         prior = invert(self.targets.T_route_l[n]) @ T_route_pred
         t0 = time.perf_counter()
-        target = self.targets.target(n)
+        self.targets.target(n)
         times["prepare"] = (time.perf_counter() - t0) * 1e3
-        res = self.method.register(target, frame, prior)
+        res = self._register(n, frame, prior)
         times["registration"] = res.time_ms
         corr = invert(prior) @ res.T_l_r
         corr_m = float(np.linalg.norm(corr[:3, 3]))
@@ -512,7 +636,7 @@ class RepeatPipeline:
         accepted = bool(res.success and corr_m <= self.cfg.max_correction_m and corr_deg <= self.cfg.max_correction_deg)
 
         t0 = time.perf_counter()
-        reg = (self.targets.T_route_l[n], res.T_l_r, None) if accepted else None
+        reg = self._registration_factor(n, res.T_l_r) if accepted else None
         graph_message = ""
         wheel_s = None
         if wheel is not None:

@@ -38,6 +38,9 @@ class CMRRegistration(Registration):
     """Cross-modal registration with the trained CMR network."""
 
     name = "cmr"
+    #: the LiDAR branch is many small torch ops: on a thread beside the frames it holds the GIL
+    #: often enough to slow the frame's own registration 2.5x (measured); a process does not
+    prefetch_in_process = True
 
     def __init__(self, cfg: RegistrationConfig | None = None, checkpoint: str | Path | None = None,
                  T_l_r_nominal: np.ndarray | None = None, device: str = "cpu", name: str | None = None,
