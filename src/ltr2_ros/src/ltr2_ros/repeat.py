@@ -134,10 +134,17 @@ _WORKER: dict[str, Any] = {}  # the prefetch process's own RouteTargets
 
 def _worker_init(route_path: str, method: Any, node_frames: dict[int, LidarFrame] | None,
                  degeneracy: DegeneracyConfig | None) -> None:
-    """Prefetch process: open the route and keep the method (one CPU thread: it runs beside the frames)."""
+    """Prefetch process: open the route and keep the method (one CPU thread and a lower priority:
+    it runs beside the frames, which must not wait for it)."""
+    import os
+
     import torch
 
     torch.set_num_threads(1)
+    try:
+        os.nice(5)
+    except OSError:  # not permitted here: run at the normal priority
+        pass
     from ltr2_gtsam.route_db import Route
 
     _WORKER["targets"] = RouteTargets(Route.open(route_path, require_complete=True), method,
