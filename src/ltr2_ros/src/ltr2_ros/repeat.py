@@ -294,11 +294,7 @@ class RouteTargets:
                     if deg is not None:
                         self._degeneracy.setdefault(n, deg)
                     self.prepare_ms.append(ms)
-                    if self._pending.get(n) is fut:  # not already taken by target()
-                        del self._pending[n]
-                        self._cache[n] = tgt
-                        while len(self._cache) > self.cache_nodes:
-                            self._cache.popitem(last=False)
+                self._file_prefetched(n, fut, tgt)
 
             fut = self._executor.submit(_worker_prepare, n)
             with self._lock:
@@ -308,16 +304,23 @@ class RouteTargets:
 
         def job() -> Any:
             tgt = self._prepare(n)
-            with self._lock:
-                if self._pending.pop(n, None) is not None:  # not already taken by target()
-                    self._cache[n] = tgt
-                    while len(self._cache) > self.cache_nodes:
-                        self._cache.popitem(last=False)
+            self._file_prefetched(n, None, tgt)
             return tgt
 
         with self._lock:
             self._pending[n] = self._executor.submit(job)
         return True
+
+    def _file_prefetched(self, n: int, fut: Future | None, tgt: Any) -> None:
+        """Cache a prefetched target unless target() took node n meanwhile (it popped the pending
+        entry; ``fut``: only if the pending entry is still this future)."""
+        with self._lock:
+            if n not in self._pending or (fut is not None and self._pending[n] is not fut):
+                return
+            del self._pending[n]
+            self._cache[n] = tgt
+            while len(self._cache) > self.cache_nodes:
+                self._cache.popitem(last=False)
 
     def close(self) -> None:
         """Stop the prefetch thread (pending preparations finish first)."""
