@@ -138,6 +138,9 @@ repeat:                # Sec. III-D; read by ltr2_ros.repeat.RepeatConfig
     local_ahead: 3              # dead-reckoned pose; global search only beyond max_dead_reckoning_m
     max_local_correction_m: 1.0
     max_local_correction_deg: 10.0
+    relocalization_budget_m: 1.0    # successive local relocalizations together (parked-cars: five walked 6.5 m)
+    relocalization_budget_deg: 10.0
+    relocalization_memory_m: 10.0   # ... until the robot has tracked this far again
     max_dead_reckoning_m: 10.0
     min_score: 0.3
     max_offset_m: 3.0

@@ -313,7 +313,27 @@ def test_local_relocalization_refuses_a_large_rotation(tmp_path):
     turned = truth @ from_xyz_yaw(0.0, 0.0, 0.0, math.radians(15.0))
     assert pipe.relocalize_local(frame, turned) is None  # the fix would turn it by 15 deg > 10
     pipe.cfg.place_recognition.max_local_correction_deg = 20.0
+    pipe.cfg.place_recognition.relocalization_budget_deg = 40.0
     assert pipe.relocalize_local(frame, turned) is not None
+
+
+def test_successive_local_relocalizations_share_one_budget(tmp_path):
+    """Each relocalization inside max_local_correction_m, but together they may not walk the
+    estimate away (parked-cars: five of them moved it 6.5 m down the track); tracking
+    relocalization_memory_m again restores the budget."""
+    pipe, world, method, T_route_l = _pipeline(tmp_path)
+    rng = np.random.default_rng(12)
+    _drive(pipe, world, rng, steps=30)
+    frame = _radar_frame(30 / RATE, 0.0, 0.0, rng)
+    truth = world.T_route_base @ T_BR
+    behind = truth @ from_xyz_yaw(-0.6, 0.0, 0.0, 0.0)  # dead-reckoned 0.6 m short
+    assert pipe.relocalize_local(frame, behind) is not None  # a 0.6 m fix: inside 1 m
+    assert pipe.relocalization_used[0] == pytest.approx(0.6, abs=1e-6)
+    assert pipe.relocalize_local(frame, behind) is None  # another 0.6 m: over the 1 m budget
+    assert pipe.relocalize_local(frame, truth @ from_xyz_yaw(-0.3, 0.0, 0.0, 0.0)) is not None  # 0.3 m fits
+    results = _drive(pipe, world, rng, steps=200, t0=31 / RATE)  # tracking well again
+    assert sum(r.registration_ok for r in results) > 150
+    assert pipe.relocalization_used == (0.0, 0.0)
 
 
 class _CountingMethod:

@@ -64,6 +64,13 @@ class PlaceRecognitionConfig(BaseModel):
     local_ahead: int = 3  #: ... and these ahead, from the dead-reckoned pose
     max_local_correction_m: float = 1.0  #: a local relocalization may move the estimate this far
     max_local_correction_deg: float = 10.0  #: ... and turn it this far (a 40 deg "fix" drove off the path)
+    #: successive local relocalizations together may move the estimate this far (and turn it
+    #: this far) until the robot has tracked ``relocalization_memory_m`` again: in parked-cars
+    #: five relocalizations around one node, each inside the 1 m above, walked the estimate
+    #: 6.5 m down the track and the robot off the path
+    relocalization_budget_m: float = 1.0
+    relocalization_budget_deg: float = 10.0
+    relocalization_memory_m: float = 10.0
     max_dead_reckoning_m: float = 10.0  #: beyond this since the last fix: global place recognition
     min_score: float = 0.3  #: a candidate needs at least this registration score
     max_offset_m: float = 3.0  #: and to land within this distance of the node
@@ -417,6 +424,9 @@ class RepeatPipeline:
         self.last_motion: np.ndarray | None = None
         self.switched_last = False
         self.dead_reckoning_m = 0.0
+        #: (m, deg) the local relocalizations have moved the estimate since it last tracked well
+        self.relocalization_used: tuple[float, float] = (0.0, 0.0)
+        self._tracked_since_relocalization_m = 0.0
         self.finished = False
         self.latencies_ms: list[float] = []
 
@@ -517,6 +527,9 @@ class RepeatPipeline:
         the node" prior, which is metres off when the robot is between nodes)."""
         pr = self.cfg.place_recognition
         K = len(self.targets)
+        # what the relocalizations since the robot last tracked well have left of the budget
+        max_m = min(pr.max_local_correction_m, pr.relocalization_budget_m - self.relocalization_used[0])
+        max_deg = min(pr.max_local_correction_deg, pr.relocalization_budget_deg - self.relocalization_used[1])
         best = None
         for n in range(max(0, self.target - pr.local_behind), min(K, self.target + pr.local_ahead + 1)):
             prior = invert(self.targets.T_route_l[n]) @ T_route_pred
@@ -524,13 +537,17 @@ class RepeatPipeline:
             delta = invert(prior) @ res.T_l_r
             corr = float(np.linalg.norm(delta[:3, 3]))
             corr_deg = float(np.degrees(np.arccos(np.clip((np.trace(delta[:3, :3]) - 1) / 2, -1, 1))))
-            if (not res.success or res.score < pr.min_score or corr > pr.max_local_correction_m
-                    or corr_deg > pr.max_local_correction_deg):
+            if not res.success or res.score < pr.min_score or corr > max_m or corr_deg > max_deg:
                 continue
             key = (-round(res.score, 3), corr)
             if best is None or key < best[0]:
-                best = (key, n, res)
-        return None if best is None else (best[1], best[2])
+                best = (key, n, res, corr, corr_deg)
+        if best is None:
+            return None
+        _, n, res, corr, corr_deg = best
+        self.relocalization_used = (self.relocalization_used[0] + corr, self.relocalization_used[1] + corr_deg)
+        self._tracked_since_relocalization_m = 0.0
+        return n, res
 
     # -- one frame ---------------------------------------------------------------------------
 
@@ -597,6 +614,8 @@ class RepeatPipeline:
                     found = self.place_recognition(frame, 0, window=pr.start_window, prefer_first=True)
                 if found is None:
                     found = self.place_recognition(frame, None)
+                if found is not None:  # a fresh start: the local budget is whole again
+                    self.relocalization_used = (0.0, 0.0)
             times["place_recognition"] = (time.perf_counter() - t0) * 1e3
             if found is None:
                 self.health.relocalized(False, stamp)
@@ -667,6 +686,10 @@ class RepeatPipeline:
             self.last_motion = D
         step = float(np.linalg.norm(motion[:3, 3]))
         self.dead_reckoning_m = 0.0 if accepted else self.dead_reckoning_m + step
+        if accepted:
+            self._tracked_since_relocalization_m += step
+            if self._tracked_since_relocalization_m >= self.cfg.place_recognition.relocalization_memory_m:
+                self.relocalization_used = (0.0, 0.0)
         self.last_T_route_s = T_route_s
         self.last_T_ln_s = invert(self.targets.T_route_l[n]) @ T_route_s
         sigma = None
