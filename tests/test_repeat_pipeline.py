@@ -336,6 +336,30 @@ def test_successive_local_relocalizations_share_one_budget(tmp_path):
     assert pipe.relocalization_used == (0.0, 0.0)
 
 
+def test_a_stopped_robot_whose_local_relocalizations_fail_searches_around_the_target(tmp_path):
+    """Standing still, the dead reckoning never reaches max_dead_reckoning_m; after
+    local_attempts_before_search failed local attempts the nodes around the target are tried
+    from the "robot at the node" prior, and the budget is whole again."""
+    pipe, world, method, T_route_l = _pipeline(tmp_path)
+    rng = np.random.default_rng(13)
+    _drive(pipe, world, rng, steps=40)
+    method.fail = True  # registrations fail: lost, stopped
+    t = 40 / RATE
+    for k in range(12):
+        res = pipe.process(_radar_frame(t + k / RATE, 0.0, 0.0, rng))
+    assert res.command.v == 0.0 and pipe.health.status().request_relocalization
+    pipe.relocalization_used = (1.0, 10.0)  # spent: no local fix can be accepted
+    method.fail = False
+    n = pipe.cfg.place_recognition.local_attempts_before_search - pipe._local_failures  # attempts left
+    assert n > 0
+    relocalized = []
+    for k in range(12, 12 + n + 3):
+        relocalized.append(pipe.process(_radar_frame(t + k / RATE, 0.0, 0.0, rng)).relocalized)
+    assert not any(relocalized[:n]), "the spent budget refuses every local fix"
+    assert any(relocalized[n:]), "then the search around the target relocalizes"
+    assert pipe.relocalization_used == (0.0, 0.0)
+
+
 class _CountingMethod:
     """prepare_target records the thread it ran on and is slow enough to overlap."""
 

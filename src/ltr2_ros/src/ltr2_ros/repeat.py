@@ -7,11 +7,15 @@ repeat node, the closed-loop simulator runner (``ltr2 repeat``) and the tests:
 2. Doppler ego-velocity (``ltr2_cmr.doppler``) -> the motion ``T_r(m-1)_rm`` between frames,
    with the yaw rate from the radar's lateral velocity at its mount offset.
 3. Place recognition on the first frame (and on relocalization requests): the frame is
-   registered against every teach node from the "robot at the node" prior; the node with
-   the smallest resulting offset among the successful registrations wins.
+   registered against the route's first nodes, then every node, from the "robot at the node"
+   prior; the best registration score wins (the offset breaks ties). After a short loss the
+   nodes around the target are tried from the dead-reckoned pose instead, with a shared
+   budget on how far successive relocalizations may move it.
 4. The prior of the paper's eq. 12 (same node) or eq. 9 (after a switch), the registration
    against the cached node target, and the repeat graph (GTSAM fixed-lag smoother) fusing
-   registrations (robust priors) with the Doppler motion (between factors).
+   registrations (robust priors) with the Doppler motion (between factors). Along a direction
+   the node's scan does not constrain (a corridor's axis, ``ltr2_cmr.degeneracy``) the
+   registration keeps the prior's translation and its sigma is inflated.
 5. The target-node switch: the paper's δ rule, measured between the base poses (the sensors'
    mount offset removed: the radar sits 0.32 m below and 0.27 m ahead of the LiDAR, so the
    raw ``‖t(T_ln_rm)‖`` never drops below δ = 0.12 m), plus the behind-the-robot rule.
@@ -70,7 +74,11 @@ class PlaceRecognitionConfig(BaseModel):
     #: 6.5 m down the track and the robot off the path
     relocalization_budget_m: float = 1.0
     relocalization_budget_deg: float = 10.0
-    relocalization_memory_m: float = 10.0
+    relocalization_memory_m: float = 5.0
+    #: after this many failed local attempts in a row (the robot stands still, so its dead
+    #: reckoning never reaches max_dead_reckoning_m) place recognition around the target, from
+    #: the "robot at the node" prior, with a fresh budget
+    local_attempts_before_search: int = 28
     max_dead_reckoning_m: float = 10.0  #: beyond this since the last fix: global place recognition
     min_score: float = 0.3  #: a candidate needs at least this registration score
     max_offset_m: float = 3.0  #: and to land within this distance of the node
@@ -427,6 +435,7 @@ class RepeatPipeline:
         #: (m, deg) the local relocalizations have moved the estimate since it last tracked well
         self.relocalization_used: tuple[float, float] = (0.0, 0.0)
         self._tracked_since_relocalization_m = 0.0
+        self._local_failures = 0  #: failed local relocalizations in a row
         self.finished = False
         self.latencies_ms: list[float] = []
 
@@ -600,12 +609,21 @@ class RepeatPipeline:
         if not self.initialized or self.health.status().request_relocalization:
             t0 = time.perf_counter()
             pr = self.cfg.place_recognition
-            if self.initialized and self.dead_reckoning_m <= pr.max_dead_reckoning_m:
+            local = (self.initialized and self.dead_reckoning_m <= pr.max_dead_reckoning_m
+                     and self._local_failures < pr.local_attempts_before_search)
+            if local:
                 # lost a moment ago: the dead-reckoned estimate is still the best prior
                 motion = D if D is not None else np.eye(4)
                 self.last_T_route_s = self.last_T_route_s @ motion
                 self.dead_reckoning_m += float(np.linalg.norm(motion[:3, 3]))
                 found = self.relocalize_local(frame, self.last_T_route_s)
+                self._local_failures = 0 if found is not None else self._local_failures + 1
+            elif self.initialized and self.dead_reckoning_m <= pr.max_dead_reckoning_m:
+                # the local attempts keep failing: search the nodes around the target
+                found = self.place_recognition(frame, self.target, window=pr.local_behind + pr.local_ahead)
+                self._local_failures = 0
+                if found is not None:
+                    self.relocalization_used = (0.0, 0.0)
             else:
                 found = None
                 if not self.initialized and pr.start_window is not None:
