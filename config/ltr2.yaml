@@ -141,7 +141,7 @@ repeat:                # Sec. III-D; read by ltr2_ros.repeat.RepeatConfig
     relocalization_budget_m: 1.0    # successive local relocalizations together (parked-cars: five walked 6.5 m)
     relocalization_budget_deg: 10.0
     relocalization_memory_m: 5.0    # ... until the robot has tracked this far again
-    local_attempts_before_search: 28  # failed local attempts in a row (standing still): search around the target
+    local_attempts_before_reset: 28   # failed local attempts in a row (standing still): the budget is whole again
     max_dead_reckoning_m: 10.0
     min_score: 0.3
     max_offset_m: 3.0

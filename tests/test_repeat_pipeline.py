@@ -336,10 +336,9 @@ def test_successive_local_relocalizations_share_one_budget(tmp_path):
     assert pipe.relocalization_used == (0.0, 0.0)
 
 
-def test_a_stopped_robot_whose_local_relocalizations_fail_searches_around_the_target(tmp_path):
-    """Standing still, the dead reckoning never reaches max_dead_reckoning_m; after
-    local_attempts_before_search failed local attempts the nodes around the target are tried
-    from the "robot at the node" prior, and the budget is whole again."""
+def test_a_stopped_robot_whose_local_relocalizations_fail_gets_its_budget_back(tmp_path):
+    """Standing still, the robot neither dead-reckons nor tracks; after
+    local_attempts_before_reset failed local attempts the budget is whole again."""
     pipe, world, method, T_route_l = _pipeline(tmp_path)
     rng = np.random.default_rng(13)
     _drive(pipe, world, rng, steps=40)
@@ -350,14 +349,14 @@ def test_a_stopped_robot_whose_local_relocalizations_fail_searches_around_the_ta
     assert res.command.v == 0.0 and pipe.health.status().request_relocalization
     pipe.relocalization_used = (1.0, 10.0)  # spent: no local fix can be accepted
     method.fail = False
-    n = pipe.cfg.place_recognition.local_attempts_before_search - pipe._local_failures  # attempts left
+    n = pipe.cfg.place_recognition.local_attempts_before_reset - pipe._local_failures  # attempts left
     assert n > 0
     relocalized = []
     for k in range(12, 12 + n + 3):
         relocalized.append(pipe.process(_radar_frame(t + k / RATE, 0.0, 0.0, rng)).relocalized)
     assert not any(relocalized[:n]), "the spent budget refuses every local fix"
-    assert any(relocalized[n:]), "then the search around the target relocalizes"
-    assert pipe.relocalization_used == (0.0, 0.0)
+    assert any(relocalized[n:]), "then the whole budget lets the fix in"
+    assert pipe.relocalization_used[0] < 1.0
 
 
 class _CountingMethod:

@@ -75,10 +75,10 @@ class PlaceRecognitionConfig(BaseModel):
     relocalization_budget_m: float = 1.0
     relocalization_budget_deg: float = 10.0
     relocalization_memory_m: float = 5.0
-    #: after this many failed local attempts in a row (the robot stands still, so its dead
-    #: reckoning never reaches max_dead_reckoning_m) place recognition around the target, from
-    #: the "robot at the node" prior, with a fresh budget
-    local_attempts_before_search: int = 28
+    #: after this many failed local attempts in a row (the robot stands still, so neither its
+    #: dead reckoning nor its tracked distance grows) the budget is whole again; a search from
+    #: the "robot at the node" prior instead put smoke's estimate 9.7 m off (measured)
+    local_attempts_before_reset: int = 28
     max_dead_reckoning_m: float = 10.0  #: beyond this since the last fix: global place recognition
     min_score: float = 0.3  #: a candidate needs at least this registration score
     max_offset_m: float = 3.0  #: and to land within this distance of the node
@@ -609,21 +609,16 @@ class RepeatPipeline:
         if not self.initialized or self.health.status().request_relocalization:
             t0 = time.perf_counter()
             pr = self.cfg.place_recognition
-            local = (self.initialized and self.dead_reckoning_m <= pr.max_dead_reckoning_m
-                     and self._local_failures < pr.local_attempts_before_search)
-            if local:
+            if self.initialized and self.dead_reckoning_m <= pr.max_dead_reckoning_m:
                 # lost a moment ago: the dead-reckoned estimate is still the best prior
                 motion = D if D is not None else np.eye(4)
                 self.last_T_route_s = self.last_T_route_s @ motion
                 self.dead_reckoning_m += float(np.linalg.norm(motion[:3, 3]))
+                if self._local_failures >= pr.local_attempts_before_reset:
+                    self.relocalization_used = (0.0, 0.0)
+                    self._local_failures = 0
                 found = self.relocalize_local(frame, self.last_T_route_s)
                 self._local_failures = 0 if found is not None else self._local_failures + 1
-            elif self.initialized and self.dead_reckoning_m <= pr.max_dead_reckoning_m:
-                # the local attempts keep failing: search the nodes around the target
-                found = self.place_recognition(frame, self.target, window=pr.local_behind + pr.local_ahead)
-                self._local_failures = 0
-                if found is not None:
-                    self.relocalization_used = (0.0, 0.0)
             else:
                 found = None
                 if not self.initialized and pr.start_window is not None:
