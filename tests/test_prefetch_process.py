@@ -102,3 +102,22 @@ def test_methods_without_the_flag_stay_on_a_thread(tmp_path):
         assert targets.worker == "thread"
     finally:
         targets.close()
+
+
+def test_a_finished_prefetch_taken_before_its_callback_gives_the_target_not_the_message(tmp_path):
+    """target() may meet a done future whose callback has not filed it yet: it unpacks it."""
+    from concurrent.futures import Future
+
+    from ltr2_ros.repeat import _Prefetched
+
+    targets = _targets(tmp_path, ProcessMethod())
+    try:
+        fut: Future = Future()
+        fut.set_result(_Prefetched(SimpleNamespace(node=3, ok=True), None, 12.5))
+        with targets._lock:
+            targets._pending[3] = fut
+        tgt = targets.target(3)
+        assert tgt.node == 3 and targets.target(3) is tgt  # cached as the target itself
+        assert 12.5 in targets.prepare_ms
+    finally:
+        targets.close()

@@ -36,7 +36,7 @@ from collections import OrderedDict
 from concurrent.futures import Future, ProcessPoolExecutor, ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, NamedTuple
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -166,10 +166,18 @@ def _worker_init(route_path: str, method: Any, node_frames: dict[int, LidarFrame
                                       node_frames=node_frames, degeneracy=degeneracy)
 
 
-def _worker_prepare(n: int) -> tuple[Any, Degeneracy | None, float]:
+class _Prefetched(NamedTuple):
+    """What the prefetch process sends back for one node."""
+
+    target: Any
+    degeneracy: Degeneracy | None
+    prepare_ms: float
+
+
+def _worker_prepare(n: int) -> _Prefetched:
     targets: RouteTargets = _WORKER["targets"]
     tgt = targets._prepare(n)
-    return tgt, targets.degeneracy(n), targets.prepare_ms[-1]
+    return _Prefetched(tgt, targets.degeneracy(n), targets.prepare_ms[-1])
 
 
 class RouteTargets:
@@ -275,6 +283,9 @@ class RouteTargets:
             except Exception as exc:  # noqa: BLE001 - the process failed: prepare here, use a thread from now on
                 self._fall_back_to_thread(exc)
                 tgt = self._prepare(n)
+            if isinstance(tgt, _Prefetched):  # done, its callback not yet run: file it here
+                self._file_degeneracy(n, tgt)
+                tgt = tgt.target
         else:  # not prefetched, or the process is still on it: waiting could take a whole start-up
             tgt = self._prepare(n)
         self._store(n, tgt)
@@ -304,12 +315,9 @@ class RouteTargets:
             def collect(fut: Future) -> None:  # the executor's thread: file the process's result
                 if fut.cancelled() or fut.exception() is not None:
                     return  # target() falls back when it meets the failed future
-                tgt, deg, ms = fut.result()
-                with self._lock:
-                    if deg is not None:
-                        self._degeneracy.setdefault(n, deg)
-                    self.prepare_ms.append(ms)
-                self._file_prefetched(n, fut, tgt)
+                out = fut.result()
+                self._file_degeneracy(n, out)
+                self._file_prefetched(n, fut, out.target)
 
             fut = self._executor.submit(_worker_prepare, n)
             with self._lock:
@@ -325,6 +333,12 @@ class RouteTargets:
         with self._lock:
             self._pending[n] = self._executor.submit(job)
         return True
+
+    def _file_degeneracy(self, n: int, out: _Prefetched) -> None:
+        with self._lock:
+            if out.degeneracy is not None:
+                self._degeneracy.setdefault(n, out.degeneracy)
+            self.prepare_ms.append(out.prepare_ms)
 
     def _file_prefetched(self, n: int, fut: Future | None, tgt: Any) -> None:
         """Cache a prefetched target unless target() took node n meanwhile (it popped the pending
