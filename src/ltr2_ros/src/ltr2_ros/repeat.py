@@ -44,6 +44,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from ltr2_cmr.degeneracy import Degeneracy, DegeneracyConfig, analyse_scan, registration_covariance, remap_translation
 from ltr2_cmr.doppler import DopplerConfig
 from ltr2_cmr.frames import LidarFrame, RadarFrame
+from ltr2_cmr.registration.base import pose_delta
 from ltr2_gtsam.repeat_graph import RepeatGraph, RepeatGraphConfig
 from ltr2_gtsam.se3 import invert
 from ltr2_ros.health import HealthConfig, HealthMonitor, HealthState, HealthStatus
@@ -557,9 +558,7 @@ class RepeatPipeline:
         for n in range(max(0, self.target - pr.local_behind), min(K, self.target + pr.local_ahead + 1)):
             prior = invert(self.targets.T_route_l[n]) @ T_route_pred
             res = self._register(n, frame, prior)
-            delta = invert(prior) @ res.T_l_r
-            corr = float(np.linalg.norm(delta[:3, 3]))
-            corr_deg = float(np.degrees(np.arccos(np.clip((np.trace(delta[:3, :3]) - 1) / 2, -1, 1))))
+            corr, corr_deg = pose_delta(prior, res.T_l_r)
             if not res.success or res.score < pr.min_score or corr > max_m or corr_deg > max_deg:
                 continue
             key = (-round(res.score, 3), corr)
@@ -686,9 +685,7 @@ class RepeatPipeline:
         times["prepare"] = (time.perf_counter() - t0) * 1e3
         res = self._register(n, frame, prior)
         times["registration"] = res.time_ms
-        corr = invert(prior) @ res.T_l_r
-        corr_m = float(np.linalg.norm(corr[:3, 3]))
-        corr_deg = float(np.degrees(np.arccos(np.clip((np.trace(corr[:3, :3]) - 1) / 2, -1, 1))))
+        corr_m, corr_deg = pose_delta(prior, res.T_l_r)
         accepted = bool(res.success and corr_m <= self.cfg.max_correction_m and corr_deg <= self.cfg.max_correction_deg)
 
         t0 = time.perf_counter()
@@ -808,9 +805,7 @@ def check_route_sensors(route: Any, T_base_lidar: np.ndarray, T_base_radar: np.n
         if name not in ext:
             raise RepeatError(f"route has no {name} in its metadata: taught with another LTR2 version?")
         T_route = np.asarray(ext[name], float)
-        d = invert(T_route) @ np.asarray(T_now, float)
-        dm = float(np.linalg.norm(d[:3, 3]))
-        dd = float(np.degrees(np.arccos(np.clip((np.trace(d[:3, :3]) - 1) / 2, -1, 1))))
+        dm, dd = pose_delta(T_route, np.asarray(T_now, float))
         if dm > tol_m or dd > tol_deg:
             raise RepeatError(f"route was taught with another sensor setup: {name} differs by {dm:.3f} m / "
                               f"{dd:.1f} deg from this robot's")
