@@ -1,7 +1,7 @@
 """Node-selection benchmark (``ltr2 bench nodes``): the paper's Tab. "Performance Comparison
 of Node Selection Methods" and its storage figure, on the simulator.
 
-One teach and one repeat bag of a scenario (recorded with lz4, or reused), one teach
+One teach and one radar-only repeat bag of a scenario (recorded with lz4, or reused), one teach
 odometry, then one route per selection: the adaptive two-stage selection (Alg. 1) and
 the fixed distance/yaw thresholds 0.5 m/5° ... 8 m/60°. Each route is written as a real
 route database (its file size is ``storage_mb``). Accuracy is open loop: every k-th
@@ -55,7 +55,10 @@ def _bags(cfg: NodeBenchConfig, bag_dir: Path, progress: bool) -> dict[str, Path
     for phase in ("teach", "repeat"):
         p = bag_dir / f"{cfg.scenario}_s{cfg.seed}_l{cfg.length_m:g}_{phase}.bag"
         if not p.with_name(p.name + ".meta.json").exists():
-            record(cfg.scenario, cfg.seed, p, phase, cfg.length_m, compression=cfg.compression, progress=progress)
+            # the repeat bag feeds only radar frames and ground truth to the open-loop part:
+            # radar-only, it is ~0.5 GB instead of ~8 GB at 600 m
+            record(cfg.scenario, cfg.seed, p, phase, cfg.length_m, compression=cfg.compression, progress=progress,
+                   lidar=(phase == "teach"))
         out[phase] = p
     return out
 

@@ -87,13 +87,19 @@ def record(
     progress: bool = True,
     on_event: Callable[[SimEvent, Simulator], None] | None = None,
     time_limit_s: float | None = None,
+    lidar: bool = True,
 ) -> RecordingSummary:
-    """Drive the scenario with the scripted pilot and write every stream to ``out``."""
+    """Drive the scenario with the scripted pilot and write every stream to ``out``.
+
+    ``lidar=False`` neither renders nor writes the LiDAR (a radar-only repeat bag is a tenth
+    of the size; the radar, odometry and ground truth are identical, their random streams
+    being separate from the LiDAR's).
+    """
     out = Path(out)
     spec, length = validate(scenario, length_m, phase)
     check_writable(out)
     cfg = config or load_sim_config()
-    sim = Simulator(scenario, seed, length, phase, driver="pilot", config=cfg)
+    sim = Simulator(scenario, seed, length, phase, driver="pilot", config=cfg, render_lidar=lidar)
     limit = time_limit_s if time_limit_s is not None else length / 0.3 + 60.0
     summary = RecordingSummary()
     stop: list[int] = []  # signals received
@@ -110,8 +116,8 @@ def record(
     previous = {sig: signal.signal(sig, _on_signal) for sig in (signal.SIGINT, signal.SIGTERM)} if in_main else {}
     start = time.perf_counter()
     try:
-        topics = {"lidar": cfg.lidar.topic, "radar_pcl": cfg.radar.topic, "radar_pcl2": cfg.radar.topic_pcl2,
-                  "odom": cfg.base.odom_topic}
+        topics = {"lidar": cfg.lidar.topic if lidar else None, "radar_pcl": cfg.radar.topic,
+                  "radar_pcl2": cfg.radar.topic_pcl2, "odom": cfg.base.odom_topic}
         with SimBagWriter(out, sim.extrinsics, topics, cfg.lidar.layout, lidar_width_is_rings=cfg.lidar.width_is_rings,
                           compression=compression, overwrite=True) as writer, tqdm(
             total=round(sim.path.length, 1), unit="m", desc=f"{scenario} {phase}", disable=not progress,
@@ -155,6 +161,7 @@ def _write_meta(out: Path, scenario: str, seed: int, phase: str, length: float, 
         "length_m": length,
         "world": sim.world.description,
         "changes": sim.scenario.changes,
+        "lidar": sim.render_lidar,
         "git_revision": git_revision(),
         "interrupted": interrupted,
         "summary": {
