@@ -275,3 +275,24 @@ def test_rosbag_info_reads_a_recorded_bag(bags):
         line = next(ln for ln in out.stdout.splitlines() if topic + " " in ln)
         assert kind in line
         assert f"{len(rec.messages[topic])} msg" in line
+
+
+def test_radar_only_recording_matches_the_full_one(bags, tmp_path):
+    """``record(lidar=False)`` drops the LiDAR and nothing else: the radar, odometry and ground
+    truth are message for message those of the full recording (the LiDAR has its own random
+    stream), so a radar-only repeat bag can stand in for the full one in training and open loop."""
+    full = bags["smoke_repeat"]
+    path = tmp_path / "radar_only.bag"
+    record(full.scenario, full.seed, path, full.phase, LENGTH, CFG, progress=False, lidar=False)
+    with rosbag.Bag(str(path)) as bag:
+        topics = bag.get_type_and_topic_info().topics
+        assert "/rslidar_points" not in topics
+        radar = [m for _, m, _ in bag.read_messages(topics=["/radar_enhanced_pcl"])]
+        gt = [m for _, m, _ in bag.read_messages(topics=["/ground_truth/odom"])]
+    assert len(radar) == len(full.messages["/radar_enhanced_pcl"]) > 0
+    assert len(gt) == len(full.messages["/ground_truth/odom"])
+    for a, b in zip(radar[::25], full.messages["/radar_enhanced_pcl"][::25], strict=True):
+        assert a.header.stamp == b.header.stamp
+        np.testing.assert_array_equal(_radar_arrays(a)[0], _radar_arrays(b)[0])
+    assert gt[-1].pose.pose.position.x == full.messages["/ground_truth/odom"][-1].pose.pose.position.x
+    assert path.stat().st_size < 0.2 * full.bag_path.stat().st_size

@@ -46,6 +46,8 @@ def add_sim_parser(sub: argparse._SubParsersAction) -> None:
     rec.add_argument("--config-dir", type=Path, default=None, help="config directory (default: repo config/)")
     rec.add_argument("--set", action="append", metavar="KEY=VALUE",
                      help="override a config value, e.g. --set radar.fading_sigma_db=6")
+    rec.add_argument("--no-lidar", action="store_true",
+                     help="radar, odometry and ground truth only (a repeat bag for training or open-loop tests)")
     rec.add_argument("--quiet", action="store_true", help="no progress bar")
     rec.set_defaults(func=cmd_record)
 
@@ -62,7 +64,7 @@ def cmd_record(args: argparse.Namespace) -> int:
     cfg = load_sim_config(args.config_dir, _parse_overrides(args.set))
     summary = record(args.scenario, args.seed, args.out, args.phase, args.length, cfg,
                      compression=None if args.compression == "none" else args.compression,
-                     progress=not args.quiet)
+                     progress=not args.quiet, lidar=not args.no_lidar)
     msgs = sum(summary.counts.values())
     print(f"wrote {args.out}: {summary.sim_seconds:.1f} s simulated in {summary.wall_seconds:.1f} s "
           f"({summary.realtime_factor:.2f}x real time), {summary.distance_m:.1f} m driven, {msgs} messages")
