@@ -208,6 +208,22 @@ def test_resume_continues_from_the_saved_epoch(short_run, bags, cache_dir, tiny_
     assert "loss.s_q" not in after["model"] and set(after["loss"]) >= {"s_q", "s_t"}
 
 
+def test_stop_after_epoch_keeps_the_schedule_and_resumes(bags, cache_dir, tiny_config, tmp_path):
+    """A run stopped early with ``train.stop_after_epoch`` is the first epochs of the full
+    schedule (its lr has not decayed to lr_min), and ``--resume`` finishes that schedule."""
+    res = train(tiny_config, [bags], tmp_path, epochs=3, cache_dir=cache_dir, progress=False,
+                overrides={"train.stop_after_epoch": 1})
+    hist = json.loads((tmp_path / "history.json").read_text())
+    assert [h["epoch"] for h in hist] == [1] and res["epoch"] == 1
+    ck = load_checkpoint(tmp_path / "last.pt")
+    lr0, lr_min = ck["scheduler"]["lr0"], ck["scheduler"]["lr_min"]
+    assert lr_min < hist[0]["lr"] < lr0  # one third of the way down a 3-epoch decay, not at its end
+    assert "stopping after epoch 1 of a 3-epoch schedule" in (tmp_path / "train.log").read_text()
+    train(tiny_config, [bags], tmp_path, resume=True, epochs=3, cache_dir=cache_dir, progress=False)
+    hist = json.loads((tmp_path / "history.json").read_text())
+    assert [h["epoch"] for h in hist] == [1, 2, 3] and hist[-1]["lr"] == pytest.approx(lr_min, rel=0.05)
+
+
 def test_checkpoint_round_trips_with_weights_only_and_refuses_another_config(short_run, bags, cache_dir,
                                                                              tmp_path):
     from ltr2_cmr.cmr.config import CMRModelConfig

@@ -75,6 +75,9 @@ class TrainConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     epochs: int = Field(30, ge=1)
+    #: end this run after this epoch (1-based) while the lr schedule stays that of ``epochs``;
+    #: ``--resume`` continues it. How the shipped checkpoints were stopped early, reproducibly.
+    stop_after_epoch: int | None = Field(None, ge=1)
     batch_size: int = Field(16, ge=1)  #: global batch (split over DDP ranks)
     lr: float = Field(2e-3, gt=0.0)
     lr_min: float = Field(1e-5, gt=0.0)
@@ -512,7 +515,10 @@ def _train(cfg: TrainConfig, name: str, model_cfg: Any, m_dict: dict[str, Any], 
                 "config": full_config, "config_hash": m_hash, "history": history, "best": best}
 
     last_val_rte = history[-1]["val_rte_m"] if history else float("nan")
-    for epoch in range(start_epoch, cfg.epochs):
+    end_epoch = cfg.epochs if cfg.stop_after_epoch is None else min(cfg.epochs, cfg.stop_after_epoch)
+    if end_epoch < cfg.epochs:
+        log(f"stopping after epoch {end_epoch} of a {cfg.epochs}-epoch schedule (train.stop_after_epoch)")
+    for epoch in range(start_epoch, end_epoch):
         t0 = time.perf_counter()
         train_ds.set_epoch(epoch)
         g.manual_seed(cfg.seed * 100_003 + epoch)
@@ -576,8 +582,8 @@ def _train(cfg: TrainConfig, name: str, model_cfg: Any, m_dict: dict[str, Any], 
             log(line)
             if progress:
                 tqdm.write(line)
-    return {"history": history, "best": best, "epoch": cfg.epochs, "model": net.model, "loss": net.loss,
-            "out": out}
+    return {"history": history, "best": best, "epoch": max(end_epoch, start_epoch), "model": net.model,
+            "loss": net.loss, "out": out}
 
 
 @torch.no_grad()
