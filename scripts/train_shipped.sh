@@ -2,15 +2,18 @@
 # Reproduce the shipped CMR checkpoints (models/cmr_small.pt, models/cmr_small_no_intensity.pt):
 # record the training and validation bags from the simulator (seeds 1 and 2; the benchmarks
 # use seed 100), train both sizes side by side (one core each on a 2-core machine, ~35 min),
-# and export the best epoch of each as a slim checkpoint.
-#   scripts/train_shipped.sh [EPOCHS]        (default 30)
+# and export the best epoch of each as a slim checkpoint. Both shipped checkpoints (v2) ran
+# the first 16 epochs of a 30-epoch schedule (validation RTE flat from epoch 11 on):
+#   scripts/train_shipped.sh [EPOCHS [STOP_AFTER]]        (default 30 16)
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$ROOT"
 ENV=scripts/env.sh
 EPOCHS="${1:-30}"
+STOP_AFTER="${2:-16}"
+SEQUENCES=(campus-long pedestrians parked-cars corridor slopes change-1)
 mkdir -p runs/train_bags runs/val_bags
-for sc in campus-long pedestrians parked-cars corridor slopes change-1; do
+for sc in "${SEQUENCES[@]}"; do
     for ph in teach repeat; do
         bag=runs/train_bags/${sc}_s1_${ph}.bag
         [ -f "$bag.meta.json" ] || $ENV ltr2 sim record --scenario "$sc" --seed 1 --length 80 --phase "$ph" --quiet --out "$bag"
@@ -22,11 +25,14 @@ for sc in campus-long smoke; do
         [ -f "$bag.meta.json" ] || $ENV ltr2 sim record --scenario "$sc" --seed 2 --length 80 --phase "$ph" --quiet --out "$bag"
     done
 done
+# the training sequences by name: runs/train_bags may hold more (other experiments)
+DATA=()
+for sc in "${SEQUENCES[@]}"; do DATA+=("runs/train_bags/${sc}_s1_teach.bag" "runs/train_bags/${sc}_s1_repeat.bag"); done
 pids=()
 for cfg in small small_no_intensity; do
-    OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 $ENV ltr2 train --config "config/cmr/$cfg.yaml" --data runs/train_bags \
+    OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 $ENV ltr2 train --config "config/cmr/$cfg.yaml" --data "${DATA[@]}" \
         --val runs/val_bags --out "runs/train/$cfg" --cache runs/train/cache --epochs "$EPOCHS" \
-        --set train.num_workers=0 --quiet > "runs/train/$cfg.log" 2>&1 &
+        --set train.stop_after_epoch="$STOP_AFTER" --set train.num_workers=0 --quiet > "runs/train/$cfg.log" 2>&1 &
     pids+=($!)
 done
 for pid in "${pids[@]}"; do wait "$pid"; done

@@ -50,6 +50,7 @@ train:
     ground_truth_topic: /ground_truth/odom   # teach/repeat pairs (simulator)
     odom_topic: /ground_truth/odom           # single bags; on a robot: its odometry topic
     max_pair_distance_m: 3.0
+    pair_ahead_m: [0.0, 5.0]                 # as small.yaml: LiDAR 0-5 m ahead of the radar (a node spacing)
     radar_per_lidar: 3                       # N radar frames per LiDAR frame (single bags)
     max_dt_s: 0.2
     radar_stride: 2
