@@ -7,9 +7,13 @@ the fixed distance/yaw thresholds 0.5 m/5° ... 8 m/60°. Each route is written 
 route database (its file size is ``storage_mb``). Accuracy is open loop: every k-th
 repeat radar frame is registered with the CMR to the node the repeat would target (the
 switch rule applied on ground truth: the first node not yet passed and farther than δ),
-from the true pose moved by a tracking-sized prior error; ``ate_m`` / ``yae_deg`` are the
-mean translation / yaw errors of the localized radar pose, and EWA is the paper's
-``1 / ((error / e0) ln N)``. The same frames and priors serve every selection.
+from the true pose moved by a tracking-sized prior error; ``openloop_ate_m`` /
+``openloop_yae_deg`` are the mean translation / yaw errors of the localized radar pose, and
+EWA is the paper's ``1 / ((error / e0) ln N)``. The same frames and priors serve every
+selection. By default every route is then also repeated closed loop (``ltr2 repeat``, the
+CMR, the scenario's repeat world), and ``ate_m``, ``yae_deg``, ``ewa_ate``, ``ewa_yae`` are
+the closed-loop repeat's (``cl_*`` hold its success and failure too); ``--open-loop-only``
+skips the repeats.
 
 It also checks that the compact node scans lose nothing: the adaptive route's frames are
 registered once more against the raw deskewed LiDAR frames (``compact_vs_raw``).
@@ -44,8 +48,9 @@ class NodeBenchConfig:
     bag_dir: str | None = None
     compression: str | None = "lz4"
     #: also repeat each route closed loop (``ltr2 repeat``, CMR) in the scenario's repeat world:
-    #: ``cl_*`` fields (success, ATE / YAE of the driven path, EWA from them)
-    closed_loop: bool = False
+    #: ``cl_*`` fields (success, ATE / YAE of the driven path, EWA from them), and ``ate_m``,
+    #: ``yae_deg``, ``ewa_ate``, ``ewa_yae`` are then the closed-loop ones (``accuracy_from``)
+    closed_loop: bool = True
 
 
 def _bags(cfg: NodeBenchConfig, bag_dir: Path, progress: bool) -> dict[str, Path]:
@@ -146,7 +151,8 @@ def run_node_benchmark(cfg: NodeBenchConfig, out: Path, progress: bool = True) -
                 gaps = np.linalg.norm(np.diff(route.poses[:, :2, 3], axis=0), axis=1)
             ate, yae = float(np.mean(errs_t)), float(np.mean(errs_y))
             row = {"selection": sel, "nodes": int(info["nodes"]), "storage_mb": round(info["storage_mb"], 3),
-                   "mb_per_km": round(info["mb_per_km"], 2), "ate_m": round(ate, 4), "yae_deg": round(yae, 3),
+                   "mb_per_km": round(info["mb_per_km"], 2), "accuracy_from": "open_loop",
+                   "ate_m": round(ate, 4), "yae_deg": round(yae, 3),
                    "ate_std_m": round(float(np.std(errs_t)), 4), "yae_std_deg": round(float(np.std(errs_y)), 3),
                    "ate_median_m": round(float(np.median(errs_t)), 4),
                    "success_rate": round(1.0 - fails / max(len(keep), 1), 4),
@@ -155,9 +161,14 @@ def run_node_benchmark(cfg: NodeBenchConfig, out: Path, progress: bool = True) -
                    "node_spacing_m_median": round(float(np.median(gaps)), 2),
                    "node_spacing_m_max": round(float(np.max(gaps)), 2),
                    "build_s": info.get("build_s"), "selection_report": info.get("selection_report")}
-            if cfg.closed_loop:
-                row.update(_closed_loop_row(cfg, route_path, bags["teach"], out / "closed_loop" / name,
-                                            int(info["nodes"]), progress))
+            for k in ("ate_m", "yae_deg", "ewa_ate", "ewa_yae"):
+                row["openloop_" + k] = row[k]
+            if cfg.closed_loop:  # the headline fields come from the closed-loop repeat once it exists
+                cl = _closed_loop_row(cfg, route_path, bags["teach"], out / "closed_loop" / name,
+                                      int(info["nodes"]), progress)
+                row.update(cl)
+                row.update(accuracy_from="closed_loop", ate_m=cl["cl_ate_m"], yae_deg=cl["cl_yae_deg"],
+                           ewa_ate=cl["cl_ewa_ate"], ewa_yae=cl["cl_ewa_yae"])
             print(json.dumps({k: v for k, v in row.items() if k != "selection_report"}), flush=True)
             rows.append(row)
 
@@ -193,9 +204,11 @@ def run_node_benchmark(cfg: NodeBenchConfig, out: Path, progress: bool = True) -
     result = {"benchmark": "nodes", "config": asdict(cfg), "git_revision": git_revision(),
               "teach_odometry": track.source, "odometry_s": round(odo_s, 1),
               "route_length_m": round(track.path_length_m(), 1), "evaluated_frames": len(keep),
-              "definition": "open loop: CMR registration of every stride-th repeat radar frame to the node the "
-                            "switch rule targets on ground truth, prior = truth moved by N(0, prior_sigma); "
-                            "ate/yae = mean translation/yaw error of the localized radar pose",
+              "definition": "ate_m/yae_deg/ewa_*: from the closed-loop repeat (ltr2 repeat, CMR; ATE/YAE of the "
+                            "driven path) when accuracy_from is closed_loop, else open loop; openloop_*: CMR "
+                            "registration of every stride-th repeat radar frame to the node the switch rule "
+                            "targets on ground truth, prior = truth moved by N(0, prior_sigma), mean "
+                            "translation/yaw error of the localized radar pose",
               "methods": rows, "compact_vs_raw": compact_vs_raw}
     (out / "results.json").write_text(json.dumps(result, indent=2, default=str))
     plot_storage(out / "storage.png", rows, route_plots)
@@ -238,9 +251,13 @@ def plot_storage(path: Path, rows: list[dict], route_plots: dict) -> None:
         ax.plot(odo[:, 0, 3], odo[:, 1, 3], "-", color="0.8", lw=1)
         sc = ax.scatter(poses[:, 0, 3], poses[:, 1, 3], c=node_density_per_10m(poses), s=6, cmap="viridis",
                         vmin=0, vmax=vmax)
-        ax.set_title(f"{row['selection']}: {row['nodes']} nodes, {row['storage_mb']:.1f} MB\n"
-                     f"ATE {row['ate_m']:.3f} m, YAE {row['yae_deg']:.2f}°, "
-                     f"EWA {row['ewa_ate']:.2f}/{row['ewa_yae']:.3f}", fontsize=8)
+        if row["accuracy_from"] == "closed_loop" and row["ate_m"] is not None:
+            acc = (f"closed loop {'ok' if row['cl_success'] else 'failed'}: ATE {row['ate_m']:.3f} m, "
+                   f"YAE {row['yae_deg']:.2f}°, EWA {row['ewa_ate']:.2f}/{row['ewa_yae']:.3f}")
+        else:
+            acc = (f"open loop: ATE {row['openloop_ate_m']:.3f} m, YAE {row['openloop_yae_deg']:.2f}°, "
+                   f"EWA {row['openloop_ewa_ate']:.2f}/{row['openloop_ewa_yae']:.3f}")
+        ax.set_title(f"{row['selection']}: {row['nodes']} nodes, {row['storage_mb']:.1f} MB\n{acc}", fontsize=8)
         ax.set_aspect("equal", adjustable="datalim")
         ax.tick_params(labelsize=6)
     for ax in axes.ravel()[n:]:

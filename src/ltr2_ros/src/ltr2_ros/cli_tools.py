@@ -67,10 +67,12 @@ def add_bench_parser(sub: argparse._SubParsersAction) -> None:
 
     nd = bench_sub.add_parser(
         "nodes", help="node selection: adaptive (Alg. 1) vs fixed thresholds, storage and accuracy",
-        description="Record (or reuse) a teach and a repeat bag (lz4), build one route per selection (adaptive "
-                    "and 0.5 m/5 deg ... 8 m/60 deg), register every k-th repeat radar frame with the CMR to the "
-                    "node the switch rule targets, and report nodes, storage_mb, ate_m, yae_deg, ewa_ate, "
-                    "ewa_yae per selection. Writes DIR/results.json and DIR/storage.png.")
+        description="Record (or reuse) a teach and a radar-only repeat bag (lz4), build one route per selection "
+                    "(adaptive and 0.5 m/5 deg ... 8 m/60 deg), register every k-th repeat radar frame with the "
+                    "CMR to the node the switch rule targets (openloop_* fields), repeat every route closed loop, "
+                    "and report nodes, storage_mb, ate_m, yae_deg, ewa_ate, ewa_yae per selection (from the "
+                    "closed-loop repeats; --open-loop-only: from the open loop). Writes DIR/results.json and "
+                    "DIR/storage.png.")
     nd.add_argument("--scenario", default="campus-long")
     nd.add_argument("--seed", type=int, default=100)
     nd.add_argument("--length", type=float, default=600.0)
@@ -79,8 +81,12 @@ def add_bench_parser(sub: argparse._SubParsersAction) -> None:
     nd.add_argument("--stride", type=int, default=10)
     nd.add_argument("--checkpoint", default=None)
     nd.add_argument("--bag-dir", type=Path, default=None)
-    nd.add_argument("--closed-loop", action="store_true",
-                    help="also repeat every route closed loop with the CMR (cl_* fields: success, ATE, YAE, EWA)")
+    loop = nd.add_mutually_exclusive_group()
+    loop.add_argument("--closed-loop", dest="closed_loop", action="store_true", default=True,
+                      help="repeat every route closed loop with the CMR; ate_m, yae_deg, ewa_* are then the "
+                           "closed-loop repeat's (default)")
+    loop.add_argument("--open-loop-only", dest="closed_loop", action="store_false",
+                      help="no closed-loop repeats: ate_m, yae_deg, ewa_* from open-loop registration")
     nd.add_argument("--out", type=Path, required=True)
     nd.add_argument("--quiet", action="store_true")
     nd.set_defaults(func=cmd_bench_nodes)
