@@ -4,7 +4,7 @@ of Node Selection Methods" and its storage figure, on the simulator.
 One teach and one radar-only repeat bag of a scenario (recorded with lz4, or reused), one teach
 odometry, then one route per selection: the adaptive two-stage selection (Alg. 1) and
 the fixed distance/yaw thresholds 0.5 m/5° ... 8 m/60°. Each route is written as a real
-route database (its file size is ``storage_mb``). Accuracy is open loop: every k-th
+route database (its file size is ``storage_mb``). Open-loop accuracy: every k-th
 repeat radar frame is registered with the CMR to the node the repeat would target (the
 switch rule applied on ground truth: the first node not yet passed and farther than δ),
 from the true pose moved by a tracking-sized prior error; ``openloop_ate_m`` /
@@ -61,7 +61,7 @@ def _bags(cfg: NodeBenchConfig, bag_dir: Path, progress: bool) -> dict[str, Path
         p = bag_dir / f"{cfg.scenario}_s{cfg.seed}_l{cfg.length_m:g}_{phase}.bag"
         if not p.with_name(p.name + ".meta.json").exists():
             # the repeat bag feeds only radar frames and ground truth to the open-loop part:
-            # radar-only, it is ~0.5 GB instead of ~8 GB at 600 m
+            # radar-only, it is 0.18 GB instead of ~8 GB at 600 m (measured)
             record(cfg.scenario, cfg.seed, p, phase, cfg.length_m, compression=cfg.compression, progress=progress,
                    lidar=(phase == "teach"))
         out[phase] = p
@@ -151,18 +151,20 @@ def run_node_benchmark(cfg: NodeBenchConfig, out: Path, progress: bool = True) -
                 gaps = np.linalg.norm(np.diff(route.poses[:, :2, 3], axis=0), axis=1)
             ate, yae = float(np.mean(errs_t)), float(np.mean(errs_y))
             row = {"selection": sel, "nodes": int(info["nodes"]), "storage_mb": round(info["storage_mb"], 3),
-                   "mb_per_km": round(info["mb_per_km"], 2), "accuracy_from": "open_loop",
-                   "ate_m": round(ate, 4), "yae_deg": round(yae, 3),
-                   "ate_std_m": round(float(np.std(errs_t)), 4), "yae_std_deg": round(float(np.std(errs_y)), 3),
-                   "ate_median_m": round(float(np.median(errs_t)), 4),
-                   "success_rate": round(1.0 - fails / max(len(keep), 1), 4),
-                   "ewa_ate": round(ewa(ate, int(info["nodes"]), 1.0), 3),
-                   "ewa_yae": round(ewa(yae, int(info["nodes"]), 1.0), 3),
+                   "mb_per_km": round(info["mb_per_km"], 2),
+                   "openloop_ate_m": round(ate, 4), "openloop_yae_deg": round(yae, 3),
+                   "openloop_ate_std_m": round(float(np.std(errs_t)), 4),
+                   "openloop_yae_std_deg": round(float(np.std(errs_y)), 3),
+                   "openloop_ate_median_m": round(float(np.median(errs_t)), 4),
+                   "openloop_success_rate": round(1.0 - fails / max(len(keep), 1), 4),
+                   "openloop_ewa_ate": round(ewa(ate, int(info["nodes"]), 1.0), 3),
+                   "openloop_ewa_yae": round(ewa(yae, int(info["nodes"]), 1.0), 3),
                    "node_spacing_m_median": round(float(np.median(gaps)), 2),
                    "node_spacing_m_max": round(float(np.max(gaps)), 2),
                    "build_s": info.get("build_s"), "selection_report": info.get("selection_report")}
+            row["accuracy_from"] = "open_loop"
             for k in ("ate_m", "yae_deg", "ewa_ate", "ewa_yae"):
-                row["openloop_" + k] = row[k]
+                row[k] = row["openloop_" + k]
             if cfg.closed_loop:  # the issue's headline fields come from the closed-loop repeat once it exists
                 cl = _closed_loop_row(cfg, route_path, bags["teach"], out / "closed_loop" / name,
                                       int(info["nodes"]), progress)
