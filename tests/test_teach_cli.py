@@ -308,3 +308,16 @@ def test_bench_nodes_with_closed_loop_rows(tiny_bag, tmp_path):
         assert r["openloop_ate_m"] > 0 and r["openloop_ewa_ate"] > 0
     assert (tmp_path / "out" / "closed_loop" / "fixed_1_10" / "results.json").exists()
     assert (tmp_path / "out" / "storage.png").exists()
+
+
+def test_repeat_closed_loop_stops_at_its_wall_clock_budget(fixed_route, tmp_path):
+    """``ClosedLoopConfig.max_wall_s``: a run that would take too long in wall time (lockstep
+    waits for the pipeline) ends with a failure that says so, and still writes its results."""
+    from ltr2_ros.closed_loop import ClosedLoopConfig, run_closed_loop
+
+    route, _ = fixed_route
+    out = tmp_path / "budget"
+    r = run_closed_loop(ClosedLoopConfig(route=str(route), max_wall_s=1.0), out, progress=False)
+    assert not r["success"] and r["failure"].startswith("wall-clock budget of 1 s spent at ")
+    assert r["max_run_distance_m"] < 0.9 * r["route_length_m"]
+    assert json.loads((out / "results.json").read_text())["failure"] == r["failure"]

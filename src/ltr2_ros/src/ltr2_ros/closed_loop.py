@@ -53,6 +53,10 @@ class ClosedLoopConfig:
     max_deviation_m: float = 1.0  #: farther from the teach path: a collision (the sim has no contact physics)
     max_stop_s: float = 15.0  #: stopped (lost, stale) longer than this: failure
     timeout_factor: float = 3.0  #: give up after this multiple of the route's length / speed
+    #: give up after this much wall-clock time (None: no limit). Lockstep makes the simulated
+    #: time wait for the pipeline, so a slow method on a slow machine can take hours of wall
+    #: time inside the simulated timeout (the LiDAR baseline through smoke on 2 cores).
+    max_wall_s: float | None = None
     use_wheel_odometry: bool = True  #: fuse /odom as a between factor (the Scout publishes it)
     overrides: dict[str, Any] = field(default_factory=dict)  #: repeat.* config overrides
 
@@ -259,6 +263,10 @@ def run_closed_loop(cfg: ClosedLoopConfig, out: Path, progress: bool = True) -> 
         last_xy = xy.copy()
         bar.update(step)
         if failure or (pipeline.finished and abs(sim.base.state.v_wheel) < 1e-3) or sim.time > timeout:
+            break
+        if cfg.max_wall_s is not None and time.perf_counter() - t_wall > cfg.max_wall_s:
+            failure = (f"wall-clock budget of {cfg.max_wall_s:.0f} s spent at {distance:.1f} m "
+                       f"({sim.time:.0f} s simulated)")
             break
     bar.close()
     pipeline.close()
