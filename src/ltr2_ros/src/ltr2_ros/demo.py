@@ -115,7 +115,7 @@ def run_demo(out: Path, scenario: str = "smoke", seed: int = 0, length: float | 
     for method in ("cmr", "lidar-gicp"):
         # the LiDAR baseline crawls through the smoke (early returns, relocalization attempts):
         # a shorter time budget keeps the demo short; its failure is the point. On 2 cores it
-        # runs ~10x slower than real time in the cloud, hence a wall-clock budget too
+        # took 40 s to 18 min of wall time per metre inside the cloud, hence a wall-clock budget too
         budget = {} if method == "cmr" else {"timeout_factor": 1.2, "max_stop_s": 10.0, "max_wall_s": 600.0}
         cl = ClosedLoopConfig(route=str(route_path), scenario=scenario, seed=seed, length_m=length, method=method,
                               **budget)

@@ -91,9 +91,9 @@ def record(
 ) -> RecordingSummary:
     """Drive the scenario with the scripted pilot and write every stream to ``out``.
 
-    ``lidar=False`` neither renders nor writes the LiDAR (a radar-only repeat bag is a tenth
-    of the size; the radar, odometry and ground truth are identical, their random streams
-    being separate from the LiDAR's).
+    ``lidar=False`` neither renders nor writes the LiDAR (a radar-only repeat bag is ~1/30 of
+    the size: 0.18 GB against 5.4 GB at 600 m with lz4; the radar, odometry and ground truth
+    are identical, their random streams being separate from the LiDAR's).
     """
     out = Path(out)
     spec, length = validate(scenario, length_m, phase)
