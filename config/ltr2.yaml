@@ -126,6 +126,7 @@ repeat:                # Sec. III-D; read by ltr2_ros.repeat.RepeatConfig
   doppler_roll_pitch_sigma_deg: 0.115  # per frame; the Doppler does not observe them (1.5 did not save slopes)
   max_correction_m: 0.6         # registrations farther than this from the motion prediction are rejected
   max_correction_deg: 5.0
+  drop_moving_points: false     # true: register only the Doppler inliers (measured worse: README)
   target_cache_nodes: 12
   prefetch_nodes: 2
   prefetch_background: true     # prepare upcoming nodes outside the frames' latency ...

@@ -432,3 +432,38 @@ def test_repeat_config_overrides_reach_keys_the_yaml_leaves_out(tmp_path):
     assert cfg.switch_delta_m == 0.2 and cfg.doppler_roll_pitch_sigma_deg == 1.5 and cfg.graph.lag_s == 2.0
     with pytest.raises(KeyError, match="unknown config key 'repeat.nonsense'"):
         load_repeat_config(tmp_path / "ltr2.yaml", {"nonsense": 1})
+
+
+@pytest.mark.parametrize("drop", [True, False])
+def test_moving_points_are_kept_out_of_the_registration(tmp_path, drop):
+    """A walking person's returns (Doppler off the ego-motion's by 1.5 m/s) are the consensus's
+    outliers: counted in every frame, and left out of the registration with drop_moving_points."""
+    pipe, world, method, _ = _pipeline(tmp_path, RepeatConfig(drop_moving_points=drop))
+    rng = np.random.default_rng(5)
+    seen: list[np.ndarray] = []
+    register = method.register
+
+    def recording(target, radar, prior):
+        seen.append(np.asarray(radar.power_db))
+        return register(target, radar, prior)
+
+    method.register = recording
+    n_person = 25
+
+    def with_person(k, f):
+        p = np.column_stack([rng.uniform(3, 4, n_person), rng.uniform(-0.5, 0.5, n_person),
+                             rng.uniform(-0.3, 1.2, n_person)])
+        dop = np.full(n_person, 1.5)  # receding at 1.5 m/s more than any static point can
+        return RadarFrame(f.stamp, np.vstack([f.points, p]), np.concatenate([f.doppler, dop]),
+                          np.concatenate([f.power_db, np.full(n_person, 99.0)]))  # 99 dB marks the person
+
+    results = _drive(pipe, world, rng, steps=60, hook=with_person)
+    moving = [r.moving_points for r in results[1:]]
+    assert min(moving) >= n_person, f"the person's {n_person} returns are outliers of every fit: {moving[:10]}"
+    assert max(moving) < n_person + 15, "the static points stay inliers"
+    person_seen = [int(np.count_nonzero(p == 99.0)) for p in seen[1:]]
+    if drop:
+        assert max(person_seen) == 0, "no returns of the person reach the registration"
+    else:
+        assert min(person_seen) == n_person
+    assert results[-1].status.state is HealthState.OK and results[-1].command.v > 0.1

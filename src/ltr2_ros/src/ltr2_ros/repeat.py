@@ -104,6 +104,10 @@ class RepeatConfig(BaseModel):
     doppler_roll_pitch_sigma_deg: float = 0.115
     max_correction_m: float = 0.6  #: a registration farther than this from the motion prediction is rejected
     max_correction_deg: float = 8.0
+    #: register only the points the Doppler consensus calls static (its outliers are moving
+    #: people and cars, and ghosts). Off: with the shipped network, trained on whole frames, it
+    #: made `pedestrians` fail at 41 m instead of succeeding (README, closed loop)
+    drop_moving_points: bool = False
     target_cache_nodes: int = 12  #: prepared node targets kept (LRU); CMR features are ~MB each
     prefetch_nodes: int = 2  #: prepare the next nodes ahead of the switch
     prefetch_background: bool = True  #: prepare upcoming nodes in the background, outside the frames' latency
@@ -382,6 +386,7 @@ class FrameResult:
     speed_mps: float = float("nan")
     relocalized: bool = False
     message: str = ""
+    moving_points: int = 0  #: Doppler outliers (moving objects, ghosts); dropped with drop_moving_points
     times_ms: dict[str, float] = field(default_factory=dict)
 
     def log_row(self) -> dict[str, Any]:
@@ -390,7 +395,7 @@ class FrameResult:
                "registration_ok": self.registration_ok, "score": _r(self.registration_score),
                "correction_m": _r(self.correction_m), "correction_deg": _r(self.correction_deg),
                "chi2": _r(self.chi2), "doppler": self.doppler_status, "speed_mps": _r(self.speed_mps),
-               "relocalized": self.relocalized, "message": self.message,
+               "relocalized": self.relocalized, "message": self.message, "moving_points": self.moving_points,
                "times_ms": {k: round(v, 2) for k, v in self.times_ms.items()}}
         if self.T_route_base is not None:
             T = self.T_route_base
@@ -480,6 +485,25 @@ class RepeatPipeline:
         cov[2, 2] = max(yaw_var * dt * dt, math.radians(self.cfg.doppler_yaw_sigma_floor_deg) ** 2)
         cov[0, 0] = cov[1, 1] = math.radians(self.cfg.doppler_roll_pitch_sigma_deg) ** 2
         return D, cov, ego
+
+    def _static_points(self, frame: RadarFrame, ego: Any) -> tuple[RadarFrame, int]:
+        """The frame without the Doppler consensus's outliers (moving objects, ghosts), and their count.
+
+        The count is reported whenever the fit is valid; the points are dropped only with
+        ``drop_moving_points`` and when enough are left. Unchanged for an external motion (no
+        inlier mask) or a fit that is not valid (no consensus: nothing is known to move).
+        """
+        outliers = getattr(ego, "outliers", None)
+        if outliers is None or not ego.valid or len(outliers) != len(frame):
+            return frame, 0
+        n_out = int(np.count_nonzero(outliers))
+        if not self.cfg.drop_moving_points or n_out == 0 or len(frame) - n_out < self.cfg.min_radar_points:
+            return frame, n_out
+        keep = ~outliers
+        extras = {k: np.asarray(v)[keep] for k, v in frame.extras.items() if len(v) == len(frame)}
+        return RadarFrame(stamp=frame.stamp, points=np.asarray(frame.points, float)[keep],
+                          doppler=np.asarray(frame.doppler)[keep], power_db=np.asarray(frame.power_db)[keep],
+                          frame_id=frame.frame_id, power_kind=frame.power_kind, extras=extras), n_out
 
     def _clean(self, frame: RadarFrame) -> RadarFrame:
         pts = np.asarray(frame.points, float).reshape(-1, 3)
@@ -584,6 +608,7 @@ class RepeatPipeline:
         """
         t_in = time.perf_counter()
         times: dict[str, float] = {}
+        moving = 0  # Doppler outliers dropped from this frame (set once the Doppler has run)
         stamp = float(frame.stamp)
         self.m += 1
         m = self.m
@@ -594,7 +619,7 @@ class RepeatPipeline:
                 self.latencies_ms.append(times["total"])
             T_rs = self.last_T_route_s
             return FrameResult(stamp, m, status, command, None if T_rs is None else T_rs @ invert(self.T_bs), T_rs,
-                               self.target, times_ms=times, **kw)
+                               self.target, times_ms=times, moving_points=moving, **kw)
 
         # time checks
         if self.last_stamp is not None and stamp < self.last_stamp - self.cfg.health.max_time_jump_back_s:
@@ -615,6 +640,7 @@ class RepeatPipeline:
         else:
             D, D_cov = motion
             ego = _ExternalMotion(D, dt)
+        frame, moving = self._static_points(frame, ego)
         times["doppler"] = (time.perf_counter() - t0) * 1e3
         self.last_stamp = stamp
 
