@@ -127,6 +127,7 @@ repeat:                # Sec. III-D; read by ltr2_ros.repeat.RepeatConfig
   max_correction_m: 0.6         # registrations farther than this from the motion prediction are rejected
   max_correction_deg: 5.0
   drop_moving_points: false     # true: register only the Doppler inliers (measured worse: README)
+  doppler_wheel_gate: true      # Doppler RANSAC only near the wheels' velocity (crowds outnumber the static points)
   target_cache_nodes: 12
   prefetch_nodes: 2
   prefetch_background: true     # prepare upcoming nodes outside the frames' latency ...

@@ -467,3 +467,39 @@ def test_moving_points_are_kept_out_of_the_registration(tmp_path, drop):
     else:
         assert min(person_seen) == n_person
     assert results[-1].status.state is HealthState.OK and results[-1].command.v > 0.1
+
+
+@pytest.mark.parametrize("gate", [True, False])
+def test_wheel_velocity_keeps_the_doppler_fit_off_a_crowd(tmp_path, gate):
+    """A crowd walking beside the robot outnumbers the static points (250 against 150), so the
+    inlier count alone fits the crowd's velocity; gated by the wheels' velocity the fit keeps
+    the static world's."""
+    pipe, world, _, _ = _pipeline(tmp_path, RepeatConfig(doppler_wheel_gate=gate))
+    rng = np.random.default_rng(6)
+    lever = T_BR[:3, 3]
+    v = w = 0.0
+    errors = []
+    wheel = None
+    for k in range(80):
+        frame = _radar_frame(k / RATE, v, w, rng)
+        crowd = np.column_stack([rng.uniform(2, 6, 250), rng.uniform(-3, 3, 250), rng.uniform(-0.3, 1.5, 250)])
+        v_r = T_BR[:3, :3].T @ (np.array([v, 0, 0]) + np.cross([0, 0, w], lever))
+        r_hat = crowd / np.linalg.norm(crowd, axis=1, keepdims=True)
+        # the crowd's returns move as if the radar went 0.8 m/s faster: -r̂ · (v_r - v_crowd)
+        crowd_dop = -(r_hat @ (v_r + np.array([0.8, 0.0, 0.0]))) + rng.normal(0, 0.02, 250)
+        frame = RadarFrame(frame.stamp, np.vstack([frame.points, crowd]), np.concatenate([frame.doppler, crowd_dop]),
+                           np.concatenate([frame.power_db, np.full(250, 20.0)]))
+        res = pipe.process(frame, wheel=wheel)
+        if k > 20 and v > 0.3:
+            errors.append(abs(res.speed_mps - np.linalg.norm(v_r)))
+        if res.command is not None:
+            v, w = res.command.v, res.command.omega
+        dt = 1.0 / RATE
+        step = from_xyz_yaw(v * dt * math.cos(w * dt / 2), v * dt * math.sin(w * dt / 2), 0.0, w * dt)
+        world.T_route_base = world.T_route_base @ step
+        wheel = (step, np.diag([0.02, 0.02, 0.005, 0.01, 0.01, 0.02]) ** 2)  # the next frame's wheel motion
+    assert len(errors) > 30, "the robot drove"
+    if gate:
+        assert np.median(errors) < 0.03, f"gated by the wheels the Doppler speed is the robot's: {np.median(errors)}"
+    else:
+        assert np.median(errors) > 0.5, "without the gate the crowd wins the consensus (what the gate is for)"

@@ -108,6 +108,10 @@ class RepeatConfig(BaseModel):
     #: people and cars, and ghosts). Off: with the shipped network, trained on whole frames, it
     #: made `pedestrians` fail at 41 m instead of succeeding (README, closed loop)
     drop_moving_points: bool = False
+    #: gate the Doppler RANSAC by the velocity the wheel odometry implies (``prior_gate_mps`` of
+    #: the Doppler config): people walking beside the robot in a sparse scene outnumber the
+    #: static points and inlier count alone picks them (riverbank: 1.2-2.1 m/s fitted at 0.2-1.1 m/s)
+    doppler_wheel_gate: bool = True
     target_cache_nodes: int = 12  #: prepared node targets kept (LRU); CMR features are ~MB each
     prefetch_nodes: int = 2  #: prepare the next nodes ahead of the switch
     prefetch_background: bool = True  #: prepare upcoming nodes in the background, outside the frames' latency
@@ -465,11 +469,28 @@ class RepeatPipeline:
         """Repeat base pose in the teach base frame at the node: ``T_bn_bm``."""
         return self.T_bl @ T_ln_s @ invert(self.T_bs)
 
-    def _motion(self, frame: RadarFrame, dt: float | None) -> tuple[np.ndarray | None, np.ndarray | None, Any]:
-        """Frame motion ``T_s(m-1)_sm`` and its covariance (GTSAM order) from the Doppler."""
+    def _wheel_radar_velocity(self, wheel: tuple[np.ndarray, Any] | None, dt: float | None) -> np.ndarray | None:
+        """The radar's velocity (radar frame) that the wheel odometry's base motion over ``dt`` implies."""
+        if wheel is None or dt is None or not (0.0 < dt <= self.cfg.max_frame_gap_s):
+            return None
+        T = np.asarray(wheel[0], dtype=np.float64)
+        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+            return None
+        v_base = T[:3, 3] / dt
+        w_base = np.array([0.0, 0.0, math.atan2(T[1, 0], T[0, 0]) / dt])
+        return self.T_br[:3, :3].T @ (v_base + np.cross(w_base, self.T_br[:3, 3]))
+
+    def _motion(self, frame: RadarFrame, dt: float | None,
+                v_prior: np.ndarray | None = None) -> tuple[np.ndarray | None, np.ndarray | None, Any]:
+        """Frame motion ``T_s(m-1)_sm`` and its covariance (GTSAM order) from the Doppler.
+
+        ``v_prior``: the radar velocity the wheels imply; RANSAC hypotheses farther from it
+        than the Doppler config's ``prior_gate_mps`` are not considered (none left: no motion,
+        and the caller falls back to the wheels).
+        """
         from ltr2_cmr.doppler import base_twist_from_radar_velocity, estimate_ego_velocity, frame_motion
 
-        ego = estimate_ego_velocity(frame, self.doppler_cfg)
+        ego = estimate_ego_velocity(frame, self.doppler_cfg, prior=v_prior)
         if not ego.valid or dt is None or dt <= 0 or dt > self.cfg.max_frame_gap_s:
             return None, None, ego
         tw = base_twist_from_radar_velocity(ego.velocity, self.T_br, ego.covariance)
@@ -636,7 +657,8 @@ class RepeatPipeline:
 
         t0 = time.perf_counter()
         if motion is None:
-            D, D_cov, ego = self._motion(frame, dt)
+            v_wheel = self._wheel_radar_velocity(wheel, dt) if self.cfg.doppler_wheel_gate else None
+            D, D_cov, ego = self._motion(frame, dt, v_wheel)
         else:
             D, D_cov = motion
             ego = _ExternalMotion(D, dt)
