@@ -71,8 +71,11 @@ def main() -> None:
             teach_ground_truth(route, bag)
         ordered = sorted(args.methods, key=lambda m: m not in RADAR_TEACH_METHODS)  # bag-needing ones first
         for m in ordered:
-            # length from the teach bag's metadata (a reused bag may be longer than --length)
-            cfg = ClosedLoopConfig(route=str(route), scenario=sc, seed=args.seed, length_m=None, method=m)
+            # length from the teach bag's metadata (a reused bag may be longer than --length);
+            # once the bag and its metadata are gone, --length (the world depends on it)
+            meta = bag.with_name(bag.name + ".meta.json")
+            cfg = ClosedLoopConfig(route=str(route), scenario=sc, seed=args.seed,
+                                   length_m=None if meta.exists() else length, method=m)
             r = run_closed_loop(cfg, d / m, progress=False)
             row = {"scenario": sc, "method": m, **{k: r[k] for k in FIELDS}, "failure": r["failure"],
                    "route_nodes": r["route_nodes"], "wall_seconds": r["wall_seconds"]}
