@@ -629,7 +629,7 @@ class RepeatPipeline:
         """
         t_in = time.perf_counter()
         times: dict[str, float] = {}
-        moving = 0  # Doppler outliers dropped from this frame (set once the Doppler has run)
+        moving = 0  # Doppler outliers in this frame (counted once the Doppler has run)
         stamp = float(frame.stamp)
         self.m += 1
         m = self.m
