@@ -106,7 +106,7 @@ class RepeatConfig(BaseModel):
     max_correction_deg: float = 8.0
     #: register only the points the Doppler consensus calls static (its outliers are moving
     #: people and cars, and ghosts). Off: with the shipped network, trained on whole frames, it
-    #: made `pedestrians` fail at 41 m instead of succeeding (README, closed loop)
+    #: made `pedestrians` fail at 41 m instead of succeeding (measured before the wheel gate; README)
     drop_moving_points: bool = False
     #: gate the Doppler RANSAC by the velocity the wheel odometry implies (``prior_gate_mps`` of
     #: the Doppler config): people walking beside the robot in a sparse scene outnumber the
