@@ -46,7 +46,7 @@ from ltr2_cmr.doppler import DopplerConfig
 from ltr2_cmr.frames import LidarFrame, RadarFrame
 from ltr2_cmr.registration.base import pose_delta
 from ltr2_gtsam.repeat_graph import RepeatGraph, RepeatGraphConfig
-from ltr2_gtsam.se3 import invert
+from ltr2_gtsam.se3 import invert, yaw_of
 from ltr2_ros.health import HealthConfig, HealthMonitor, HealthState, HealthStatus
 from ltr2_ros.tracking import Command, PurePursuit, TeachPath, TrackingConfig
 
@@ -476,9 +476,9 @@ class RepeatPipeline:
         T = np.asarray(wheel[0], dtype=np.float64)
         if T.shape != (4, 4) or not np.all(np.isfinite(T)):
             return None
-        v_base = T[:3, 3] / dt
-        w_base = np.array([0.0, 0.0, math.atan2(T[1, 0], T[0, 0]) / dt])
-        return self.T_br[:3, :3].T @ (v_base + np.cross(w_base, self.T_br[:3, 3]))
+        from ltr2_cmr.doppler import radar_velocity_from_base_twist
+
+        return radar_velocity_from_base_twist(T[:3, 3] / dt, [0.0, 0.0, yaw_of(T) / dt], self.T_br)
 
     def _motion(self, frame: RadarFrame, dt: float | None,
                 v_prior: np.ndarray | None = None) -> tuple[np.ndarray | None, np.ndarray | None, Any]:
