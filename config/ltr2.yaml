@@ -87,6 +87,14 @@ teach:                 # Sec. III-C, Alg. 1; read by ltr2_ros.teach.TeachConfig
     min_height_m: null             # drop LiDAR points below this height (sensor frame) before kiss-icp
     max_frame_translation_m: 1.0   # larger jumps between 10 Hz frames: track lost
     max_gap_s: 0.5                 # larger LiDAR/odometry gaps: dropped sensor
+    # Rescale the odometry's translations to the teach radar's Doppler forward speed (beyond
+    # the paper; ltr2_cmr.odometry.doppler_scale_correction): wheel slip makes the Scout's
+    # odometry long (the simulator's 1 %), and a featureless corridor leaves nothing else to fix it.
+    doppler_scale: true
+    doppler_scale_window_m: 40.0       # one least-squares scale per 40 m of path
+    doppler_scale_min_speed_mps: 0.3
+    doppler_scale_max_ratio_error: 0.2 # |v_doppler / v_odom - 1| above: outlier sample
+    doppler_scale_min_samples: 100     # fewer in a window: the route's scale; fewer on the route: none
   selection: adaptive           # adaptive (two-stage, Alg. 1) | fixed:DIST_M,YAW_DEG (e.g. fixed:1.0,10)
   registration_method: cmr      # what stage 1 registers with
   checkpoint: null              # null: models/cmr_small.pt

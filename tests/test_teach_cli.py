@@ -129,6 +129,32 @@ def test_route_info_json(tiny_bag, fixed_route):
     assert {"schema_version", "created_utc", "metadata_keys", "mb_per_km"} <= set(info)
 
 
+def test_teach_wheel_odometry_is_rescaled_to_the_doppler(tiny_bag, tmp_path):
+    """The simulated Scout's wheels slip 1 % (ltr2_sim robot.linear_slip_fraction): its
+    odometry is 1 % long, and the teach radar's Doppler brings the route back to the
+    ground truth's length; with the correction off the route keeps the slip."""
+    def teach(name: str, *extra: str) -> dict:
+        path = tmp_path / name
+        proc = run("teach", "--bag", str(tiny_bag[0]), "--out", str(path), "--selection", FIXED, "--odometry",
+                   "topic:/odom", "--set", "odometry.doppler_scale_min_samples=50", *extra, "--quiet")
+        assert proc.returncode == 0, proc.stderr
+        out = run("route", "info", "--json", str(path))
+        assert out.returncode == 0, out.stderr
+        return json.loads(out.stdout)
+
+    truth = teach("gt.db", "--odometry", GT_ODOM, "--set", "odometry.doppler_scale=false")["odometry_length_m"]
+    raw = teach("raw.db", "--set", "odometry.doppler_scale=false")
+    scaled = teach("scaled.db")
+    assert raw["odometry_scale_correction"] is None
+    assert raw["odometry_length_m"] == pytest.approx(1.01 * truth, rel=2e-3)  # the slip
+    sc = scaled["odometry_scale_correction"]
+    assert sc["status"] == "applied" and sc["samples"] >= 50
+    assert sc["global_scale"] == pytest.approx(0.99, abs=3e-3)
+    assert scaled["odometry_length_m"] == pytest.approx(truth, rel=3e-3)
+    text = run("route", "info", str(tmp_path / "scaled.db")).stdout
+    assert "Doppler scale 0.99" in text
+
+
 def test_route_export_g2o_and_png(fixed_route, tmp_path):
     route_path, _ = fixed_route
     g2o, png = tmp_path / "out" / "route.g2o", tmp_path / "route.png"

@@ -13,6 +13,14 @@ sources, selected by ``TeachOdometryConfig.source``:
 
 Either way the result is ``T_route_lidar`` per LiDAR frame, with the first frame at the
 origin of the ``route`` frame.
+
+Doppler scale (:func:`doppler_scale_correction`, beyond the paper): wheel odometry is long
+or short by its slip (the simulator's 1 %, more on grass or gravel), and LiDAR odometry
+loses its scale along a featureless corridor. The teach radar's Doppler measures the
+forward speed metrically whatever the geometry, so the odometry's forward speed is
+compared with it over a sliding window of path length and each increment's translation is
+rescaled by the window's least-squares ratio. Rotations are kept: the Doppler's yaw rate
+from a 0.3 m lever arm is far noisier than the odometry's.
 """
 
 from __future__ import annotations
@@ -21,12 +29,13 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from ltr2_cmr.frames import FrameError, LidarFrame
 from ltr2_gtsam.se3 import invert
 
-__all__ = ["OdometryError", "TeachOdometryConfig", "KissOdometry", "OdometryTrack", "odometry_from_topic"]
+__all__ = ["OdometryError", "TeachOdometryConfig", "KissOdometry", "OdometryTrack", "odometry_from_topic",
+           "doppler_scale_correction", "odometry_forward_speed"]
 
 
 class OdometryError(FrameError):
@@ -51,6 +60,14 @@ class TeachOdometryConfig(BaseModel):
     min_height_m: float | None = None
     max_frame_translation_m: float = 1.0  #: a larger jump between 10 Hz frames is a lost track
     max_gap_s: float = 0.5  #: a larger gap between LiDAR frames is a dropped sensor
+    #: rescale the odometry's translations to the teach radar's Doppler forward speed
+    doppler_scale: bool = True
+    doppler_scale_window_m: float = Field(40.0, gt=0.0)  #: path length over which one scale is fitted
+    doppler_scale_min_speed_mps: float = Field(0.3, ge=0.0)  #: slower samples carry no scale
+    #: a sample whose Doppler/odometry speed ratio is farther than this from 1 is an outlier
+    doppler_scale_max_ratio_error: float = Field(0.2, gt=0.0, lt=1.0)
+    #: fewer valid samples in a window: the whole route's scale; fewer on the route: no correction
+    doppler_scale_min_samples: int = Field(100, ge=1)
 
     @field_validator("source")
     @classmethod
@@ -71,6 +88,8 @@ class OdometryTrack:
     stamps: np.ndarray  #: (N,) LiDAR header stamps, s
     T_route_lidar: np.ndarray  #: (N, 4, 4)
     source: str
+    #: what :func:`doppler_scale_correction` did (None: not run)
+    scale_correction: dict | None = None
 
     def __len__(self) -> int:
         return int(self.stamps.shape[0])
@@ -193,3 +212,78 @@ def odometry_from_topic(stamps_odom: np.ndarray, T_odom_base: np.ndarray, lidar_
     T_odom_lidar = interpolate_pose(stamps_odom, T_odom_base, lidar_stamps, clamp_s=max_gap_s) @ T_base_lidar
     T = np.einsum("ij,njk->nik", invert(T_odom_lidar[0]), T_odom_lidar)
     return OdometryTrack(lidar_stamps.copy(), T, source)
+
+
+# ----------------------------------------------------------------------------- Doppler scale
+
+
+def odometry_forward_speed(track: OdometryTrack, T_base_lidar: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Signed forward speed of the base on each LiDAR-to-LiDAR segment: (mid-times, m/s)."""
+    B = track.T_route_lidar @ invert(T_base_lidar)
+    D = np.einsum("nij,njk->nik", invert(B[:-1]), B[1:])
+    dt = np.diff(track.stamps)
+    return 0.5 * (track.stamps[1:] + track.stamps[:-1]), D[:, 0, 3] / dt
+
+
+def doppler_scale_correction(track: OdometryTrack, T_base_lidar: np.ndarray, radar_stamps: np.ndarray,
+                             doppler_forward_mps: np.ndarray, doppler_valid: np.ndarray,
+                             cfg: TeachOdometryConfig | None = None) -> OdometryTrack:
+    """The track with each increment's translation rescaled to the Doppler's forward speed.
+
+    ``doppler_forward_mps`` is the base's forward speed from the radar's ego-velocity at each
+    ``radar_stamps`` (``ltr2_cmr.doppler.base_twist_from_radar_velocity``), ``doppler_valid``
+    its fit status. A sample counts where both speeds exceed ``doppler_scale_min_speed_mps``
+    and their ratio is within ``doppler_scale_max_ratio_error`` of 1. For each segment the
+    scale is ``Σ v_d v_o / Σ v_o²`` (least squares of ``v_d = s v_o``) over the samples within
+    half a window of path length; a window with too few samples takes the route's scale, a
+    route with too few leaves the track as it is (``status: insufficient``). The returned
+    track's ``scale_correction`` says what was done.
+    """
+    cfg = cfg or TeachOdometryConfig()
+    n = len(track)
+    report: dict = {"status": "insufficient", "window_m": cfg.doppler_scale_window_m, "samples": 0}
+    if n < 2:
+        return OdometryTrack(track.stamps, track.T_route_lidar, track.source, report)
+    mid, v_seg = odometry_forward_speed(track, T_base_lidar)
+    step = np.linalg.norm(np.diff(track.T_route_lidar[:, :3, 3], axis=0), axis=1)
+    s_mid = np.cumsum(step) - 0.5 * step  # path length at each segment's middle
+    t_r = np.asarray(radar_stamps, float)
+    v_d = np.asarray(doppler_forward_mps, float)
+    ok = np.asarray(doppler_valid, bool) & np.isfinite(v_d) & (t_r >= mid[0]) & (t_r <= mid[-1])
+    v_o = np.interp(t_r, mid, v_seg)
+    s_r = np.interp(t_r, mid, s_mid)
+    vmin = cfg.doppler_scale_min_speed_mps
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = v_d / v_o
+    ok &= (np.abs(v_o) > vmin) & (np.abs(v_d) > vmin) & (np.abs(ratio - 1.0) <= cfg.doppler_scale_max_ratio_error)
+    report["samples"] = int(ok.sum())
+    report["rejected_samples"] = int((np.asarray(doppler_valid, bool) & (np.abs(v_o) > vmin)).sum() - ok.sum())
+    if ok.sum() < cfg.doppler_scale_min_samples:
+        return OdometryTrack(track.stamps, track.T_route_lidar, track.source, report)
+    order = np.argsort(s_r[ok], kind="stable")
+    s_k, vd_k, vo_k = s_r[ok][order], v_d[ok][order], v_o[ok][order]
+    global_scale = float(np.dot(vd_k, vo_k) / np.dot(vo_k, vo_k))
+    # windowed sums by prefix sums: O(N log N) for routes of any length
+    c_dv = np.concatenate([[0.0], np.cumsum(vd_k * vo_k)])
+    c_vv = np.concatenate([[0.0], np.cumsum(vo_k * vo_k)])
+    half = 0.5 * cfg.doppler_scale_window_m
+    lo = np.searchsorted(s_k, s_mid - half, side="left")
+    hi = np.searchsorted(s_k, s_mid + half, side="right")
+    count = hi - lo
+    with np.errstate(divide="ignore", invalid="ignore"):
+        windowed = (c_dv[hi] - c_dv[lo]) / (c_vv[hi] - c_vv[lo])
+    scale = np.where(count >= cfg.doppler_scale_min_samples, windowed, global_scale)
+    B = track.T_route_lidar @ invert(T_base_lidar)
+    D = np.einsum("nij,njk->nik", invert(B[:-1]), B[1:])
+    D[:, :3, 3] *= scale[:, None]
+    B_new = np.empty_like(B)
+    B_new[0] = B[0]
+    for k in range(n - 1):  # sequential composition; 10 Hz over 10 km is 10^5 products
+        B_new[k + 1] = B_new[k] @ D[k]
+    T_new = B_new @ T_base_lidar
+    new_len = float(np.linalg.norm(np.diff(T_new[:, :3, 3], axis=0), axis=1).sum())
+    report.update(status="applied", global_scale=round(global_scale, 5),
+                  scale_min=round(float(scale.min()), 5), scale_max=round(float(scale.max()), 5),
+                  windows_on_global=int((count < cfg.doppler_scale_min_samples).sum()),
+                  length_before_m=round(float(step.sum()), 3), length_after_m=round(new_len, 3))
+    return OdometryTrack(track.stamps.copy(), T_new, track.source, report)

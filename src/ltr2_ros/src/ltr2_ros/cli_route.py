@@ -113,6 +113,7 @@ def cmd_route_info(args: argparse.Namespace) -> int:
             if "build_s" in summary:
                 info["build_s"] = summary["build_s"]
             info["odometry_source"] = meta.get("odometry_source")
+            info["odometry_scale_correction"] = meta.get("odometry_scale_correction")
     except RouteError as exc:
         raise ToolError(str(exc)) from exc
     if args.json:
@@ -120,6 +121,13 @@ def cmd_route_info(args: argparse.Namespace) -> int:
     else:
         print(_format_info(args.route, info))
         print(f"  odometry      {info.get('odometry_source')}")
+        sc = info.get("odometry_scale_correction")
+        if sc and sc.get("status") == "applied":
+            print(f"  Doppler scale {sc['global_scale']:.4f} over the route ({sc['scale_min']:.4f}-{sc['scale_max']:.4f} "
+                  f"per {sc['window_m']:.0f} m, {sc['samples']} radar frames): {sc['length_before_m']:.1f} -> "
+                  f"{sc['length_after_m']:.1f} m")
+        elif sc:
+            print(f"  Doppler scale not applied: {sc['status']} ({sc['samples']} usable radar frames)")
     return 0
 
 

@@ -37,7 +37,7 @@ from ltr2_gtsam.node_selection import NodeSelectionConfig
 from ltr2_gtsam.se3 import from_xyz_yaw, invert
 
 __all__ = ["TeachConfig", "TeachError", "load_teach_config", "parse_selection", "build_route", "compact_scan",
-           "scan_to_frame", "teach_odometry"]
+           "scan_to_frame", "teach_odometry", "teach_radar_topic", "doppler_scaled"]
 
 
 class TeachError(RuntimeError):
@@ -146,9 +146,15 @@ def default_projector() -> Any:
 # ----------------------------------------------------------------------------- odometry
 
 
+def teach_radar_topic(cfg: TeachConfig, sensors: Any) -> str:
+    """The teach radar topic: the config's, else the simulator's for the configured form."""
+    return cfg.radar_topic or (sensors.radar.topic if cfg.radar_topic_form == "pcl" else sensors.radar.topic_pcl2)
+
+
 def teach_odometry(bag: Any, cfg: TeachConfig, sensors: Any, T_base_lidar: np.ndarray,
                    progress: Callable[[int, int], None] | None = None) -> OdometryTrack:
-    """``T_route_lidar`` of every LiDAR frame of the bag from the configured source."""
+    """``T_route_lidar`` of every LiDAR frame of the bag from the configured source, its
+    scale corrected to the teach radar's Doppler when ``odometry.doppler_scale`` is set."""
     from ltr2_cmr import bagio
     from ltr2_cmr.odometry import KissOdometry, OdometryError, odometry_from_topic
 
@@ -160,18 +166,61 @@ def teach_odometry(bag: Any, cfg: TeachConfig, sensors: Any, T_base_lidar: np.nd
             raise TeachError(f"odometry topic {topic} is not in the bag (topics: {', '.join(bag.topics)})")
         t, T, _ = bagio.read_odometry(bag, topic)
         try:
-            return odometry_from_topic(t, T, stamps, T_base_lidar, cfg.odometry.source, cfg.odometry.max_gap_s)
+            track = odometry_from_topic(t, T, stamps, T_base_lidar, cfg.odometry.source, cfg.odometry.max_gap_s)
         except OdometryError as exc:
             raise TeachError(str(exc)) from exc
-    odo = KissOdometry(cfg.odometry)
-    for k, frame in enumerate(bagio.iter_lidar(bag, sensors.lidar, topic=lidar_topic)):
-        try:
-            odo.process(frame)
-        except OdometryError as exc:
-            raise TeachError(f"kiss-icp: {exc}") from exc
-        if progress:
-            progress(k + 1, len(stamps))
-    return odo.track()
+    else:
+        odo = KissOdometry(cfg.odometry)
+        for k, frame in enumerate(bagio.iter_lidar(bag, sensors.lidar, topic=lidar_topic)):
+            try:
+                odo.process(frame)
+            except OdometryError as exc:
+                raise TeachError(f"kiss-icp: {exc}") from exc
+            if progress:
+                progress(k + 1, len(stamps))
+        track = odo.track()
+    if cfg.odometry.doppler_scale:
+        track = doppler_scaled(bag, cfg, sensors, track, T_base_lidar)
+    return track
+
+
+def doppler_scaled(bag: Any, cfg: TeachConfig, sensors: Any, track: OdometryTrack,
+                   T_base_lidar: np.ndarray) -> OdometryTrack:
+    """The track rescaled to the base's forward speed from every teach radar frame's Doppler.
+
+    Each frame's RANSAC is gated around the radar velocity the odometry implies (as the
+    repeat's wheel gate does), so a crowd walking beside the robot cannot win the
+    consensus; the gate (``doppler.prior_gate_mps``, 0.25 m/s) is far wider than any slip.
+    """
+    from ltr2_cmr import bagio
+    from ltr2_cmr.doppler import (base_twist_from_radar_velocity, estimate_ego_velocity, load_doppler_config,
+                                  radar_velocity_from_base_twist)
+    from ltr2_cmr.odometry import doppler_scale_correction, odometry_forward_speed
+
+    topic = teach_radar_topic(cfg, sensors)
+    if topic not in bag.topics:
+        raise TeachError(f"radar topic {topic} is not in the bag (topics: {', '.join(bag.topics)})")
+    ext = bagio.read_extrinsics(bag, cfg.base_frame)
+    if sensors.radar.frame_id not in ext:
+        raise TeachError(f"no /tf_static extrinsic {cfg.base_frame} -> {sensors.radar.frame_id}")
+    T_br = ext[sensors.radar.frame_id]
+    dcfg = load_doppler_config()
+    mid, v_seg = odometry_forward_speed(track, T_base_lidar)
+    B = track.T_route_lidar @ invert(T_base_lidar)
+    D = invert(B[:-1]) @ B[1:]
+    dyaw = np.arctan2(D[:, 1, 0], D[:, 0, 0])  # yaw of each increment (se3.yaw_of, batched)
+    w_seg = dyaw / np.diff(track.stamps)
+    stamps, v_fwd, valid = [], [], []
+    for frame in bagio.iter_radar(bag, sensors.radar, cfg.radar_topic_form, topic=topic):
+        v_o, w_o = float(np.interp(frame.stamp, mid, v_seg)), float(np.interp(frame.stamp, mid, w_seg))
+        prior = radar_velocity_from_base_twist([v_o, 0.0, 0.0], [0.0, 0.0, w_o], T_br)
+        ego = estimate_ego_velocity(frame, dcfg, prior=prior)
+        stamps.append(frame.stamp)
+        valid.append(ego.valid)
+        v_fwd.append(base_twist_from_radar_velocity(ego.velocity, T_br, ego.covariance).v_forward
+                     if ego.valid else np.nan)
+    return doppler_scale_correction(track, T_base_lidar, np.array(stamps), np.array(v_fwd), np.array(valid, bool),
+                                    cfg.odometry)
 
 
 # ----------------------------------------------------------------------------- selection
@@ -315,8 +364,7 @@ def build_route(bag_path: str | Path, out: str | Path, cfg: TeachConfig | None =
     kind, _, _ = parse_selection(cfg.selection)
     sensors = load_sim_config()
     lidar_topic = cfg.lidar_topic or sensors.lidar.topic
-    default_radar = sensors.radar.topic if cfg.radar_topic_form == "pcl" else sensors.radar.topic_pcl2
-    radar_topic = cfg.radar_topic or default_radar
+    radar_topic = teach_radar_topic(cfg, sensors)
     pre = load_preprocess_config()
     projector = CylindricalProjector.from_config(pre)
     t_start = time.perf_counter()
@@ -370,6 +418,7 @@ def build_route(bag_path: str | Path, out: str | Path, cfg: TeachConfig | None =
             "source_bag": str(bag_path.resolve()),
             "selection_method": cfg.selection,
             "odometry_source": track.source,
+            "odometry_scale_correction": track.scale_correction,
             "registration_method": method.name if method else None,
             "checkpoint": str(getattr(method, "checkpoint", "")) if method else None,
             "checkpoint_hash": getattr(method, "config_hash", None) if method else None,

@@ -386,7 +386,7 @@ class TeachNode:
     """Records while the person drives, then builds the route (see the module docstring)."""
 
     def __init__(self, params: TeachNodeParams) -> None:
-        from ltr2_ros.teach import load_teach_config
+        from ltr2_ros.teach import load_teach_config, teach_radar_topic
         from ltr2_sim.config import load_sim_config
 
         self.p = params
@@ -414,8 +414,7 @@ class TeachNode:
         self._check_selection()
         sensors = load_sim_config()
         self.lidar_topic = self.cfg.lidar_topic or sensors.lidar.topic
-        form = self.cfg.radar_topic_form
-        self.radar_topic = self.cfg.radar_topic or (sensors.radar.topic if form == "pcl" else sensors.radar.topic_pcl2)
+        self.radar_topic = teach_radar_topic(self.cfg, sensors)
         self._preflight()
 
         self._srv = rospy.Service("~finish", Trigger, self._on_finish)
