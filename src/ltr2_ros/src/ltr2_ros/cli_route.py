@@ -123,9 +123,9 @@ def cmd_route_info(args: argparse.Namespace) -> int:
         print(f"  odometry      {info.get('odometry_source')}")
         sc = info.get("odometry_scale_correction")
         if sc and sc.get("status") == "applied":
-            print(f"  Doppler scale {sc['global_scale']:.4f} over the route ({sc['scale_min']:.4f}-{sc['scale_max']:.4f} "
-                  f"per {sc['window_m']:.0f} m, {sc['samples']} radar frames): {sc['length_before_m']:.1f} -> "
-                  f"{sc['length_after_m']:.1f} m")
+            print(f"  Doppler scale {sc['global_scale']:.4f} over the route "
+                  f"({sc['scale_min']:.4f}-{sc['scale_max']:.4f} per {sc['window_m']:.0f} m, "
+                  f"{sc['samples']} radar frames): {sc['length_before_m']:.1f} -> {sc['length_after_m']:.1f} m")
         elif sc:
             print(f"  Doppler scale not applied: {sc['status']} ({sc['samples']} usable radar frames)")
     return 0

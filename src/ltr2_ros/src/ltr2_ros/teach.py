@@ -193,8 +193,12 @@ def doppler_scaled(bag: Any, cfg: TeachConfig, sensors: Any, track: OdometryTrac
     consensus; the gate (``doppler.prior_gate_mps``, 0.25 m/s) is far wider than any slip.
     """
     from ltr2_cmr import bagio
-    from ltr2_cmr.doppler import (base_twist_from_radar_velocity, estimate_ego_velocity, load_doppler_config,
-                                  radar_velocity_from_base_twist)
+    from ltr2_cmr.doppler import (
+        base_twist_from_radar_velocity,
+        estimate_ego_velocity,
+        load_doppler_config,
+        radar_velocity_from_base_twist,
+    )
     from ltr2_cmr.odometry import doppler_scale_correction, odometry_forward_speed
 
     topic = teach_radar_topic(cfg, sensors)
