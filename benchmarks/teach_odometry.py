@@ -1,7 +1,7 @@
 """Teach-odometry drift against ground truth on simulated teach bags (issue: teach odometry).
 
 For each bag and each odometry source (kiss-icp with/without ground removal, the wheel
-odometry topic), the LiDAR-frame track from ``ltr2_ros.teach.teach_odometry`` is compared
+odometry topic, each raw or rescaled to the teach radar's Doppler), the LiDAR-frame track from ``ltr2_ros.teach.teach_odometry`` is compared
 with the ground truth at the same stamps: final position error, path-length error, and
 the relative translation / yaw error over 10 m segments (KITTI-style, in % and deg/m).
 
@@ -25,10 +25,13 @@ from ltr2_ros.teach import load_teach_config, teach_odometry
 from ltr2_sim.config import load_sim_config
 from ltr2_sim.record import git_revision
 
+OFF = {"odometry.doppler_scale": False}
 SOURCES = {
-    "kiss-icp": {"odometry.source": "kiss-icp", "odometry.min_height_m": None},
-    "kiss-icp-no-ground": {"odometry.source": "kiss-icp", "odometry.min_height_m": -0.4},
-    "wheel (/odom)": {"odometry.source": "topic:/odom"},
+    "kiss-icp": {"odometry.source": "kiss-icp", "odometry.min_height_m": None, **OFF},
+    "kiss-icp-no-ground": {"odometry.source": "kiss-icp", "odometry.min_height_m": -0.4, **OFF},
+    "kiss-icp + Doppler scale": {"odometry.source": "kiss-icp", "odometry.min_height_m": None},
+    "wheel (/odom)": {"odometry.source": "topic:/odom", **OFF},
+    "wheel + Doppler scale (default)": {"odometry.source": "topic:/odom"},
 }
 
 
@@ -78,7 +81,8 @@ def main() -> None:
                        "length_error_pct": round(100 * (est_len - gt_len) / gt_len, 2),
                        "final_error_m": round(float(np.linalg.norm(E[-1, :3, 3] - G[-1, :3, 3])), 3),
                        "rel_translation_pct_10m": round(rel_t, 2), "rel_yaw_deg_per_m_10m": round(rel_yaw, 4),
-                       "time_s": round(dt, 1), "ms_per_frame": round(1e3 * dt / max(len(track), 1), 1)}
+                       "time_s": round(dt, 1), "ms_per_frame": round(1e3 * dt / max(len(track), 1), 1),
+                       "scale_correction": track.scale_correction}
                 print(json.dumps(row), flush=True)
                 results.append(row)
                 tracks[(bag_path.name, name)] = (G, E)
