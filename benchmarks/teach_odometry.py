@@ -1,9 +1,10 @@
 """Teach-odometry drift against ground truth on simulated teach bags (issue: teach odometry).
 
 For each bag and each odometry source (kiss-icp with/without ground removal, the wheel
-odometry topic, each raw or rescaled to the teach radar's Doppler), the LiDAR-frame track from ``ltr2_ros.teach.teach_odometry`` is compared
-with the ground truth at the same stamps: final position error, path-length error, and
-the relative translation / yaw error over 10 m segments (KITTI-style, in % and deg/m).
+odometry topic, each raw or rescaled to the teach radar's Doppler), the LiDAR-frame track
+from ``ltr2_ros.teach.teach_odometry`` is compared with the ground truth at the same stamps:
+final position error, path-length error, and the relative translation / yaw error over 10 m
+segments (KITTI-style, in % and deg/m).
 
   scripts/env.sh python3 benchmarks/teach_odometry.py --bags B1.bag B2.bag --out runs/bench/teach_odometry
 

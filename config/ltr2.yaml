@@ -129,6 +129,7 @@ repeat:                # Sec. III-D; read by ltr2_ros.repeat.RepeatConfig
   max_switch_per_frame: 2       # a heading error must not make the target skip down the route
   radar_rate_hz: 14.0
   min_radar_points: 20
+  blind_dead_reckoning_m: 2.0   # fewer (all finite) points: on the wheels at degraded speed this far (a ramp crest)
   max_frame_gap_s: 0.5
   doppler_yaw_sigma_floor_deg: 1.5   # per frame: the yaw rate from a 0.3 m lever arm is weak (crowds)
   doppler_roll_pitch_sigma_deg: 0.115  # per frame; the Doppler does not observe them (1.5 did not save slopes)

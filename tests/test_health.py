@@ -116,6 +116,21 @@ def test_dead_reckoning_beyond_the_limit_is_lost_even_without_scores():
     assert "dead reckoning 3.20 m" in st.reason and st.consecutive_failures == 2
 
 
+def test_blind_frames_degrade_without_counting_as_failures_until_the_distance_runs_out():
+    mon, t = _localized()
+    st = mon.update_frame(t + PERIOD, registration_ok=False, score=None, distance_since_last_accept_m=0.1)
+    assert st.consecutive_failures == 1
+    for k in range(3 * CFG.lost_after_failures):  # far more blind frames than failures allowed
+        st = mon.update_frame(t + (k + 2) * PERIOD, registration_ok=False, score=None,
+                              distance_since_last_accept_m=0.1 * (k + 2), blind="only 9 finite points")
+        assert st.state is HealthState.DEGRADED and st.may_drive, st.reason
+        assert "no registration (only 9 finite points)" in st.reason
+    assert st.consecutive_failures == 1  # neither a failure nor a success
+    st = mon.update_frame(t + 40 * PERIOD, registration_ok=False, score=None,
+                          distance_since_last_accept_m=CFG.max_dead_reckoning_m + 0.1, blind="only 9 finite points")
+    assert st.state is HealthState.LOST and not st.may_drive and "dead reckoning" in st.reason
+
+
 def test_stale_sensor_stops_with_the_gap_and_resumes_degraded():
     mon, t = _localized()
     assert mon.check_stale(t + 0.3).state is HealthState.OK

@@ -145,22 +145,27 @@ def _pipeline(tmp_path, cfg: RepeatConfig | None = None, noise_m: float = 0.0):
     return pipe, world, method, T_route_l
 
 
-def _drive(pipe, world, rng, steps: int, t0: float = 0.0, hook=None):
-    """Unicycle integration of the pipeline's commands at the radar rate."""
-    v = w = 0.0
+def _drive(pipe, world, rng, steps: int, t0: float = 0.0, hook=None, wheel: bool = False, v0: float = 0.0):
+    """Unicycle integration of the pipeline's commands at the radar rate; ``wheel``: each frame
+    also gets the base's true motion since the previous frame as its wheel odometry (carried
+    over from the previous call through ``world.last_step``)."""
+    v, w = v0, 0.0
     results = []
+    step_T = getattr(world, "last_step", np.eye(4))
+    wheel_cov = np.diag([0.02, 0.02, 0.005, 0.01, 0.01, 0.02]) ** 2
     for k in range(steps):
         t = t0 + k / RATE
         frame = _radar_frame(t, v, w, rng)
         if hook:
             frame = hook(k, frame)
-        res = pipe.process(frame)
+        res = pipe.process(frame, wheel=(step_T, wheel_cov) if wheel else None)
         results.append(res)
         if res.command is not None:
             v, w = res.command.v, res.command.omega
         dt = 1.0 / RATE
-        world.T_route_base = world.T_route_base @ from_xyz_yaw(v * dt * math.cos(w * dt / 2),
-                                                               v * dt * math.sin(w * dt / 2), 0.0, w * dt)
+        step_T = from_xyz_yaw(v * dt * math.cos(w * dt / 2), v * dt * math.sin(w * dt / 2), 0.0, w * dt)
+        world.T_route_base = world.T_route_base @ step_T
+        world.last_step = step_T
         if pipe.finished and abs(v) < 1e-3:
             break
     return results
@@ -245,6 +250,60 @@ def test_radar_dropout_goes_lost_and_stops_then_relocalizes(tmp_path):
     res = _drive(pipe, world, rng, steps=10, t0=72 / RATE)
     assert any(r.relocalized for r in res), "good frames again: relocalization"
     assert res[-1].status.may_drive
+
+
+def _sparse(k, f):  # a ramp's crest: the radar sees 12 points, all of them finite
+    return RadarFrame(f.stamp, f.points[:12], f.doppler[:12], f.power_db[:12])
+
+
+def test_a_short_sparse_stretch_is_crossed_on_the_wheels_at_degraded_speed(tmp_path):
+    pipe, world, _, _ = _pipeline(tmp_path)
+    rng = np.random.default_rng(13)
+    res = _drive(pipe, world, rng, steps=60, wheel=True)
+    assert res[-1].status.state == HealthState.OK
+    v_ok = res[-1].command.v
+    # ~1 m without a registration: 18 frames at the degraded speed, well inside the 2 m blind budget
+    blind = _drive(pipe, world, rng, steps=18, t0=60 / RATE, hook=_sparse, wheel=True, v0=v_ok)
+    assert all(r.status.state == HealthState.DEGRADED for r in blind), [r.status.reason for r in blind]
+    assert "blind on the wheels" in blind[-1].status.reason
+    assert all(0.0 < r.command.v <= 0.5 * v_ok + 1e-6 for r in blind[1:])
+    assert 0.3 < pipe.blind_m < pipe.cfg.blind_dead_reckoning_m
+    # the wheels carried the pose: the estimate is still where the robot is
+    est, true = blind[-1].T_route_base, world.T_route_base @ invert(world.last_step)  # at the last frame
+    assert np.linalg.norm(est[:2, 3] - true[:2, 3]) < 0.03
+    after = _drive(pipe, world, rng, steps=10, t0=78 / RATE, wheel=True, v0=blind[-1].command.v)
+    assert pipe.blind_m == 0.0 and after[-1].status.may_drive and after[-1].command.v > 0.1
+    assert not any(r.relocalized for r in after), "tracking went on; no relocalization was needed"
+
+
+def test_a_long_sparse_stretch_stops_the_robot_at_the_blind_budget(tmp_path):
+    cfg = RepeatConfig()
+    cfg.blind_dead_reckoning_m = 0.3
+    pipe, world, _, _ = _pipeline(tmp_path, cfg)
+    rng = np.random.default_rng(14)
+    res = _drive(pipe, world, rng, steps=60, wheel=True)
+    blind = _drive(pipe, world, rng, steps=40, t0=60 / RATE, hook=_sparse, wheel=True, v0=res[-1].command.v)
+    assert blind[-1].status.state == HealthState.LOST
+    assert blind[-1].command.v == 0.0 and blind[-1].command.omega == 0.0
+    assert pipe.blind_m == pytest.approx(0.3, abs=0.1)  # it stopped counting where the budget ran out
+
+
+def test_sparse_frames_without_wheels_or_with_nan_points_are_failures(tmp_path):
+    pipe, world, _, _ = _pipeline(tmp_path)
+    rng = np.random.default_rng(15)
+    res = _drive(pipe, world, rng, steps=60, wheel=True)
+
+    def nan_frame(k, f):  # a faulty sensor: most points non-finite
+        pts = f.points.copy()
+        pts[12:] = np.nan
+        return RadarFrame(f.stamp, pts, f.doppler, f.power_db)
+
+    bad = _drive(pipe, world, rng, steps=8, t0=60 / RATE, hook=nan_frame, wheel=True, v0=res[-1].command.v)
+    assert bad[-1].status.state == HealthState.LOST and bad[-1].command.v == 0.0
+    pipe2, world2, _, _ = _pipeline(tmp_path / "nowheel")
+    res = _drive(pipe2, world2, rng, steps=60)
+    bad = _drive(pipe2, world2, rng, steps=8, t0=60 / RATE, hook=_sparse, v0=res[-1].command.v)
+    assert bad[-1].status.state == HealthState.LOST and bad[-1].command.v == 0.0
 
 
 def test_time_jump_backwards_stops_the_robot(tmp_path):

@@ -173,13 +173,16 @@ class HealthMonitor:
     def update_frame(self, stamp: float, registration_ok: bool, score: float | None,
                      innovation_m: float | None = None, innovation_rad: float | None = None,
                      position_sigma_m: float | None = None, distance_since_last_accept_m: float | None = None,
-                     received: float | None = None) -> HealthStatus:
+                     received: float | None = None, blind: str | None = None) -> HealthStatus:
         """Grade one radar frame's registration and update the state.
 
         ``innovation_rad`` is the rotation angle of the innovation (radians; the limit is the
         config's ``max_innovation_deg``). ``None`` means "not available": a missing score keeps
         the frame from being good; missing innovation, σ or distance are not checked.
         ``received`` is the arrival time on the clock :meth:`check_stale` uses (default: ``stamp``).
+        ``blind`` (the reason) marks a frame that could not be registered at all but whose
+        motion was measured (a sparse scene, dead-reckoned on the wheels): DEGRADED, neither a
+        failure nor a success; ``distance_since_last_accept_m`` still bounds it.
         """
         cfg = self.config
         if self._stop_kind == _LATCHED:
@@ -200,8 +203,14 @@ class HealthMonitor:
                 self._set_loc(HealthState.DEGRADED, "degraded: radar frames resumed after a stale gap")
             self._successes = 0
 
-        quality, detail = self._grade(registration_ok, score, innovation_m, innovation_rad, position_sigma_m)
-        if quality == "bad":
+        if blind is not None:
+            quality, detail = "blind", blind
+            self._successes = 0  # and the failure count stays where it was
+        else:
+            quality, detail = self._grade(registration_ok, score, innovation_m, innovation_rad, position_sigma_m)
+        if quality == "blind":
+            pass
+        elif quality == "bad":
             self._failures += 1
             self._successes = 0
         elif quality == "middling":
@@ -219,6 +228,9 @@ class HealthMonitor:
                               "relocalization requested")
         elif self._loc is HealthState.LOST:
             pass  # only relocalized(True) leaves LOST
+        elif quality == "blind":
+            self._set_loc(HealthState.DEGRADED, f"degraded: no registration ({detail}), dead reckoning "
+                          f"{0.0 if dr is None else dr:.2f} of {cfg.max_dead_reckoning_m:.2f} m")
         elif quality == "bad":
             if self._failures >= cfg.lost_after_failures:
                 self._set_loc(HealthState.LOST, f"lost: {self._failures} consecutive failed/outlier frames "

@@ -33,6 +33,7 @@ import multiprocessing
 import threading
 import time
 from collections import OrderedDict
+from collections.abc import Callable
 from concurrent.futures import Future, ProcessPoolExecutor, ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -97,6 +98,11 @@ class RepeatConfig(BaseModel):
     max_switch_per_frame: int = 2  #: nodes the target may advance per radar frame
     radar_rate_hz: float = 14.0  #: nominal; the motion uses the measured frame interval
     min_radar_points: int = 20  #: fewer finite points: no registration, no Doppler
+    #: a frame with fewer points, all of them finite (a sparse scene: a ramp's crest pitches the
+    #: radar at the sky), is dead-reckoned on the wheel odometry at degraded speed for at most
+    #: this far in a row (beyond the paper; 0: such frames count as failures). Without wheel
+    #: odometry, or with non-finite points (a faulty sensor), they count as failures as before.
+    blind_dead_reckoning_m: float = Field(2.0, ge=0.0)
     max_frame_gap_s: float = 0.5  #: a longer gap: the motion prior is not trusted (loose between)
     doppler_yaw_sigma_floor_deg: float = 1.5  #: per frame, the Doppler yaw-rate's floor (see _motion)
     #: per frame, roll and pitch change in the Doppler motion (not observed by the Doppler): the
@@ -456,6 +462,7 @@ class RepeatPipeline:
         self.last_motion: np.ndarray | None = None
         self.switched_last = False
         self.dead_reckoning_m = 0.0
+        self.blind_m = 0.0  #: dead-reckoned in a row over frames too sparse to register
         #: (m, deg) the local relocalizations have moved the estimate since it last tracked well
         self.relocalization_used: tuple[float, float] = (0.0, 0.0)
         self._tracked_since_relocalization_m = 0.0
@@ -648,12 +655,17 @@ class RepeatPipeline:
             return done(status, self.controller.stop("time jump backwards"),
                         message=f"time jumped back {self.last_stamp - stamp:.3f} s")
         dt = None if self.last_stamp is None else stamp - self.last_stamp
+        n_raw = len(frame)
         frame = self._clean(frame)
         if len(frame) < self.cfg.min_radar_points:
             self.last_stamp = stamp
+            message = f"only {len(frame)} finite points"
+            if len(frame) == n_raw and self._may_dead_reckon_blind(wheel, dt):
+                return self._blind_frame(m, stamp, dt, wheel, message, done)
             status = self.health.update_frame(stamp, False, None,
                                               distance_since_last_accept_m=self.dead_reckoning_m)
-            return done(status, self._command(status, dt), message=f"only {len(frame)} finite points")
+            return done(status, self._command(status, dt), message=message)
+        self.blind_m = 0.0
 
         t0 = time.perf_counter()
         if motion is None:
@@ -779,6 +791,38 @@ class RepeatPipeline:
         return done(status, cmd, switched=switched, registration_ok=accepted, registration_score=res.score,
                     correction_m=corr_m, correction_deg=corr_deg, chi2=chi2, doppler_status=ego.status,
                     speed_mps=ego.speed, message=graph_message or (res.message if not res.success else ""))
+
+    def _may_dead_reckon_blind(self, wheel: tuple[np.ndarray, Any] | None, dt: float | None) -> bool:
+        return bool(self.initialized and wheel is not None and dt is not None and 0.0 < dt <= self.cfg.max_frame_gap_s
+                    and not self.health.status().request_relocalization
+                    and self.blind_m < self.cfg.blind_dead_reckoning_m)
+
+    def _blind_frame(self, m: int, stamp: float, dt: float, wheel: tuple[np.ndarray, Any], message: str,
+                     done: Callable[..., FrameResult]) -> FrameResult:
+        """A frame too sparse to register (nor to fit a Doppler): the wheels carry the pose.
+
+        The frame joins the graph with the wheel motion as its only measurement, so the next
+        registration corrects what the wheels got wrong; the distance counts as dead reckoning
+        (the health monitor's ``max_dead_reckoning_m`` still applies) and as blind distance.
+        """
+        motion = invert(self.T_bs) @ wheel[0] @ self.T_bs
+        T_route_pred = self.last_T_route_s @ motion
+        try:
+            T_route_s = self.graph.add_frame(m, stamp, None, None, None, T_route_pred, wheel=(motion, wheel[1]))
+        except Exception:  # noqa: BLE001 - a singular system: restart the graph from the prediction
+            self.graph = RepeatGraph(self.cfg.graph)
+            self.graph.add_frame(m, stamp, None, None, None, T_route_pred)
+            T_route_s = T_route_pred
+        step = float(np.linalg.norm(motion[:3, 3]))
+        self.blind_m += step
+        self.dead_reckoning_m += step
+        self.last_T_route_s = T_route_s
+        self.last_T_ln_s = invert(self.targets.T_route_l[self.target]) @ T_route_s
+        reason = f"{message}, {self.blind_m:.2f} of {self.cfg.blind_dead_reckoning_m:.2f} m blind on the wheels"
+        status = self.health.update_frame(stamp, False, None, distance_since_last_accept_m=self.dead_reckoning_m,
+                                          blind=reason)
+        switched = self._switch()
+        return done(status, self._command(status, dt), switched=switched, message=reason)
 
     def _path_hint(self, n: int) -> int:
         s = self.path.node_s[min(n, len(self.path.node_s) - 1)] if self.path.node_s is not None else 0.0
