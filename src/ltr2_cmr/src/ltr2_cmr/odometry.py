@@ -35,7 +35,7 @@ from ltr2_cmr.frames import FrameError, LidarFrame
 from ltr2_gtsam.se3 import invert
 
 __all__ = ["OdometryError", "TeachOdometryConfig", "KissOdometry", "OdometryTrack", "odometry_from_topic",
-           "doppler_scale_correction", "odometry_forward_speed"]
+           "doppler_scale_correction", "odometry_forward_speed", "base_increments"]
 
 
 class OdometryError(FrameError):
@@ -217,10 +217,16 @@ def odometry_from_topic(stamps_odom: np.ndarray, T_odom_base: np.ndarray, lidar_
 # ----------------------------------------------------------------------------- Doppler scale
 
 
+def base_increments(track: OdometryTrack, T_base_lidar: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Base poses ``T_route_base`` (N, 4, 4) and the base's motion between consecutive
+    LiDAR frames ``T_b(k)_b(k+1)`` (N-1, 4, 4)."""
+    B = track.T_route_lidar @ invert(T_base_lidar)
+    return B, invert(B[:-1]) @ B[1:]
+
+
 def odometry_forward_speed(track: OdometryTrack, T_base_lidar: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Signed forward speed of the base on each LiDAR-to-LiDAR segment: (mid-times, m/s)."""
-    B = track.T_route_lidar @ invert(T_base_lidar)
-    D = np.einsum("nij,njk->nik", invert(B[:-1]), B[1:])
+    _, D = base_increments(track, T_base_lidar)
     dt = np.diff(track.stamps)
     return 0.5 * (track.stamps[1:] + track.stamps[:-1]), D[:, 0, 3] / dt
 
@@ -273,8 +279,7 @@ def doppler_scale_correction(track: OdometryTrack, T_base_lidar: np.ndarray, rad
     with np.errstate(divide="ignore", invalid="ignore"):
         windowed = (c_dv[hi] - c_dv[lo]) / (c_vv[hi] - c_vv[lo])
     scale = np.where(count >= cfg.doppler_scale_min_samples, windowed, global_scale)
-    B = track.T_route_lidar @ invert(T_base_lidar)
-    D = np.einsum("nij,njk->nik", invert(B[:-1]), B[1:])
+    B, D = base_increments(track, T_base_lidar)
     D[:, :3, 3] *= scale[:, None]
     B_new = np.empty_like(B)
     B_new[0] = B[0]

@@ -199,7 +199,7 @@ def doppler_scaled(bag: Any, cfg: TeachConfig, sensors: Any, track: OdometryTrac
         load_doppler_config,
         radar_velocity_from_base_twist,
     )
-    from ltr2_cmr.odometry import doppler_scale_correction, odometry_forward_speed
+    from ltr2_cmr.odometry import base_increments, doppler_scale_correction, odometry_forward_speed
 
     topic = teach_radar_topic(cfg, sensors)
     if topic not in bag.topics:
@@ -210,8 +210,7 @@ def doppler_scaled(bag: Any, cfg: TeachConfig, sensors: Any, track: OdometryTrac
     T_br = ext[sensors.radar.frame_id]
     dcfg = load_doppler_config()
     mid, v_seg = odometry_forward_speed(track, T_base_lidar)
-    B = track.T_route_lidar @ invert(T_base_lidar)
-    D = invert(B[:-1]) @ B[1:]
+    _, D = base_increments(track, T_base_lidar)
     dyaw = np.arctan2(D[:, 1, 0], D[:, 0, 0])  # yaw of each increment (se3.yaw_of, batched)
     w_seg = dyaw / np.diff(track.stamps)
     stamps, v_fwd, valid = [], [], []
