@@ -95,6 +95,25 @@ teach:                 # Sec. III-C, Alg. 1; read by ltr2_ros.teach.TeachConfig
     doppler_scale_min_speed_mps: 0.3
     doppler_scale_max_ratio_error: 0.2 # |v_doppler / v_odom - 1| above: outlier sample
     doppler_scale_min_samples: 100     # fewer in a window: the route's scale; fewer on the route: none
+    # Roll, pitch and z of a planar (2-D wheel) odometry from GICP between LiDAR key frames
+    # (beyond the paper; ltr2_cmr.lidar_attitude): without it a route over ramps has flat nodes
+    # whose scans are pitched by the terrain (median 4 deg, up to 23 deg between nodes on slopes).
+    lidar_attitude:
+      mode: auto                       # auto: only for a planar odometry | on | off
+      keyframe_spacing_m: 1.0
+      keyframe_yaw_deg: 10.0
+      min_range_m: 1.0
+      max_range_m: 40.0
+      voxel_m: [0.6, 0.3]              # coarse-to-fine GICP rounds
+      max_correspondence_m: [1.5, 0.6]
+      max_iterations: 30
+      min_fitness: 0.3
+      max_horizontal_deviation_m: 0.5  # farther from the odometry increment: dropped
+      max_yaw_deviation_deg: 5.0
+      lidar_sigma_rot_rad: [0.0035, 0.0035, 0.05]  # roll pitch yaw: tight where the ground constrains a scan match
+      lidar_sigma_trans_m: [0.3, 0.3, 0.02]        # x y z: the Doppler-scaled wheels are better along the track
+      planar_sigma_roll_pitch_rad: 0.3 # a planar odometry does not measure these
+      planar_sigma_z_m: 0.5
   selection: adaptive           # adaptive (two-stage, Alg. 1) | fixed:DIST_M,YAW_DEG (e.g. fixed:1.0,10)
   registration_method: cmr      # what stage 1 registers with
   checkpoint: null              # null: models/cmr_small.pt

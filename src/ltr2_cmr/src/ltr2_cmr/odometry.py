@@ -32,6 +32,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from ltr2_cmr.frames import FrameError, LidarFrame
+from ltr2_cmr.lidar_attitude import LidarAttitudeConfig
 from ltr2_gtsam.se3 import invert
 
 __all__ = ["OdometryError", "TeachOdometryConfig", "KissOdometry", "OdometryTrack", "odometry_from_topic",
@@ -68,6 +69,8 @@ class TeachOdometryConfig(BaseModel):
     doppler_scale_max_ratio_error: float = Field(0.2, gt=0.0, lt=1.0)
     #: fewer valid samples in a window: the whole route's scale; fewer on the route: no correction
     doppler_scale_min_samples: int = Field(100, ge=1)
+    #: roll, pitch and z of a planar (wheel) odometry from LiDAR key-frame registrations
+    lidar_attitude: LidarAttitudeConfig = Field(default_factory=LidarAttitudeConfig)
 
     @field_validator("source")
     @classmethod
@@ -90,6 +93,8 @@ class OdometryTrack:
     source: str
     #: what :func:`doppler_scale_correction` did (None: not run)
     scale_correction: dict | None = None
+    #: what :func:`ltr2_cmr.lidar_attitude.fuse_lidar_attitude` did (None: not run)
+    attitude_correction: dict | None = None
 
     def __len__(self) -> int:
         return int(self.stamps.shape[0])

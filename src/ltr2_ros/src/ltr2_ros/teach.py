@@ -37,7 +37,7 @@ from ltr2_gtsam.node_selection import NodeSelectionConfig
 from ltr2_gtsam.se3 import from_xyz_yaw, invert
 
 __all__ = ["TeachConfig", "TeachError", "load_teach_config", "parse_selection", "build_route", "compact_scan",
-           "scan_to_frame", "teach_odometry", "teach_radar_topic", "doppler_scaled"]
+           "scan_to_frame", "teach_odometry", "teach_radar_topic", "doppler_scaled", "lidar_attitude_refined"]
 
 
 class TeachError(RuntimeError):
@@ -181,7 +181,42 @@ def teach_odometry(bag: Any, cfg: TeachConfig, sensors: Any, T_base_lidar: np.nd
         track = odo.track()
     if cfg.odometry.doppler_scale:
         track = doppler_scaled(bag, cfg, sensors, track, T_base_lidar)
-    return track
+    return lidar_attitude_refined(bag, cfg, sensors, track, T_base_lidar)
+
+
+def lidar_attitude_refined(bag: Any, cfg: TeachConfig, sensors: Any, track: OdometryTrack,
+                           T_base_lidar: np.ndarray) -> OdometryTrack:
+    """The track with roll, pitch and z from GICP between LiDAR key frames about a metre
+    apart (``ltr2_cmr.lidar_attitude``): a planar wheel odometry on ramps would give the
+    route flat nodes whose scans are pitched by the terrain. ``mode: auto`` runs it only on
+    a planar odometry; the report goes to ``track.attitude_correction``."""
+    from dataclasses import replace
+
+    from ltr2_cmr.lidar_attitude import fuse_lidar_attitude, is_planar, keyframe_indices, register_pair
+
+    acfg = cfg.odometry.lidar_attitude
+    T_bl = np.asarray(T_base_lidar, float)
+    T_lb = invert(T_bl)
+    T_rb = track.T_route_lidar @ T_lb
+    planar = is_planar(invert(T_rb[0]) @ T_rb)
+    if acfg.mode == "off" or (acfg.mode == "auto" and not planar):
+        return replace(track, attitude_correction={"status": "off" if acfg.mode == "off" else "not_planar",
+                                                   "planar_odometry": planar})
+    keys = keyframe_indices(T_rb, acfg.keyframe_spacing_m, acfg.keyframe_yaw_deg)
+    lidar_topic = cfg.lidar_topic or sensors.lidar.topic
+    t0 = time.perf_counter()
+    regs, prev = [], None
+    for k, i in enumerate(keys):
+        pts = _deskewed(bag, sensors, lidar_topic, track, int(i)).points
+        if prev is not None:
+            T_init = invert(track.T_route_lidar[keys[k - 1]]) @ track.T_route_lidar[i]
+            T, fitness, rmse = register_pair(pts, prev, T_init, acfg)
+            regs.append((T_bl @ T @ T_lb, fitness, rmse))
+        prev = pts
+    register_s = time.perf_counter() - t0
+    T_new, report = fuse_lidar_attitude(T_rb, keys, regs, acfg, planar)
+    report["register_s"] = round(register_s, 2)
+    return replace(track, T_route_lidar=T_new @ T_bl, attitude_correction=report)
 
 
 def doppler_scaled(bag: Any, cfg: TeachConfig, sensors: Any, track: OdometryTrack,
@@ -422,6 +457,7 @@ def build_route(bag_path: str | Path, out: str | Path, cfg: TeachConfig | None =
             "selection_method": cfg.selection,
             "odometry_source": track.source,
             "odometry_scale_correction": track.scale_correction,
+            "odometry_attitude_correction": track.attitude_correction,
             "registration_method": method.name if method else None,
             "checkpoint": str(getattr(method, "checkpoint", "")) if method else None,
             "checkpoint_hash": getattr(method, "config_hash", None) if method else None,
