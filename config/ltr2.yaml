@@ -100,6 +100,7 @@ teach:                 # Sec. III-C, Alg. 1; read by ltr2_ros.teach.TeachConfig
     # whose scans are pitched by the terrain (median 4 deg, up to 23 deg between nodes on slopes).
     lidar_attitude:
       mode: auto                       # auto: only for a planar odometry | on | off
+      passes: 2                        # the 2nd deskews the key frames with the 1st's 3-D track
       keyframe_spacing_m: 1.0
       keyframe_yaw_deg: 10.0
       min_range_m: 1.0
@@ -107,7 +108,7 @@ teach:                 # Sec. III-C, Alg. 1; read by ltr2_ros.teach.TeachConfig
       voxel_m: [0.6, 0.3]              # coarse-to-fine GICP rounds
       max_correspondence_m: [1.5, 0.6]
       max_iterations: 30
-      min_fitness: 0.3
+      min_fitness: 0.08                # a crest hides most of the next scan: 0.10-0.20 seen with a right match
       max_horizontal_deviation_m: 0.5  # farther from the odometry increment: dropped
       max_yaw_deviation_deg: 5.0
       lidar_sigma_rot_rad: [0.0035, 0.0035, 0.05]  # roll pitch yaw: tight where the ground constrains a scan match

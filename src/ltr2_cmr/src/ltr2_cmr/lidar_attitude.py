@@ -33,7 +33,7 @@ from collections.abc import Sequence
 from typing import Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from ltr2_gtsam.se3 import interpolate, invert
 
@@ -48,6 +48,9 @@ class LidarAttitudeConfig(BaseModel):
 
     #: auto: only when the odometry is planar (z, roll and pitch all zero); on: always; off: never
     mode: Literal["auto", "on", "off"] = "auto"
+    #: register, fuse, and again with the key frames deskewed by the fused 3-D track: a planar
+    #: track leaves a sweep's pitch motion in it (0.57 deg median error on a ramp, 0.02 deg deskewed)
+    passes: int = Field(2, ge=1)
     keyframe_spacing_m: float = Field(1.0, gt=0.0)
     keyframe_yaw_deg: float = Field(10.0, gt=0.0)
     min_range_m: float = Field(1.0, ge=0.0)
@@ -57,7 +60,7 @@ class LidarAttitudeConfig(BaseModel):
     max_correspondence_m: list[float] = Field(default_factory=lambda: [1.5, 0.6])
     max_iterations: int = Field(30, ge=1)
     #: a registration matching a smaller fraction of the key frame's points is dropped
-    min_fitness: float = Field(0.3, ge=0.0, le=1.0)
+    min_fitness: float = Field(0.08, ge=0.0, le=1.0)
     #: ... and one that moves this far from the odometry increment in x/y or yaw
     max_horizontal_deviation_m: float = Field(0.5, gt=0.0)
     max_yaw_deviation_deg: float = Field(5.0, gt=0.0)
@@ -69,6 +72,12 @@ class LidarAttitudeConfig(BaseModel):
     #: a planar odometry's between factors in roll, pitch (rad) and z (m): it does not measure them
     planar_sigma_roll_pitch_rad: float = Field(0.3, gt=0.0)
     planar_sigma_z_m: float = Field(0.5, gt=0.0)
+
+    @field_validator("mode", mode="before")
+    @classmethod
+    def _yaml_bool(cls, v: object) -> object:
+        """YAML 1.1 (and so ``--set mode=off``) reads on/off as booleans."""
+        return {True: "on", False: "off"}.get(v, v) if isinstance(v, bool) else v
 
     @model_validator(mode="after")
     def _check(self) -> LidarAttitudeConfig:
@@ -103,7 +112,7 @@ def keyframe_indices(T: np.ndarray, spacing_m: float, yaw_deg: float) -> np.ndar
     limit = np.radians(yaw_deg)
     for i in range(1, n - 1):
         k = keys[-1]
-        if s[i] - s[k] >= spacing_m or abs(heading[i] - heading[k]) >= limit:
+        if s[i] - s[k] >= spacing_m - 1e-9 or abs(heading[i] - heading[k]) >= limit - 1e-12:
             keys.append(i)
     if n > 1:
         keys.append(n - 1)
@@ -203,6 +212,7 @@ def fuse_lidar_attitude(T_route_base: np.ndarray, keys: np.ndarray,
     C_lidar = covariance_from_sigmas(cfg.lidar_sigma_rot_rad, cfg.lidar_sigma_trans_m)
     max_yaw = np.radians(cfg.max_yaw_deviation_deg)
     used, rejected = 0, {"unregistered": 0, "fitness": 0, "deviation": 0}
+    rejected_at: list[list[float]] = []  #: [key frame, fitness] of the first few low-fitness ones
     pitch_roll = []
     for k, reg in enumerate(registrations):
         if reg is None:
@@ -211,6 +221,7 @@ def fuse_lidar_attitude(T_route_base: np.ndarray, keys: np.ndarray,
         T_ab, fitness, _ = reg
         if fitness < cfg.min_fitness or not np.all(np.isfinite(T_ab)):
             rejected["fitness"] += 1
+            rejected_at.append([int(keys[k]), round(float(fitness), 3)])
             continue
         dev = invert(odo_edges[k]) @ T_ab
         if (np.hypot(dev[0, 3], dev[1, 3]) > cfg.max_horizontal_deviation_m
@@ -229,6 +240,7 @@ def fuse_lidar_attitude(T_route_base: np.ndarray, keys: np.ndarray,
         "keyframes": int(len(keys)),
         "registrations_used": int(used),
         "rejected": rejected,
+        "low_fitness_at": rejected_at[:20],
         "tilt_between_keyframes_deg_median": round(float(np.median(pitch_roll)), 3) if pitch_roll else None,
         "tilt_between_keyframes_deg_max": round(float(np.max(pitch_roll)), 3) if pitch_roll else None,
         "height_range_m": round(float(z.max() - z.min()), 3) if len(z) else 0.0,

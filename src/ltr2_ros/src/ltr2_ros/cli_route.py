@@ -114,6 +114,7 @@ def cmd_route_info(args: argparse.Namespace) -> int:
                 info["build_s"] = summary["build_s"]
             info["odometry_source"] = meta.get("odometry_source")
             info["odometry_scale_correction"] = meta.get("odometry_scale_correction")
+            info["odometry_attitude_correction"] = meta.get("odometry_attitude_correction")
     except RouteError as exc:
         raise ToolError(str(exc)) from exc
     if args.json:
@@ -128,6 +129,13 @@ def cmd_route_info(args: argparse.Namespace) -> int:
                   f"{sc['samples']} radar frames): {sc['length_before_m']:.1f} -> {sc['length_after_m']:.1f} m")
         elif sc:
             print(f"  Doppler scale not applied: {sc['status']} ({sc['samples']} usable radar frames)")
+        at = info.get("odometry_attitude_correction")
+        if at and at.get("status") == "applied":
+            print(f"  LiDAR attitude {at['registrations_used']} of {at['keyframes'] - 1} key-frame registrations; "
+                  f"tilt between key frames median {at['tilt_between_keyframes_deg_median']:.1f} deg, "
+                  f"height range {at['height_range_m']:.1f} m")
+        elif at:
+            print(f"  LiDAR attitude not applied: {at['status']}")
     return 0
 
 

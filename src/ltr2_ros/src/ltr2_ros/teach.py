@@ -189,7 +189,11 @@ def lidar_attitude_refined(bag: Any, cfg: TeachConfig, sensors: Any, track: Odom
     """The track with roll, pitch and z from GICP between LiDAR key frames about a metre
     apart (``ltr2_cmr.lidar_attitude``): a planar wheel odometry on ramps would give the
     route flat nodes whose scans are pitched by the terrain. ``mode: auto`` runs it only on
-    a planar odometry; the report goes to ``track.attitude_correction``."""
+    a planar odometry; the report goes to ``track.attitude_correction``.
+
+    A planar track cannot deskew a sweep's pitch motion (up to ~0.5 deg a sweep on the
+    simulator's ramps, and the registrations inherit it), so each pass after the first
+    deskews the key frames with the previous pass's 3-D track."""
     from dataclasses import replace
 
     from ltr2_cmr.lidar_attitude import fuse_lidar_attitude, is_planar, keyframe_indices, register_pair
@@ -205,17 +209,20 @@ def lidar_attitude_refined(bag: Any, cfg: TeachConfig, sensors: Any, track: Odom
     keys = keyframe_indices(T_rb, acfg.keyframe_spacing_m, acfg.keyframe_yaw_deg)
     lidar_topic = cfg.lidar_topic or sensors.lidar.topic
     t0 = time.perf_counter()
-    regs, prev = [], None
-    for k, i in enumerate(keys):
-        pts = _deskewed(bag, sensors, lidar_topic, track, int(i)).points
-        if prev is not None:
-            T_init = invert(track.T_route_lidar[keys[k - 1]]) @ track.T_route_lidar[i]
-            T, fitness, rmse = register_pair(pts, prev, T_init, acfg)
-            regs.append((T_bl @ T @ T_lb, fitness, rmse))
-        prev = pts
-    register_s = time.perf_counter() - t0
-    T_new, report = fuse_lidar_attitude(T_rb, keys, regs, acfg, planar)
-    report["register_s"] = round(register_s, 2)
+    current = track  # deskews the key frames and seeds GICP; the fusion always starts from the odometry
+    for _ in range(acfg.passes):
+        regs, prev = [], None
+        for k, i in enumerate(keys):
+            pts = _deskewed(bag, sensors, lidar_topic, current, int(i)).points
+            if prev is not None:
+                T_init = invert(current.T_route_lidar[keys[k - 1]]) @ current.T_route_lidar[i]
+                T, fitness, rmse = register_pair(pts, prev, T_init, acfg)
+                regs.append((T_bl @ T @ T_lb, fitness, rmse))
+            prev = pts
+        T_new, report = fuse_lidar_attitude(T_rb, keys, regs, acfg, planar)
+        current = replace(track, T_route_lidar=T_new @ T_bl)
+    report["passes"] = acfg.passes
+    report["register_s"] = round(time.perf_counter() - t0, 2)
     return replace(track, T_route_lidar=T_new @ T_bl, attitude_correction=report)
 
 
