@@ -32,19 +32,25 @@ def ramp_bag(tmp_path_factory) -> Path:
     return out
 
 
-def node_tilt_errors_deg(route_path: Path, bag: Path) -> np.ndarray:
-    """Roll/pitch error (the larger, deg) of each node's pose relative to the previous node,
-    against the ground truth of the bag."""
+def node_truth(route_path: Path, bag: Path) -> tuple[np.ndarray, np.ndarray]:
+    """The route's node poses and the ground truth's at the same stamps (both T_*_lidar)."""
     from ltr2_cmr import bagio
     from ltr2_gtsam.route_db import Route
-    from ltr2_gtsam.se3 import invert
 
     with Route.open(route_path, require_complete=True) as route:
         poses, stamps = route.poses.copy(), route.stamps.copy()
         T_bl = np.asarray(route.metadata["extrinsics"]["T_base_lidar"])
     with bagio.Bag(bag) as b:
         t, T, _ = bagio.read_odometry(b, "/ground_truth/odom")
-    truth = bagio.interpolate_pose(t, T, np.clip(stamps, t[0], t[-1])) @ T_bl
+    return poses, bagio.interpolate_pose(t, T, np.clip(stamps, t[0], t[-1])) @ T_bl
+
+
+def node_tilt_errors_deg(route_path: Path, bag: Path) -> np.ndarray:
+    """Roll/pitch error (the larger, deg) of each node's pose relative to the previous node,
+    against the ground truth of the bag."""
+    from ltr2_gtsam.se3 import invert
+
+    poses, truth = node_truth(route_path, bag)
     out = []
     for k in range(1, len(poses)):
         E = invert(invert(truth[k - 1]) @ truth[k]) @ (invert(poses[k - 1]) @ poses[k])
@@ -71,7 +77,14 @@ def test_wheel_odometry_route_gets_the_terrain_attitude(ramp_bag, tmp_path):
     at = info["odometry_attitude_correction"]
     assert at["status"] == "applied" and at["planar_odometry"] is True
     assert at["registrations_used"] >= at["keyframes"] - 2
-    assert 0.4 < at["height_range_m"] < 1.2  # the truth climbs 0.78 m
+    # heights in the route frame (the first pose's, pitched by the ramp): the truth's, not 0
+    from ltr2_gtsam.se3 import invert
+
+    poses, truth = node_truth(fitted, ramp_bag)
+    z_true = (invert(truth[0]) @ truth)[:, 2, 3]
+    z_route = (invert(poses[0]) @ poses)[:, 2, 3]
+    assert np.ptp(z_true) > 0.3
+    assert np.abs(z_route - z_true).max() < 0.1
     assert "LiDAR attitude" in run("route", "info", str(fitted)).stdout
     off = json.loads(run("route", "info", "--json", str(flat)).stdout)["odometry_attitude_correction"]
     assert off == {"status": "off", "planar_odometry": True}
