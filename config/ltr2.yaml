@@ -153,6 +153,7 @@ repeat:                # Sec. III-D; read by ltr2_ros.repeat.RepeatConfig
   max_frame_gap_s: 0.5
   doppler_yaw_sigma_floor_deg: 1.5   # per frame: the yaw rate from a 0.3 m lever arm is weak (crowds)
   doppler_roll_pitch_sigma_deg: 0.115  # per frame; the Doppler does not observe them (1.5 did not save slopes)
+  teach_attitude: true          # the prediction takes roll, pitch, z from the teach track where the robot is (3-D routes)
   max_correction_m: 0.6         # registrations farther than this from the motion prediction are rejected
   max_correction_deg: 5.0
   drop_moving_points: false     # true: register only the Doppler inliers (measured worse: README)

@@ -170,3 +170,38 @@ def test_config_is_checked():
         LidarAttitudeConfig(lidar_sigma_rot_rad=[0.1, 0.1])
     with pytest.raises(ValueError):
         LidarAttitudeConfig(mode="sometimes")
+
+
+def test_teach_attitude_puts_a_repeat_pose_on_the_teach_terrain():
+    from ltr2_cmr.lidar_attitude import TeachAttitude
+
+    truth = ramp_truth()
+    att = TeachAttitude(truth, max_distance_m=3.0)
+    k = 150
+    yaw_k = np.arctan2(truth[k, 1, 0], truth[k, 0, 0])
+    # a predicted pose 0.2 m beside the teach pose, level, 0.3 m too high, yawed 4 deg off
+    pred = from_xyz_rpy(truth[k, :3, 3] + [0.0, 0.2, 0.3], [0.0, 0.0, yaw_k + np.radians(4.0)])
+    out = att.on_terrain(pred)
+    ypr_out = Rotation.from_matrix(out[:3, :3]).as_euler("ZYX")
+    ypr_teach = Rotation.from_matrix(truth[k, :3, :3]).as_euler("ZYX")
+    assert np.allclose(out[:2, 3], pred[:2, 3])  # x, y kept
+    assert ypr_out[0] == pytest.approx(yaw_k + np.radians(4.0))  # yaw kept
+    assert np.allclose(ypr_out[1:], ypr_teach[1:], atol=np.radians(0.5))  # the teach's pitch, roll there
+    assert out[2, 3] == pytest.approx(truth[k, 2, 3], abs=0.05)
+    far = from_xyz_rpy([500.0, 0.0, 0.0], [0.0, 0.0, 0.0])
+    assert np.allclose(att.on_terrain(far), far)  # off the route: unchanged
+
+
+def test_teach_attitude_picks_the_level_of_a_route_that_passes_over_itself():
+    from ltr2_cmr.lidar_attitude import TeachAttitude
+
+    low = np.stack([from_xyz_rpy([x, 0.0, 0.0], [0.0, 0.0, 0.0]) for x in np.arange(0, 10, 0.1)])
+    high = np.stack([from_xyz_rpy([x, 0.0, 2.5], [0.0, np.radians(-8.0), 0.0]) for x in np.arange(0, 10, 0.1)])
+    att = TeachAttitude(np.concatenate([low, high]))
+    on_high = att.on_terrain(from_xyz_rpy([5.0, 0.1, 2.3], [0.0, 0.0, 0.0]))
+    on_low = att.on_terrain(from_xyz_rpy([5.0, 0.1, 0.2], [0.0, np.radians(-8.0), 0.0]))
+    assert on_high[2, 3] == pytest.approx(2.5) and on_low[2, 3] == pytest.approx(0.0)
+    assert np.degrees(np.arcsin(-on_high[2, 0])) == pytest.approx(-8.0, abs=1e-6)
+    assert np.allclose(on_low[:3, :3], np.eye(3))
+    with pytest.raises(ValueError, match="teach track"):
+        TeachAttitude(np.zeros((0, 4, 4)))

@@ -38,7 +38,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 from ltr2_gtsam.se3 import interpolate, invert
 
 __all__ = ["LidarAttitudeConfig", "is_planar", "keyframe_indices", "register_pair", "propagate_corrections",
-           "fuse_lidar_attitude"]
+           "fuse_lidar_attitude", "TeachAttitude"]
 
 
 class LidarAttitudeConfig(BaseModel):
@@ -249,3 +249,40 @@ def fuse_lidar_attitude(T_route_base: np.ndarray, keys: np.ndarray,
     }
     return out, report
 
+
+
+class TeachAttitude:
+    """Roll, pitch and height of the teach track where a repeat pose is (the repeat side).
+
+    A robot repeating a route stands on the ground the teach drove over, so at the same place
+    it has the teach's roll, pitch and height to within its lateral offset times the cross
+    slope; the Doppler measures none of them and a registration from a prior pitched wrong
+    by a ramp's change goes wrong. :meth:`on_terrain` keeps a pose's x, y and yaw and takes
+    the rest from the nearest teach pose in 3-D (so a route that passes over itself picks
+    the right level), within ``max_distance_m``; farther, the pose is returned unchanged.
+    """
+
+    def __init__(self, T_route_base: np.ndarray, max_distance_m: float = 3.0) -> None:
+        from scipy.spatial import cKDTree
+
+        T = np.asarray(T_route_base, dtype=float)
+        if T.ndim != 3 or T.shape[1:] != (4, 4) or len(T) == 0:
+            raise ValueError(f"teach track must be (N, 4, 4) with N > 0, got {T.shape}")
+        self._T = T
+        self._tree = cKDTree(T[:, :3, 3])
+        self.max_distance_m = float(max_distance_m)
+
+    def on_terrain(self, T_route_base: np.ndarray) -> np.ndarray:
+        """``T_route_base`` with the roll, pitch (ZYX Euler) and z of the nearest teach pose."""
+        from scipy.spatial.transform import Rotation
+
+        T = np.asarray(T_route_base, dtype=float)
+        d, i = self._tree.query(T[:3, 3])
+        if not np.isfinite(d) or d > self.max_distance_m:
+            return T.copy()
+        yaw = float(np.arctan2(T[1, 0], T[0, 0]))
+        _, pitch, roll = Rotation.from_matrix(self._T[i, :3, :3]).as_euler("ZYX")
+        out = T.copy()
+        out[:3, :3] = Rotation.from_euler("ZYX", [yaw, pitch, roll]).as_matrix()
+        out[2, 3] = self._T[i, 2, 3]
+        return out

@@ -108,6 +108,10 @@ class RepeatConfig(BaseModel):
     #: per frame, roll and pitch change in the Doppler motion (not observed by the Doppler): the
     #: registrations carry them. Ramps pitch the robot by ~1 deg a frame at 1.2 m/s.
     doppler_roll_pitch_sigma_deg: float = 0.115
+    #: beyond the paper: the motion prediction takes roll, pitch and height from the teach
+    #: track where the robot is (``ltr2_cmr.lidar_attitude.TeachAttitude``), on a route whose
+    #: track has them (not a planar one); the Doppler does not measure them and ramps change them
+    teach_attitude: bool = True
     max_correction_m: float = 0.6  #: a registration farther than this from the motion prediction is rejected
     max_correction_deg: float = 8.0
     #: register only the points the Doppler consensus calls static (its outliers are moving
@@ -450,6 +454,12 @@ class RepeatPipeline:
         except Exception:  # noqa: BLE001 - an old route without odometry: nodes only
             dense = None
         self.path = TeachPath.from_poses(T_route_base_nodes, dense)
+        self.attitude = None
+        if cfg.teach_attitude and dense is not None:
+            from ltr2_cmr.lidar_attitude import TeachAttitude, is_planar
+
+            if not is_planar(invert(dense[0]) @ dense):
+                self.attitude = TeachAttitude(dense)
         self.controller = PurePursuit(self.path, cfg.tracking)
         self.health = HealthMonitor(cfg.health)
         self.graph = RepeatGraph(cfg.graph)
@@ -685,7 +695,7 @@ class RepeatPipeline:
             if self.initialized and self.dead_reckoning_m <= pr.max_dead_reckoning_m:
                 # lost a moment ago: the dead-reckoned estimate is still the best prior
                 motion = D if D is not None else np.eye(4)
-                self.last_T_route_s = self.last_T_route_s @ motion
+                self.last_T_route_s = self._on_terrain(self.last_T_route_s @ motion)
                 self.dead_reckoning_m += float(np.linalg.norm(motion[:3, 3]))
                 if self._local_failures >= pr.local_attempts_before_reset:
                     self.relocalization_used = (0.0, 0.0)
@@ -738,7 +748,7 @@ class RepeatPipeline:
             motion = np.linalg.matrix_power(self.last_motion, steps)
         else:
             motion = np.eye(4)
-        T_route_pred = self.last_T_route_s @ motion
+        T_route_pred = self._on_terrain(self.last_T_route_s @ motion)
         prior = invert(self.targets.T_route_l[n]) @ T_route_pred
         t0 = time.perf_counter()
         self.targets.target(n)
@@ -792,6 +802,12 @@ class RepeatPipeline:
                     correction_m=corr_m, correction_deg=corr_deg, chi2=chi2, doppler_status=ego.status,
                     speed_mps=ego.speed, message=graph_message or (res.message if not res.success else ""))
 
+    def _on_terrain(self, T_route_s: np.ndarray) -> np.ndarray:
+        """A sensor pose with the teach track's roll, pitch and height where it is (``teach_attitude``)."""
+        if self.attitude is None:
+            return T_route_s
+        return self.attitude.on_terrain(T_route_s @ invert(self.T_bs)) @ self.T_bs
+
     def _may_dead_reckon_blind(self, wheel: tuple[np.ndarray, Any] | None, dt: float | None) -> bool:
         return bool(self.initialized and wheel is not None and dt is not None and 0.0 < dt <= self.cfg.max_frame_gap_s
                     and not self.health.status().request_relocalization
@@ -806,7 +822,7 @@ class RepeatPipeline:
         (the health monitor's ``max_dead_reckoning_m`` still applies) and as blind distance.
         """
         motion = invert(self.T_bs) @ wheel[0] @ self.T_bs
-        T_route_pred = self.last_T_route_s @ motion
+        T_route_pred = self._on_terrain(self.last_T_route_s @ motion)
         try:
             T_route_s = self.graph.add_frame(m, stamp, None, None, None, T_route_pred, wheel=(motion, wheel[1]))
         except Exception:  # noqa: BLE001 - a singular system: restart the graph from the prediction
