@@ -17,7 +17,9 @@ directory (results.json, frames.jsonl, repeat.png).
 from __future__ import annotations
 
 import argparse
+import fcntl
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -58,6 +60,12 @@ def main() -> None:
         _, length = validate(sc, args.length, "teach")
         d = args.out / sc
         d.mkdir(parents=True, exist_ok=True)
+        # one invocation per scenario directory: two would record the same teach bag at once
+        lock = (d / ".lock").open("w")
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            sys.exit(f"closed_loop_table: another invocation is working on {d} (its .lock is held)")
         bag = d / f"{sc}_s{args.seed}_teach.bag"
         route = d / "route.db"
         if not _complete(route):
@@ -88,6 +96,7 @@ def main() -> None:
         if not args.keep_bags and bag.exists():
             for p in (bag, bag.with_name(bag.name + ".meta.json")):
                 p.unlink(missing_ok=True)
+        lock.close()  # releases the flock
     lines = ["| scenario | method | success | ATE m | ATE std | YAE deg | YAE std | run / route m | "
              "latency med / p95 ms |", "|---|---|---|---|---|---|---|---|---|"]
     for r in runs:

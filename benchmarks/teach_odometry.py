@@ -1,10 +1,11 @@
 """Teach-odometry drift against ground truth on simulated teach bags (issue: teach odometry).
 
 For each bag and each odometry source (kiss-icp with/without ground removal, the wheel
-odometry topic, each raw or rescaled to the teach radar's Doppler), the LiDAR-frame track
+odometry topic, each raw or rescaled to the teach radar's Doppler, the wheels also with the
+LiDAR attitude of ``ltr2_cmr.lidar_attitude``), the LiDAR-frame track
 from ``ltr2_ros.teach.teach_odometry`` is compared with the ground truth at the same stamps:
-final position error, path-length error, and the relative translation / yaw error over 10 m
-segments (KITTI-style, in % and deg/m).
+final position error, path-length error, and the relative translation / yaw / roll-pitch
+error over 10 m segments (KITTI-style, in % and deg/m).
 
   scripts/env.sh python3 benchmarks/teach_odometry.py --bags B1.bag B2.bag --out runs/bench/teach_odometry
 
@@ -27,20 +28,25 @@ from ltr2_sim.config import load_sim_config
 from ltr2_sim.record import git_revision
 
 OFF = {"odometry.doppler_scale": False}
+FLAT = {"odometry.lidar_attitude.mode": "off"}  # kiss-icp is 3-D: its attitude stays off anyway (auto)
 SOURCES = {
     "kiss-icp": {"odometry.source": "kiss-icp", "odometry.min_height_m": None, **OFF},
     "kiss-icp-no-ground": {"odometry.source": "kiss-icp", "odometry.min_height_m": -0.4, **OFF},
     "kiss-icp + Doppler scale": {"odometry.source": "kiss-icp", "odometry.min_height_m": None},
-    "wheel (/odom)": {"odometry.source": "topic:/odom", **OFF},
-    "wheel + Doppler scale (default)": {"odometry.source": "topic:/odom"},
+    "wheel (/odom)": {"odometry.source": "topic:/odom", **OFF, **FLAT},
+    "wheel + Doppler scale": {"odometry.source": "topic:/odom", **FLAT},
+    "wheel + Doppler scale + LiDAR attitude (default)": {"odometry.source": "topic:/odom"},
 }
 
 
-def segment_errors(G: np.ndarray, E: np.ndarray, length_m: float = 10.0) -> tuple[float, float]:
-    """Mean relative translation error (%) and yaw error (deg/m) over segments of ``length_m``."""
+def segment_errors(G: np.ndarray, E: np.ndarray, length_m: float = 10.0) -> tuple[float, float, float]:
+    """Mean relative translation error (%), yaw error (deg/m) and roll/pitch error (the larger
+    of the two, deg/m) over segments of ``length_m``."""
+    from scipy.spatial.transform import Rotation
+
     p = G[:, :3, 3]
     s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))])
-    te, ye = [], []
+    te, ye, tilt = [], [], []
     for i in range(0, len(G), 5):
         j = int(np.searchsorted(s, s[i] + length_m))
         if j >= len(G):
@@ -48,7 +54,8 @@ def segment_errors(G: np.ndarray, E: np.ndarray, length_m: float = 10.0) -> tupl
         D = invert(invert(G[i]) @ G[j]) @ (invert(E[i]) @ E[j])
         te.append(np.linalg.norm(D[:3, 3]) / length_m * 100.0)
         ye.append(np.degrees(abs(np.arctan2(D[1, 0], D[0, 0]))) / length_m)
-    return (float(np.mean(te)) if te else float("nan"), float(np.mean(ye)) if ye else float("nan"))
+        tilt.append(np.abs(Rotation.from_matrix(D[:3, :3]).as_euler("ZYX", degrees=True)[1:]).max() / length_m)
+    return tuple(float(np.mean(v)) if v else float("nan") for v in (te, ye, tilt))
 
 
 def main() -> None:
@@ -77,13 +84,15 @@ def main() -> None:
                 E = np.einsum("ij,njk->nik", invert(E[0]), E)
                 gt_len = float(np.linalg.norm(np.diff(G[:, :3, 3], axis=0), axis=1).sum())
                 est_len = float(np.linalg.norm(np.diff(E[:, :3, 3], axis=0), axis=1).sum())
-                rel_t, rel_yaw = segment_errors(G, E)
+                rel_t, rel_yaw, rel_tilt = segment_errors(G, E)
                 row = {"bag": bag_path.name, "source": name, "frames": int(ok.sum()), "gt_length_m": round(gt_len, 2),
                        "length_error_pct": round(100 * (est_len - gt_len) / gt_len, 2),
                        "final_error_m": round(float(np.linalg.norm(E[-1, :3, 3] - G[-1, :3, 3])), 3),
                        "rel_translation_pct_10m": round(rel_t, 2), "rel_yaw_deg_per_m_10m": round(rel_yaw, 4),
+                       "rel_roll_pitch_deg_per_m_10m": round(rel_tilt, 4),
                        "time_s": round(dt, 1), "ms_per_frame": round(1e3 * dt / max(len(track), 1), 1),
-                       "scale_correction": track.scale_correction}
+                       "scale_correction": track.scale_correction,
+                       "attitude_correction": track.attitude_correction}
                 print(json.dumps(row), flush=True)
                 results.append(row)
                 tracks[(bag_path.name, name)] = (G, E)
