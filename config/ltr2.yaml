@@ -77,7 +77,7 @@ teach:                 # Sec. III-C, Alg. 1; read by ltr2_ros.teach.TeachConfig
     # kiss-icp | topic:/odom_topic (LIO-SAM, FAST-LIO, wheel odometry). Default: the Scout's wheel
     # odometry. Measured on simulated 80 m teach drives (benchmarks/teach_odometry.py, README):
     # kiss-icp drifts 10 % (smoke) / 44 % (campus-long) per 10 m on the simulator's smooth ground,
-    # wheel odometry 1.4 % / 12.8 % (2-D odometry on 3-D slopes). On a robot with LIO, use its topic.
+    # wheel odometry 1.4 % / 12.8 % (2-D odometry on 3-D slopes; 0.7 % / 5.2 % with the LiDAR attitude below).
     source: topic:/odom
     max_range_m: 80.0
     min_range_m: 1.0
