@@ -562,3 +562,51 @@ def test_wheel_velocity_keeps_the_doppler_fit_off_a_crowd(tmp_path, gate):
         assert np.median(errors) < 0.03, f"gated by the wheels the Doppler speed is the robot's: {np.median(errors)}"
     else:
         assert np.median(errors) > 0.5, "without the gate the crowd wins the consensus (what the gate is for)"
+
+
+def _ramp_route(path, pitch_deg: float = -10.0) -> np.ndarray:
+    """4 m level, then a straight ramp (base poses climbing at ``pitch_deg``) to 20 m; nodes
+    every 2 m and a dense teach track every 0.1 m, as a 3-D teach with the LiDAR attitude
+    writes it. (A ramp from the start would be planar in the route frame, the first pose's.)"""
+    def base(s: float) -> np.ndarray:
+        p = math.radians(pitch_deg)
+        if s <= 4.0:
+            return from_xyz_rpy([s, 0.0, 0.0], [0.0, 0.0, 0.0])
+        d = s - 4.0
+        return from_xyz_rpy([4.0 + d * math.cos(p), 0.0, -d * math.sin(p)], [0.0, p, 0.0])
+
+    nodes = np.array([base(s) @ T_BL for s in np.arange(0.0, 20.1, 2.0)])
+    dense = np.array([base(s) @ T_BL for s in np.arange(0.0, 20.01, 0.1)])
+    scan = CompactScan.from_pixels((32, 675), np.array([0, 1, 2]), np.array([0, 1, 2]),
+                                   np.array([[5.0, 0, 0], [0, 5.0, 0], [-5.0, 0, 1.0]]), np.array([10.0, 20, 30]))
+    meta = {"extrinsics": {"T_base_lidar": T_BL.tolist(), "T_base_radar": T_BR.tolist()},
+            "selection_method": "synthetic"}
+    with RouteWriter.create(path, meta) as w:
+        for k, T in enumerate(nodes):
+            w.add_node(k, k, float(k), T, scan, "node")
+            if k:
+                w.add_edge(k - 1, k, invert(nodes[k - 1]) @ T, np.eye(6) * 1e-4)
+        w.set_odometry(np.linspace(0, len(nodes) - 1, len(dense)), dense)
+        w.finalize({})
+    return nodes
+
+
+def test_the_prediction_takes_the_teach_terrain_on_a_3d_route_only(tmp_path):
+    _ramp_route(tmp_path / "ramp.db", pitch_deg=-10.0)
+    route = Route.open(tmp_path / "ramp.db", require_complete=True)
+    world = SimpleNamespace(T_route_base=np.eye(4))
+    pipe = RepeatPipeline(route, RepeatConfig(), TruthRegistration(route.poses, world), T_BL, T_BR)
+    assert pipe.attitude is not None
+    # a dead-reckoned radar pose 6 m up the ramp but level and 0.4 m too low, yawed 3 deg
+    climb = 6.0 * math.sin(math.radians(10.0))
+    level = from_xyz_rpy([4.0 + 6.0 * math.cos(math.radians(10.0)), 0.2, climb - 0.4], [0.0, 0.0, math.radians(3.0)])
+    out = pipe._on_terrain(level @ T_BR) @ invert(T_BR)
+    from scipy.spatial.transform import Rotation
+
+    yaw, pitch, roll = Rotation.from_matrix(out[:3, :3]).as_euler("ZYX", degrees=True)
+    assert (yaw, pitch, roll) == pytest.approx((3.0, -10.0, 0.0), abs=1e-6)
+    assert out[2, 3] == pytest.approx(climb, abs=0.02) and np.allclose(out[:2, 3], level[:2, 3])
+    off = RepeatPipeline(route, RepeatConfig(teach_attitude=False), TruthRegistration(route.poses, world), T_BL, T_BR)
+    assert off.attitude is None and np.allclose(off._on_terrain(level @ T_BR), level @ T_BR)
+    flat, *_ = _pipeline(tmp_path / "flat")  # a planar teach: left as before
+    assert flat.attitude is None
