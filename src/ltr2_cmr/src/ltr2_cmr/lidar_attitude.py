@@ -243,6 +243,7 @@ def fuse_lidar_attitude(T_route_base: np.ndarray, keys: np.ndarray,
         "low_fitness_at": rejected_at[:20],
         "tilt_between_keyframes_deg_median": round(float(np.median(pitch_roll)), 3) if pitch_roll else None,
         "tilt_between_keyframes_deg_max": round(float(np.max(pitch_roll)), 3) if pitch_roll else None,
+        # in the route frame, the first pose's: tilted where the route starts on a ramp
         "height_range_m": round(float(z.max() - z.min()), 3) if len(z) else 0.0,
         "graph_error": [round(opt.initial_error, 3), round(opt.final_error, 3)],
         "fuse_s": round(time.perf_counter() - t0, 3),

@@ -133,7 +133,7 @@ def cmd_route_info(args: argparse.Namespace) -> int:
         if at and at.get("status") == "applied":
             print(f"  LiDAR attitude {at['registrations_used']} of {at['keyframes'] - 1} key-frame registrations; "
                   f"tilt between key frames median {at['tilt_between_keyframes_deg_median']:.1f} deg, "
-                  f"height range {at['height_range_m']:.1f} m")
+                  f"height range {at['height_range_m']:.1f} m in the route frame (the first pose's)")
         elif at:
             print(f"  LiDAR attitude not applied: {at['status']}")
     return 0
