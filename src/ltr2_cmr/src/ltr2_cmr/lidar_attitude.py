@@ -275,12 +275,17 @@ class TeachAttitude:
 
     def on_terrain(self, T_route_base: np.ndarray) -> np.ndarray:
         """``T_route_base`` with the roll, pitch (ZYX Euler) and z of the nearest teach pose."""
+        T = self.terrain_pose(T_route_base)
+        return np.asarray(T_route_base, dtype=float).copy() if T is None else T
+
+    def terrain_pose(self, T_route_base: np.ndarray) -> np.ndarray | None:
+        """As :meth:`on_terrain`, but None where no teach pose is within ``max_distance_m``."""
         from scipy.spatial.transform import Rotation
 
         T = np.asarray(T_route_base, dtype=float)
         d, i = self._tree.query(T[:3, 3])
         if not np.isfinite(d) or d > self.max_distance_m:
-            return T.copy()
+            return None
         yaw = float(np.arctan2(T[1, 0], T[0, 0]))
         _, pitch, roll = Rotation.from_matrix(self._T[i, :3, :3]).as_euler("ZYX")
         out = T.copy()

@@ -16,6 +16,10 @@ Frames that lack something are still constrained, so the system never goes singu
 - the first frame: no previous frame, so its registration alone, or, without one, a loose prior
   (``initial_prior_sigma_*``) on the caller's initial guess.
 
+A frame may also carry a *terrain* prior ``(T_route_rm, cov)``: a PriorFactorPose3 whose
+covariance is tight only where the ground fixes the pose (roll, pitch, height on a 3-D route)
+and loose elsewhere; the caller builds it (``ltr2_ros.repeat``, beyond the paper).
+
 Online, :class:`RepeatGraph` feeds these factors to a GTSAM fixed-lag smoother (batch LM or
 iSAM2), keyed by the frame stamps, so only the last ``lag_s`` seconds are variables and older
 frames are marginalised into a prior. Offline, :func:`batch_smooth` solves one LM problem over
@@ -103,6 +107,7 @@ class FrameRecord:
     registration: Registration | None
     wheel: Motion | None
     initial_guess: np.ndarray | None
+    terrain: Motion | None = None  # (T_route_rm, cov): a partial prior from the ground (see module doc)
     factors: list = field(default_factory=list)  # the gtsam factors built for this frame
     registration_factor: object | None = None
     online_estimate: np.ndarray | None = None  # estimate returned by add_frame (causal)
@@ -184,6 +189,11 @@ class _FactorBuilder:
             if rec.initial_guess is None:
                 raise ValueError(f"frame {rec.m}: the first frame needs a registration or an initial guess")
             factors.append(gtsam.PriorFactorPose3(key, gtsam.Pose3(rec.initial_guess), self.initial_noise))
+        if rec.terrain is not None:
+            T_t, cov_t = rec.terrain
+            if cov_t is None:
+                raise ValueError(f"frame {rec.m}: a terrain prior needs its covariance")
+            factors.append(gtsam.PriorFactorPose3(key, gtsam.Pose3(T_t), gaussian_from_covariance(cov_t)))
         return used, factors, reg_factor
 
 
@@ -232,6 +242,7 @@ class RepeatGraph:
         registration: Registration | None,
         initial_guess: np.ndarray | None = None,
         wheel: Motion | None = None,
+        terrain: Motion | None = None,
     ) -> np.ndarray:
         """Add radar frame m at ``stamp`` (s) and return the current estimate of ``T_route_rm``.
 
@@ -239,7 +250,8 @@ class RepeatGraph:
         factor, a loose constant-velocity between instead); ``registration`` is
         ``(T_route_ln, T_ln_rm, cov | None)``; ``initial_guess`` overrides the linearisation point
         (default: previous estimate composed with the motion, or the registration for the first
-        frame); ``wheel`` is ``(T_r(m-1)_rm, cov | None)`` from wheel odometry.
+        frame); ``wheel`` is ``(T_r(m-1)_rm, cov | None)`` from wheel odometry; ``terrain`` is
+        ``(T_route_rm, cov)``, a partial prior from the ground (module doc).
 
         If the smoother raises (e.g. an indeterminate system), the frame is not recorded and the
         exception propagates; :meth:`rebuild` then restarts the smoother from the window.
@@ -258,6 +270,7 @@ class RepeatGraph:
             registration=_normalise_registration(registration),
             wheel=_normalise_motion(wheel),
             initial_guess=None if initial_guess is None else _as_T(initial_guess),
+            terrain=_normalise_motion(terrain),
         )
         used, factors, reg_factor = self._builder.build(rec, self._last_m)
         rec.factors, rec.registration_factor = factors, reg_factor
@@ -425,6 +438,7 @@ class RepeatGraph:
             [r.registration for r in recs],
             self.cfg,
             wheels=[r.wheel for r in recs],
+            terrains=[r.terrain for r in recs],
             initial=np.stack([self._estimates[r.m] for r in recs]),
             first_guess=(recs[0].initial_guess if recs[0].initial_guess is not None else self._estimates[recs[0].m])
             if recs
@@ -439,24 +453,28 @@ def batch_smooth(
     cfg: RepeatGraphConfig | None = None,
     *,
     wheels: Sequence[Motion | None] | None = None,
+    terrains: Sequence[Motion | None] | None = None,
     initial: np.ndarray | None = None,
     first_guess: np.ndarray | None = None,
 ) -> np.ndarray:
     """Offline smoothing of a whole repeat: one LM over all M frames with the online graph's factors.
 
     ``motions[m]`` is ``(D_prev_m, cov | None)`` (or a bare 4x4, or None; entry 0 is ignored),
-    ``registrations[m]`` is ``(T_route_ln, T_ln_rm, cov | None)`` or None. Without ``initial``
+    ``registrations[m]`` is ``(T_route_ln, T_ln_rm, cov | None)`` or None; ``terrains[m]`` a
+    terrain prior ``(T_route_rm, cov)`` or None. Without ``initial``
     (M, 4, 4) the linearisation point comes from an online pass over the same data: robust kernels
     need a start near the answer, and a causal filter provides one. ``first_guess`` plays the role
     of ``add_frame``'s initial guess for frame 0 when it has no registration. Returns (M, 4, 4).
     """
     cfg = cfg or RepeatGraphConfig()
     M = len(stamps)
-    if len(motions) != M or len(registrations) != M or (wheels is not None and len(wheels) != M):
-        raise ValueError("stamps, motions, registrations (and wheels) must have one entry per frame")
+    if (len(motions) != M or len(registrations) != M or (wheels is not None and len(wheels) != M)
+            or (terrains is not None and len(terrains) != M)):
+        raise ValueError("stamps, motions, registrations (and wheels, terrains) must have one entry per frame")
     if M == 0:
         return np.zeros((0, 4, 4))
     wheels = wheels if wheels is not None else [None] * M
+    terrains = terrains if terrains is not None else [None] * M
     recs = [
         FrameRecord(
             m=m,
@@ -465,6 +483,7 @@ def batch_smooth(
             registration=_normalise_registration(registrations[m]),
             wheel=_normalise_motion(wheels[m]) if m > 0 else None,
             initial_guess=None if (m > 0 or first_guess is None) else _as_T(first_guess),
+            terrain=_normalise_motion(terrains[m]),
         )
         for m in range(M)
     ]
@@ -480,6 +499,7 @@ def batch_smooth(
                     r.registration,
                     r.initial_guess,
                     r.wheel,
+                    r.terrain,
                 )
                 for r in recs
             ]

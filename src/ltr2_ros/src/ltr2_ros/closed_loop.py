@@ -242,6 +242,7 @@ def run_closed_loop(cfg: ClosedLoopConfig, out: Path, progress: bool = True) -> 
                 T_est = T_w_ln @ invert(route.poses[n]) @ res.T_route_radar
                 T_true = T_gt @ (T_bl if mode == "lidar" else T_br)
                 row["loc_err_m"] = round(float(np.linalg.norm(T_est[:2, 3] - T_true[:2, 3])), 4)
+                row.update(_localization_error_parts(T_est, T_true))
                 loc_err.append(row["loc_err_m"])
             rows.append(row)
             if pipeline.initialized:
@@ -304,6 +305,20 @@ def run_closed_loop(cfg: ClosedLoopConfig, out: Path, progress: bool = True) -> 
                 f"ATE {result['ate_m']} m, YAE {result['yae_deg']} deg")
     route.close()
     return result
+
+
+def _localization_error_parts(T_est: np.ndarray, T_true: np.ndarray) -> dict[str, Any]:
+    """The estimate's error in the true sensor frame: forward/left/up (m) and roll/pitch/yaw (deg).
+
+    Splits ``loc_err_m`` so a log tells an along-track error (harmless to tracking) from a
+    lateral or heading one (what steers the robot off the path).
+    """
+    from scipy.spatial.transform import Rotation
+
+    E = invert(T_true) @ T_est
+    rpy = Rotation.from_matrix(E[:3, :3]).as_euler("xyz", degrees=True)
+    return {"loc_err_flu_m": [round(float(v), 4) for v in E[:3, 3]],
+            "loc_err_rpy_deg": [round(float(v), 3) for v in rpy]}
 
 
 def _stat(values: Any, fn: Any) -> float | None:

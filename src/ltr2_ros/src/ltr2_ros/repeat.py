@@ -39,6 +39,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal, NamedTuple
 
+import gtsam
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -46,6 +47,7 @@ from ltr2_cmr.degeneracy import Degeneracy, DegeneracyConfig, analyse_scan, regi
 from ltr2_cmr.doppler import DopplerConfig
 from ltr2_cmr.frames import LidarFrame, RadarFrame
 from ltr2_cmr.registration.base import pose_delta
+from ltr2_gtsam.noise import covariance_from_sigmas
 from ltr2_gtsam.repeat_graph import RepeatGraph, RepeatGraphConfig
 from ltr2_gtsam.se3 import invert, yaw_of
 from ltr2_ros.health import HealthConfig, HealthMonitor, HealthState, HealthStatus
@@ -86,6 +88,33 @@ class PlaceRecognitionConfig(BaseModel):
     max_offset_m: float = 3.0  #: and to land within this distance of the node
 
 
+#: sigmas of the axes a terrain prior leaves free (information ~1e-6 of a metre / radian)
+_FREE_T_M = 1.0e3
+_FREE_ROT_RAD = 1.0e3
+_TINY = 1.0e-9  #: a zero sigma for covariance_from_sigmas (it wants positive ones): adds nothing
+
+
+class TerrainPriorConfig(BaseModel):
+    """The ground as a measurement in the repeat graph (beyond the paper; 3-D routes only).
+
+    With ``teach_attitude`` on a 3-D route, every frame gets a partial prior from the teach
+    track where it is: tight in the base's roll, pitch and height above the ground, free in
+    x, y and yaw. The radar barely observes the first three (a few degrees of elevation
+    resolution), and the small CMR is confidently wrong in them on ramps: on ``slopes`` seed
+    101 its pitch drifted 7 deg from the truth while the prediction held the terrain's.
+    Registrations are loosened on the same three axes so their vertical errors neither pull
+    the estimate nor make the robust kernel discount their horizontal part.
+    """
+
+    model_config = ConfigDict(extra="forbid")
+
+    enabled: bool = True
+    sigma_roll_pitch_deg: float = Field(0.5, gt=0.0)  #: the teach track's tilt error plus a cross slope's
+    sigma_z_m: float = Field(0.05, gt=0.0)
+    registration_roll_pitch_sigma_deg: float = Field(10.0, gt=0.0)  #: added to a registration's sigmas
+    registration_z_sigma_m: float = Field(1.0, gt=0.0)
+
+
 class RepeatConfig(BaseModel):
     """``repeat`` section of config/ltr2.yaml."""
 
@@ -112,6 +141,7 @@ class RepeatConfig(BaseModel):
     #: track where the robot is (``ltr2_cmr.lidar_attitude.TeachAttitude``), on a route whose
     #: track has them (not a planar one); the Doppler does not measure them and ramps change them
     teach_attitude: bool = True
+    terrain_prior: TerrainPriorConfig = Field(default_factory=TerrainPriorConfig)
     max_correction_m: float = 0.6  #: a registration farther than this from the motion prediction is rejected
     max_correction_deg: float = 8.0
     #: register only the points the Doppler consensus calls static (its outliers are moving
@@ -573,7 +603,39 @@ class RepeatPipeline:
             g = self.cfg.graph
             cov = registration_covariance(T_l_r, deg, math.radians(g.registration_sigma_rot_deg),
                                           g.registration_sigma_t_m, self.cfg.degeneracy)
+        if self._terrain_active:
+            tp = self.cfg.terrain_prior
+            if cov is None:
+                g = self.cfg.graph
+                cov = covariance_from_sigmas(math.radians(g.registration_sigma_rot_deg), g.registration_sigma_t_m)
+            loose = covariance_from_sigmas([math.radians(tp.registration_roll_pitch_sigma_deg)] * 2 + [_TINY],
+                                           [_TINY, _TINY, tp.registration_z_sigma_m])
+            cov = cov + self._base_to_sensor_covariance(loose)
         return self.targets.T_route_l[n], T_l_r, cov
+
+    @property
+    def _terrain_active(self) -> bool:
+        return self.attitude is not None and self.cfg.terrain_prior.enabled
+
+    def _base_to_sensor_covariance(self, cov_base: np.ndarray) -> np.ndarray:
+        """A covariance in the base's tangent space (GTSAM order) expressed in the sensor's.
+
+        ``T_route_s = T_route_b @ T_bs``, so a base perturbation ``exp(xi_b)`` is the sensor
+        perturbation ``exp(Ad(T_sb) xi_b)``."""
+        A = gtsam.Pose3(invert(self.T_bs)).AdjointMap()
+        return A @ cov_base @ A.T
+
+    def _terrain_prior(self, T_route_s: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """The ground's partial prior on a sensor pose (:class:`TerrainPriorConfig`), or None."""
+        if not self._terrain_active:
+            return None
+        T_b = self.attitude.terrain_pose(T_route_s @ invert(self.T_bs))
+        if T_b is None:
+            return None
+        tp = self.cfg.terrain_prior
+        cov_b = covariance_from_sigmas([math.radians(tp.sigma_roll_pitch_deg)] * 2 + [_FREE_ROT_RAD],
+                                       [_FREE_T_M, _FREE_T_M, tp.sigma_z_m])
+        return T_b @ self.T_bs, self._base_to_sensor_covariance(cov_b)
 
     def place_recognition(self, frame: RadarFrame, around: int | None = None, window: int = 10,
                           prefer_first: bool = False) -> tuple[int, Any] | None:
@@ -726,7 +788,8 @@ class RepeatPipeline:
             T_route_s = self.targets.T_route_l[n] @ res.T_l_r
             self.graph = RepeatGraph(self.cfg.graph)  # a fresh graph: the old estimates are not trusted
             self.m = m = 0
-            self.graph.add_frame(0, stamp, None, None, self._registration_factor(n, res.T_l_r), T_route_s)
+            self.graph.add_frame(0, stamp, None, None, self._registration_factor(n, res.T_l_r), T_route_s,
+                                 terrain=self._terrain_prior(T_route_s))
             self.initialized = True
             self.health.relocalized(True, stamp)
             self.dead_reckoning_m = 0.0
@@ -765,7 +828,8 @@ class RepeatPipeline:
         if wheel is not None:
             wheel_s = (invert(self.T_bs) @ wheel[0] @ self.T_bs, wheel[1])
         try:
-            T_route_s = self.graph.add_frame(m, stamp, D, D_cov, reg, T_route_pred, wheel=wheel_s)
+            T_route_s = self.graph.add_frame(m, stamp, D, D_cov, reg, T_route_pred, wheel=wheel_s,
+                                             terrain=self._terrain_prior(T_route_pred))
             chi2 = float(self.graph.registration_chi2(m)) if accepted else float("nan")
             if accepted and self.graph.is_registration_outlier(m):
                 accepted = False
@@ -824,7 +888,8 @@ class RepeatPipeline:
         motion = invert(self.T_bs) @ wheel[0] @ self.T_bs
         T_route_pred = self._on_terrain(self.last_T_route_s @ motion)
         try:
-            T_route_s = self.graph.add_frame(m, stamp, None, None, None, T_route_pred, wheel=(motion, wheel[1]))
+            T_route_s = self.graph.add_frame(m, stamp, None, None, None, T_route_pred, wheel=(motion, wheel[1]),
+                                             terrain=self._terrain_prior(T_route_pred))
         except Exception:  # noqa: BLE001 - a singular system: restart the graph from the prediction
             self.graph = RepeatGraph(self.cfg.graph)
             self.graph.add_frame(m, stamp, None, None, None, T_route_pred)
