@@ -344,3 +344,50 @@ def test_config_forbids_unknown_keys():
         RepeatGraphConfig(lag=3.0)
     with pytest.raises(ValueError):
         RepeatGraphConfig(smoother="isam")
+
+
+def _pitched(T: np.ndarray, pitch_rad: float, dz: float) -> np.ndarray:
+    """``T`` pitched about its own y axis and raised along its own z: what the radar barely sees."""
+    return T @ gtsam.Pose3(gtsam.Rot3.Ry(pitch_rad), gtsam.Point3(0.0, 0.0, dz)).matrix()
+
+
+def test_a_terrain_prior_fixes_pitch_and_height_and_leaves_the_rest_to_the_registrations():
+    """Registrations 5 deg / 0.3 m wrong in pitch and height (a small CMR on a ramp): without the
+    ground the estimate follows them; with a terrain prior tight in roll, pitch and z it does
+    not, and the prior's free axes do not move x, y or yaw even when its mean is 1 m / 10 deg off."""
+    rep = make_repeat(seed=3, duration_s=10.0)
+    bias = np.radians(5.0)
+    regs = [(T_ln, _pitched(T_ln_rm, bias, 0.3), None) for T_ln, T_ln_rm, _ in rep.registrations]
+    # loosened in pitch/z as the pipeline does with the ground
+    loose = np.diag(np.r_[np.radians([10.0, 10.0, 1.0]) ** 2, [0.1**2, 0.1**2, 1.0]])
+    regs_loose = [(T_ln, T, loose) for T_ln, T, _ in regs]
+    free = np.diag(np.r_[np.radians([0.5, 0.5]) ** 2, 1e6, 1e6, 1e6, 0.05**2])
+    terrains = [(T @ from_xyz_yaw(1.0, 1.0, 0.0, np.radians(10.0)), free) for T in rep.truth]
+
+    def errors(est: np.ndarray) -> tuple[float, float, float]:
+        E = [invert(t) @ e for t, e in zip(rep.truth, est, strict=True)]
+        pitch = max(abs(gtsam.Rot3(e[:3, :3]).pitch()) for e in E)
+        dz = max(abs(e[2, 3]) for e in E)
+        dxy = max(np.linalg.norm(e[:2, 3]) for e in E)
+        return np.degrees(pitch), dz, dxy
+
+    def run(registrations, terrain):
+        g = RepeatGraph(RepeatGraphConfig(registration_sigma_t_m=0.1, registration_sigma_rot_deg=1.0))
+        est = []
+        for m in range(len(rep.stamps)):
+            D, cov = rep.motions[m] if m else (None, None)
+            est.append(g.add_frame(m, rep.stamps[m], D, cov, registrations[m],
+                                   terrain=terrains[m] if terrain else None))
+        return np.stack(est), g
+
+    pitch, dz, _ = errors(run(regs, terrain=False)[0])
+    assert pitch > 3.0 and dz > 0.2, "without the ground the registrations' vertical error stays"
+    est, g = run(regs_loose, terrain=True)
+    pitch, dz, dxy = errors(est)
+    assert pitch < 0.5 and dz < 0.05, (pitch, dz)
+    assert dxy < 0.15, f"the terrain prior's free axes moved x/y: {dxy}"
+    yaw = max(abs(np.degrees(gtsam.Rot3((invert(t) @ e)[:3, :3]).yaw())) for t, e in zip(rep.truth, est, strict=True))
+    assert yaw < 1.5, f"the terrain prior's free yaw moved the estimate: {yaw}"
+    # the batch smoother sees the same factors
+    batch = g.batch_smooth()
+    assert errors(batch)[0] < 0.5 and errors(batch)[1] < 0.05

@@ -610,3 +610,40 @@ def test_the_prediction_takes_the_teach_terrain_on_a_3d_route_only(tmp_path):
     assert off.attitude is None and np.allclose(off._on_terrain(level @ T_BR), level @ T_BR)
     flat, *_ = _pipeline(tmp_path / "flat")  # a planar teach: left as before
     assert flat.attitude is None
+
+
+def test_on_a_3d_route_frames_get_the_ground_as_a_prior_and_registrations_loosened_in_pitch(tmp_path):
+    """The terrain prior's mean is the teach's pitch and height where the robot is; in the base
+    frame it is tight in roll, pitch and z and free in x, y and yaw; the registration factor gets
+    the configured extra sigma in the same three axes. Off, or on a planar route: neither."""
+    import gtsam
+
+    from ltr2_ros.repeat import TerrainPriorConfig
+
+    _ramp_route(tmp_path / "ramp.db", pitch_deg=-10.0)
+    route = Route.open(tmp_path / "ramp.db", require_complete=True)
+    world = SimpleNamespace(T_route_base=np.eye(4))
+    pipe = RepeatPipeline(route, RepeatConfig(), TruthRegistration(route.poses, world), T_BL, T_BR)
+    climb = 6.0 * math.sin(math.radians(10.0))
+    level = from_xyz_rpy([4.0 + 6.0 * math.cos(math.radians(10.0)), 0.2, climb - 0.2], [0.0, 0.0, math.radians(3.0)])
+    T_prior, cov_s = pipe._terrain_prior(level @ T_BR)
+    T_b = T_prior @ invert(T_BR)
+    assert math.degrees(gtsam.Rot3(T_b[:3, :3]).pitch()) == pytest.approx(-10.0, abs=1e-6)
+    assert T_b[2, 3] == pytest.approx(climb, abs=0.02)
+    A = gtsam.Pose3(T_BR).AdjointMap()  # sensor tangent -> base tangent
+    sig_b = np.sqrt(np.diag(A @ cov_s @ A.T))
+    tp = TerrainPriorConfig()
+    assert sig_b[[0, 1]] == pytest.approx([math.radians(tp.sigma_roll_pitch_deg)] * 2, rel=1e-6)
+    assert sig_b[5] == pytest.approx(tp.sigma_z_m, rel=1e-6)
+    assert np.all(sig_b[[2, 3, 4]] > 100.0), "x, y and yaw are left to the registrations"
+    _, _, cov_reg = pipe._registration_factor(3, np.eye(4))
+    sig_reg = np.sqrt(np.diag(A @ cov_reg @ A.T))
+    g = pipe.cfg.graph
+    assert sig_reg[1] == pytest.approx(math.hypot(math.radians(g.registration_sigma_rot_deg),
+                                                  math.radians(tp.registration_roll_pitch_sigma_deg)), rel=0.05)
+    assert sig_reg[3] == pytest.approx(g.registration_sigma_t_m, rel=0.05), "x keeps the registration's sigma"
+    off = RepeatPipeline(route, RepeatConfig(terrain_prior=TerrainPriorConfig(enabled=False)),
+                         TruthRegistration(route.poses, world), T_BL, T_BR)
+    assert off._terrain_prior(level @ T_BR) is None and off._registration_factor(3, np.eye(4))[2] is None
+    flat, *_ = _pipeline(tmp_path / "flat")
+    assert flat._terrain_prior(np.eye(4)) is None
