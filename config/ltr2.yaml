@@ -157,7 +157,7 @@ repeat:                # Sec. III-D; read by ltr2_ros.repeat.RepeatConfig
   terrain_prior:                # beyond the paper, with teach_attitude on a 3-D route: the ground as a graph prior
     enabled: true               # tight in roll, pitch, height; free in x, y, yaw (RepeatPipeline._terrain_prior)
     sigma_roll_pitch_deg: 0.5
-    sigma_z_m: 0.05             # registrations then inform yaw, x, y only (repeat.horizontal_marginal)
+    sigma_z_m: 0.05
   max_correction_m: 0.6         # registrations farther than this from the motion prediction are rejected
   max_correction_deg: 5.0
   drop_moving_points: false     # true: register only the Doppler inliers (measured worse: README)

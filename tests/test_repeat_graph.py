@@ -358,9 +358,6 @@ def test_a_terrain_prior_fixes_pitch_and_height_and_leaves_the_rest_to_the_regis
     rep = make_repeat(seed=3, duration_s=10.0)
     bias = np.radians(5.0)
     regs = [(T_ln, _pitched(T_ln_rm, bias, 0.3), None) for T_ln, T_ln_rm, _ in rep.registrations]
-    # loosened in pitch/z as the pipeline does with the ground
-    loose = np.diag(np.r_[np.radians([10.0, 10.0, 1.0]) ** 2, [0.1**2, 0.1**2, 1.0]])
-    regs_loose = [(T_ln, T, loose) for T_ln, T, _ in regs]
     free = np.diag(np.r_[np.radians([0.5, 0.5]) ** 2, 1e6, 1e6, 1e6, 0.05**2])
     terrains = [(T @ from_xyz_yaw(1.0, 1.0, 0.0, np.radians(10.0)), free) for T in rep.truth]
 
@@ -382,7 +379,7 @@ def test_a_terrain_prior_fixes_pitch_and_height_and_leaves_the_rest_to_the_regis
 
     pitch, dz, _ = errors(run(regs, terrain=False)[0])
     assert pitch > 3.0 and dz > 0.2, "without the ground the registrations' vertical error stays"
-    est, g = run(regs_loose, terrain=True)
+    est, g = run(regs, terrain=True)
     pitch, dz, dxy = errors(est)
     assert pitch < 0.5 and dz < 0.05, (pitch, dz)
     assert dxy < 0.15, f"the terrain prior's free axes moved x/y: {dxy}"

@@ -612,10 +612,10 @@ def test_the_prediction_takes_the_teach_terrain_on_a_3d_route_only(tmp_path):
     assert flat.attitude is None
 
 
-def test_on_a_3d_route_frames_get_the_ground_as_a_prior_and_registrations_only_inform_x_y_yaw(tmp_path):
+def test_on_a_3d_route_frames_get_the_ground_as_a_prior(tmp_path):
     """The terrain prior's mean is the teach's pitch and height where the robot is; in the base
-    frame it is tight in roll, pitch and z and free in x, y and yaw; the registration factor then
-    informs only yaw, x and y. Off, or on a planar route: neither."""
+    frame it is tight in roll, pitch and z and free in x, y and yaw; registrations are left as
+    they were. Off, or on a planar route: no prior."""
     import gtsam
 
     from ltr2_ros.repeat import TerrainPriorConfig
@@ -636,24 +636,9 @@ def test_on_a_3d_route_frames_get_the_ground_as_a_prior_and_registrations_only_i
     assert sig_b[[0, 1]] == pytest.approx([math.radians(tp.sigma_roll_pitch_deg)] * 2, rel=1e-6)
     assert sig_b[5] == pytest.approx(tp.sigma_z_m, rel=1e-6)
     assert np.all(sig_b[[2, 3, 4]] > 100.0), "x, y and yaw are left to the registrations"
-    _, _, cov_reg = pipe._registration_factor(3, np.eye(4))
-    g = pipe.cfg.graph
-    sig_reg = np.sqrt(np.diag(cov_reg))  # radar frame
-    assert sig_reg[[2, 3, 4]] == pytest.approx([math.radians(g.registration_sigma_rot_deg)]
-                                               + [g.registration_sigma_t_m] * 2, rel=1e-9), "yaw, x, y kept"
-    assert np.all(sig_reg[[0, 1, 5]] > 10.0), "roll, pitch and z are left to the ground"
-    # and uncorrelated with the rest: a degenerate node's tilted weak axis ties x to z, and a
-    # steady z residual against the terrain then walked a corridor's along-track estimate away
-    assert np.count_nonzero(cov_reg[np.ix_([0, 1, 5], [2, 3, 4])]) == 0
-    from ltr2_ros.repeat import horizontal_marginal
-
-    tilted = np.diag([0.03, 0.03, 0.03, 0.04, 0.04, 0.04]) ** 2
-    tilted[3, 5] = tilted[5, 3] = 0.5  # weak axis along x, tilted into z
-    tilted[3, 3] = 100.0
-    h = horizontal_marginal(tilted)
-    assert h[3, 5] == 0.0 and h[3, 3] == 100.0 and h[2, 2] == tilted[2, 2]
+    assert pipe._registration_factor(3, np.eye(4))[2] is None, "registrations keep their six axes"
     off = RepeatPipeline(route, RepeatConfig(terrain_prior=TerrainPriorConfig(enabled=False)),
                          TruthRegistration(route.poses, world), T_BL, T_BR)
-    assert off._terrain_prior(level @ T_BR) is None and off._registration_factor(3, np.eye(4))[2] is None
+    assert off._terrain_prior(level @ T_BR) is None
     flat, *_ = _pipeline(tmp_path / "flat")
     assert flat._terrain_prior(np.eye(4)) is None

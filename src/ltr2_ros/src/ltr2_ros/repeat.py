@@ -91,22 +91,6 @@ class PlaceRecognitionConfig(BaseModel):
 #: sigmas of the axes a terrain prior leaves free (information ~1e-6 of a metre / radian)
 _FREE_T_M = 1.0e3
 _FREE_ROT_RAD = 1.0e3
-_UNINFORMATIVE_VAR = 1.0e4  #: variance of a registration's roll, pitch, z on a 3-D route (rad^2, m^2)
-
-
-def horizontal_marginal(cov: np.ndarray) -> np.ndarray:
-    """A registration covariance (GTSAM order, radar frame) that informs only yaw, x and y.
-
-    The (yaw, x, y) block is kept (the marginal of those three) and roll, pitch and z become
-    uninformative and uncorrelated with it. Merely inflating their variances is not enough: a
-    corridor node's weak axis is tilted by a fraction of a degree, so it correlates x with z
-    (and the radar's height ties pitch to x), and a steady z or pitch residual against the
-    terrain prior then walked the estimate along the unobserved axis, 0.7 m in 20 frames.
-    """
-    out = np.diag(np.full(6, _UNINFORMATIVE_VAR))
-    keep = [2, 3, 4]
-    out[np.ix_(keep, keep)] = np.asarray(cov, float)[np.ix_(keep, keep)]
-    return out
 
 
 class TerrainPriorConfig(BaseModel):
@@ -117,17 +101,17 @@ class TerrainPriorConfig(BaseModel):
     x, y and yaw. The radar barely observes the first three (a few degrees of elevation
     resolution), and the small CMR is confidently wrong in them on ramps: on ``slopes`` seed
     101 its pitch drifted 7 deg from the truth while the prediction held the terrain's.
-    Registrations then inform only yaw, x and y (:func:`horizontal_marginal`), so their vertical
-    errors neither pull the estimate nor make the robust kernel discount their horizontal part.
+    Registrations keep their six axes: taking only their yaw, x and y, or loosening their
+    roll, pitch and z, were both measured worse (a corridor's along-track estimate walked
+    1.2 m away, and ``slopes`` seed 101 failed at 9.6 m; README).
     """
+
 
     model_config = ConfigDict(extra="forbid")
 
     enabled: bool = True
     sigma_roll_pitch_deg: float = Field(0.5, gt=0.0)  #: the teach track's tilt error plus a cross slope's
     sigma_z_m: float = Field(0.05, gt=0.0)
-    #: what a registration informs beside the ground: all six axes, or yaw, x and y only
-    registration_axes: Literal["all", "horizontal"] = "horizontal"
 
 
 class RepeatConfig(BaseModel):
@@ -618,11 +602,6 @@ class RepeatPipeline:
             g = self.cfg.graph
             cov = registration_covariance(T_l_r, deg, math.radians(g.registration_sigma_rot_deg),
                                           g.registration_sigma_t_m, self.cfg.degeneracy)
-        if self._terrain_active and self.cfg.terrain_prior.registration_axes == "horizontal":
-            if cov is None:
-                g = self.cfg.graph
-                cov = covariance_from_sigmas(math.radians(g.registration_sigma_rot_deg), g.registration_sigma_t_m)
-            cov = horizontal_marginal(cov)
         return self.targets.T_route_l[n], T_l_r, cov
 
     @property
