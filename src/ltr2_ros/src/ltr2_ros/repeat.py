@@ -103,9 +103,8 @@ class TerrainPriorConfig(BaseModel):
     101 its pitch drifted 7 deg from the truth while the prediction held the terrain's.
     Registrations keep their six axes: taking only their yaw, x and y, or loosening their
     roll, pitch and z, were both measured worse (a corridor's along-track estimate walked
-    1.2 m away, and ``slopes`` seed 101 failed at 9.6 m; README).
+    1.25-1.40 m away, and ``slopes`` seed 101 failed at 9.6 m; README).
     """
-
 
     model_config = ConfigDict(extra="forbid")
 
