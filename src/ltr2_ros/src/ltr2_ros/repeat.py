@@ -488,6 +488,7 @@ class RepeatPipeline:
 
             if not is_planar(invert(dense[0]) @ dense):
                 self.attitude = TeachAttitude(dense)
+        self._terrain_cov = self._terrain_prior_covariance()  #: constant: computed once, not per frame
         self.controller = PurePursuit(self.path, cfg.tracking)
         self.health = HealthMonitor(cfg.health)
         self.graph = RepeatGraph(cfg.graph)
@@ -607,13 +608,16 @@ class RepeatPipeline:
     def _terrain_active(self) -> bool:
         return self.attitude is not None and self.cfg.terrain_prior.enabled
 
-    def _base_to_sensor_covariance(self, cov_base: np.ndarray) -> np.ndarray:
-        """A covariance in the base's tangent space (GTSAM order) expressed in the sensor's.
+    def _terrain_prior_covariance(self) -> np.ndarray:
+        """The terrain prior's covariance on the sensor pose (GTSAM order), from the base's sigmas.
 
         ``T_route_s = T_route_b @ T_bs``, so a base perturbation ``exp(xi_b)`` is the sensor
         perturbation ``exp(Ad(T_sb) xi_b)``."""
+        tp = self.cfg.terrain_prior
+        cov_b = covariance_from_sigmas([math.radians(tp.sigma_roll_pitch_deg)] * 2 + [_FREE_ROT_RAD],
+                                       [_FREE_T_M, _FREE_T_M, tp.sigma_z_m])
         A = gtsam.Pose3(invert(self.T_bs)).AdjointMap()
-        return A @ cov_base @ A.T
+        return A @ cov_b @ A.T
 
     def _terrain_prior(self, T_route_s: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
         """The ground's partial prior on a sensor pose (:class:`TerrainPriorConfig`), or None."""
@@ -622,10 +626,7 @@ class RepeatPipeline:
         T_b = self.attitude.terrain_pose(T_route_s @ invert(self.T_bs))
         if T_b is None:
             return None
-        tp = self.cfg.terrain_prior
-        cov_b = covariance_from_sigmas([math.radians(tp.sigma_roll_pitch_deg)] * 2 + [_FREE_ROT_RAD],
-                                       [_FREE_T_M, _FREE_T_M, tp.sigma_z_m])
-        return T_b @ self.T_bs, self._base_to_sensor_covariance(cov_b)
+        return T_b @ self.T_bs, self._terrain_cov.copy()
 
     def place_recognition(self, frame: RadarFrame, around: int | None = None, window: int = 10,
                           prefer_first: bool = False) -> tuple[int, Any] | None:
