@@ -308,6 +308,16 @@ def test_repeat_closed_loop_on_the_tiny_route_reaches_the_end(fixed_route, tmp_p
     assert r["latency_ms_median"] > 0 and r["latency_ms_p95"] >= r["latency_ms_median"]
     rows = [json.loads(line) for line in (out / "frames.jsonl").read_text().splitlines()]
     assert len(rows) == r["frames"] and rows[-1]["cmd"] == [0.0, 0.0]  # stopped at the route's end
+    # the raw registration and its prior against the truth (the network's own error, before
+    # the graph): logged on the registered frames; sideways and in heading it is decimetre-
+    # and degree-level here (along the track this small route's nodes leave it ~0.6 m behind,
+    # which the graph's estimate shares: the two errors agree)
+    regs = [row for row in rows if "reg_err_flu_m" in row]
+    assert len(regs) > 0.5 * len(rows) and all("prior_err_rpy_deg" in row for row in regs)
+    reg_err, loc_err = (np.array([row[k] for row in regs]) for k in ("reg_err_flu_m", "loc_err_flu_m"))
+    assert np.median(np.abs(reg_err[:, 1])) < 0.3
+    assert np.median(np.abs([row["reg_err_rpy_deg"][2] for row in regs])) < 2.0
+    assert np.median(np.linalg.norm(reg_err[:, :2] - loc_err[:, :2], axis=1)) < 0.15
     assert (out / "repeat.png").stat().st_size > 10_000
 
 

@@ -243,6 +243,16 @@ def run_closed_loop(cfg: ClosedLoopConfig, out: Path, progress: bool = True) -> 
                 T_true = T_gt @ (T_bl if mode == "lidar" else T_br)
                 row["loc_err_m"] = round(float(np.linalg.norm(T_est[:2, 3] - T_true[:2, 3])), 4)
                 row.update(_localization_error_parts(T_est, T_true))
+                # the registration's prior and raw result against the truth, in the target node's
+                # frame: the network's own error, apart from what the graph made of it
+                if res.registration_node >= 0:
+                    t_reg = float(np.clip(route.stamps[res.registration_node], gt_t[0], gt_t[-1]))
+                    T_w_lr = bagio.interpolate_pose(gt_t, gt_T, t_reg) @ T_bl
+                    for key, T_rel in (("prior", res.T_node_radar_prior), ("reg", res.T_node_radar_registered)):
+                        if T_rel is not None:
+                            parts = _localization_error_parts(T_w_lr @ T_rel, T_true)
+                            row[f"{key}_err_flu_m"] = parts["loc_err_flu_m"]
+                            row[f"{key}_err_rpy_deg"] = parts["loc_err_rpy_deg"]
                 loc_err.append(row["loc_err_m"])
             rows.append(row)
             if pipeline.initialized:

@@ -430,6 +430,12 @@ class FrameResult:
     message: str = ""
     moving_points: int = 0  #: Doppler outliers (moving objects, ghosts); dropped with drop_moving_points
     times_ms: dict[str, float] = field(default_factory=dict)
+    #: this frame's registration prior and raw registration (T_node_radar, target node), before
+    #: the graph: the evaluation compares them with the truth to tell the network's error from
+    #: the graph's (None on frames without a registration)
+    T_node_radar_prior: np.ndarray | None = None
+    T_node_radar_registered: np.ndarray | None = None
+    registration_node: int = -1  #: the node of the two above (``target_node`` may have switched since)
 
     def log_row(self) -> dict[str, Any]:
         row = {"stamp": round(self.stamp, 4), "frame": self.frame_index, "state": str(self.status.state),
@@ -855,7 +861,9 @@ class RepeatPipeline:
         times["control"] = (time.perf_counter() - t0) * 1e3
         return done(status, cmd, switched=switched, registration_ok=accepted, registration_score=res.score,
                     correction_m=corr_m, correction_deg=corr_deg, chi2=chi2, doppler_status=ego.status,
-                    speed_mps=ego.speed, message=graph_message or (res.message if not res.success else ""))
+                    speed_mps=ego.speed, message=graph_message or (res.message if not res.success else ""),
+                    T_node_radar_prior=prior, T_node_radar_registered=res.T_l_r if res.success else None,
+                    registration_node=n)
 
     def _on_terrain(self, T_route_s: np.ndarray) -> np.ndarray:
         """A sensor pose with the teach track's roll, pitch and height where it is (``teach_attitude``)."""
