@@ -158,6 +158,14 @@ repeat:                # Sec. III-D; read by ltr2_ros.repeat.RepeatConfig
     enabled: true               # tight in roll, pitch, height; free in x, y, yaw (RepeatPipeline._terrain_prior)
     sigma_roll_pitch_deg: 0.5
     sigma_z_m: 0.05
+  wheel_noise:                  # the wheel odometry's between factor, per radar frame (RepeatPipeline; beyond the paper)
+    mode: fixed                 # fixed: fixed_sigmas | motion: from the frame's motion (skid-steer: yaw error grows with the turn)
+    fixed_sigmas: [0.02, 0.02, 0.005, 0.01, 0.01, 0.02]  # roll pitch yaw (rad), x y z (m)
+    yaw_per_turned: 0.08        # motion: 1-sigma yaw per radian turned (the sim's Scout slips 4 % +- 2 %)
+    yaw_deg_per_m: 0.2          # motion: 1-sigma yaw per metre driven
+    translation_per_m: 0.05     # motion: 1-sigma x, y per metre driven
+    floor_deg: 0.02
+    floor_m: 0.002
   max_correction_m: 0.6         # registrations farther than this from the motion prediction are rejected
   max_correction_deg: 5.0
   drop_moving_points: false     # true: register only the Doppler inliers (measured worse: README)

@@ -183,7 +183,6 @@ def run_closed_loop(cfg: ClosedLoopConfig, out: Path, progress: bool = True) -> 
     odom_last: Any = None
     wheel_twist = (0.0, 0.0)
     odom_at_frame: Any = None  #: wheel odometry at the previous radar frame (the wheel factor)
-    wheel_cov = np.diag([0.02, 0.02, 0.005, 0.01, 0.01, 0.02]) ** 2  # per frame: roll pitch yaw x y z
     stopped_since: float | None = None
     failure = ""
     distance = 0.0
@@ -215,7 +214,7 @@ def run_closed_loop(cfg: ClosedLoopConfig, out: Path, progress: bool = True) -> 
                                    doppler=ev.doppler.astype(np.float64), power_db=ev.power_db.astype(np.float64))
                 wheel = None
                 if cfg.use_wheel_odometry and odom_at_frame is not None and odom_last is not None:
-                    wheel = (invert(odom_at_frame.T_odom_base) @ odom_last.T_odom_base, wheel_cov)
+                    wheel = (invert(odom_at_frame.T_odom_base) @ odom_last.T_odom_base, None)  # repeat.wheel_noise
                 odom_at_frame = odom_last
                 res = pipeline.process(frame, wheel=wheel)
             else:

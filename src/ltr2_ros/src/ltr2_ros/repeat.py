@@ -113,6 +113,41 @@ class TerrainPriorConfig(BaseModel):
     sigma_z_m: float = Field(0.05, gt=0.0)
 
 
+class WheelNoiseConfig(BaseModel):
+    """Wheel odometry noise per radar frame, for its between factor (beyond the paper).
+
+    ``fixed``: ``fixed_sigmas`` whatever the motion. ``motion``: from the frame's own motion,
+    as a skid-steer base errs: its heading error grows with the angle it turned (slip; the
+    simulator's Scout turns 4 % +- 2 % less than its wheels say) and slowly with the distance
+    (unequal wheels, bumps), its distance error with the distance. On a straight the fixed
+    0.005 rad a frame is ~8x the motion model's, so the registrations alone steer the heading
+    frame to frame. Used when a caller passes the wheel motion without a covariance
+    (``process(wheel=(T, None))``): the node and ``ltr2 repeat`` do; a caller that knows better
+    (an odometry message's covariance) passes its own.
+    """
+
+    model_config = ConfigDict(extra="forbid")
+
+    mode: Literal["fixed", "motion"] = "fixed"
+    #: roll pitch yaw (rad), x y z (m) per frame; roll, pitch and z are also ``motion``'s
+    fixed_sigmas: tuple[float, float, float, float, float, float] = (0.02, 0.02, 0.005, 0.01, 0.01, 0.02)
+    yaw_per_turned: float = Field(0.08, ge=0.0)  #: 1-sigma yaw error per radian turned
+    yaw_deg_per_m: float = Field(0.2, ge=0.0)  #: 1-sigma yaw error per metre driven
+    translation_per_m: float = Field(0.05, ge=0.0)  #: 1-sigma x and y error per metre driven
+    floor_deg: float = Field(0.02, gt=0.0)  #: per frame, at rest too
+    floor_m: float = Field(0.002, gt=0.0)
+
+    def covariance(self, T_prev_now: np.ndarray) -> np.ndarray:
+        """Covariance (GTSAM order: roll pitch yaw x y z) of one frame's wheel motion ``T_prev_now``."""
+        sig = np.array(self.fixed_sigmas, dtype=float)
+        if self.mode == "motion":
+            dist = float(np.linalg.norm(T_prev_now[:2, 3]))
+            turned = abs(math.atan2(T_prev_now[1, 0], T_prev_now[0, 0]))
+            sig[2] = math.radians(self.floor_deg + self.yaw_deg_per_m * dist) + self.yaw_per_turned * turned
+            sig[3] = sig[4] = self.floor_m + self.translation_per_m * dist
+        return np.diag(sig**2)
+
+
 class RepeatConfig(BaseModel):
     """``repeat`` section of config/ltr2.yaml."""
 
@@ -140,6 +175,7 @@ class RepeatConfig(BaseModel):
     #: track has them (not a planar one); the Doppler does not measure them and ramps change them
     teach_attitude: bool = True
     terrain_prior: TerrainPriorConfig = Field(default_factory=TerrainPriorConfig)
+    wheel_noise: WheelNoiseConfig = Field(default_factory=WheelNoiseConfig)
     max_correction_m: float = 0.6  #: a registration farther than this from the motion prediction is rejected
     max_correction_deg: float = 8.0
     #: register only the points the Doppler consensus calls static (its outliers are moving
@@ -701,9 +737,12 @@ class RepeatPipeline:
         ``frame`` is a radar frame; for the LiDAR-repeat baseline a LiDAR cloud in the same
         container, with ``motion = (T_s(m-1)_sm, cov)`` from wheel odometry instead of the
         Doppler (which a LiDAR does not measure). ``wheel = (T_b(m-1)_bm, cov)`` is the wheel
-        odometry's base motion since the previous frame: one more between factor.
+        odometry's base motion since the previous frame: one more between factor (``cov`` None:
+        ``wheel_noise``'s model).
         """
         t_in = time.perf_counter()
+        if wheel is not None and wheel[1] is None:
+            wheel = (wheel[0], self.cfg.wheel_noise.covariance(wheel[0]))
         times: dict[str, float] = {}
         moving = 0  # Doppler outliers in this frame (counted once the Doppler has run)
         stamp = float(frame.stamp)

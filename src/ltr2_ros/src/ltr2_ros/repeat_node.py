@@ -80,8 +80,6 @@ TF_MODES = ("base_to_route", "route_to_odom", "route_to_base", "none")
 EXTRINSICS_SOURCES = ("tf", "config", "tf_or_config")
 REGISTRATIONS = ("inprocess", "service")
 RADAR_FORMS = ("pcl", "pcl2")
-#: wheel odometry noise per radar frame: roll pitch yaw (rad), x y z (m); as ``ltr2 repeat``
-WHEEL_SIGMAS = (0.02, 0.02, 0.005, 0.01, 0.01, 0.02)
 
 
 # ----------------------------------------------------------------------------- parameters
@@ -635,7 +633,7 @@ class RepeatNode:
             return radar_from_pointcloud(msg, self._radar_cfg, topic=self.p.radar_topic)
         return radar_from_pointcloud2(msg, self._radar_cfg, topic=self.p.radar_topic)
 
-    def _wheel(self, stamp: float) -> tuple[np.ndarray, np.ndarray] | None:
+    def _wheel(self, stamp: float) -> tuple[np.ndarray, None] | None:
         if not self.p.use_wheel_odometry:
             return None
         T_now = self._odom.at(stamp)
@@ -644,7 +642,7 @@ class RepeatNode:
             return None
         from ltr2_gtsam.se3 import invert
 
-        return invert(prev) @ T_now, np.diag(np.square(WHEEL_SIGMAS))
+        return invert(prev) @ T_now, None  # the pipeline's repeat.wheel_noise model, as ltr2 repeat
 
     def _on_radar(self, msg: Any) -> None:
         import rospy
