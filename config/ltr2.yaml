@@ -163,7 +163,7 @@ repeat:                # Sec. III-D; read by ltr2_ros.repeat.RepeatConfig
     fixed_sigmas: [0.02, 0.02, 0.005, 0.01, 0.01, 0.02]  # roll pitch yaw (rad), x y z (m)
     yaw_per_turned: 0.08        # motion: 1-sigma yaw per radian turned (the sim's Scout slips 4 % +- 2 %)
     yaw_deg_per_m: 0.2          # motion: 1-sigma yaw per metre driven
-    translation_per_m: 0.05     # motion: 1-sigma x, y per metre driven
+    translation_per_m: 0.1      # motion: 1-sigma x, y per metre driven (as the fixed 0.01 m a frame at 1.2 m/s)
     floor_deg: 0.02
     floor_m: 0.002
   max_correction_m: 0.6         # registrations farther than this from the motion prediction are rejected
@@ -206,6 +206,8 @@ repeat:                # Sec. III-D; read by ltr2_ros.repeat.RepeatConfig
     robust_k: 1.0
     motion_sigma_floor_t_m: 0.005     # per frame (0.085 m at 1.2 m/s and 14 Hz)
     motion_sigma_floor_rot_deg: 0.1
+    wheel_sigma_floor_t_m: 0.005      # the wheel factor's floors (repeat.wheel_noise is its covariance)
+    wheel_sigma_floor_rot_deg: 0.1
     smoother: batch
   health:                       # ltr2_ros.health.HealthConfig
     min_score_ok: 0.35            # CMR scores of good registrations: 0.35-0.75 (kernel inlier fraction)

@@ -19,6 +19,7 @@ from ltr2_ros.repeat import (
     RepeatConfig,
     RepeatError,
     RepeatPipeline,
+    WheelNoiseConfig,
     check_route_sensors,
     prior_after_switch,
     prior_same_node,
@@ -110,6 +111,8 @@ class TruthRegistration:
         self.noise_m = noise_m
         self.rng = np.random.default_rng(seed)
         self.fail = False
+        self.yaw_bias_deg = None  #: optional callable: registration count -> yaw error (deg)
+        self.calls = 0
 
     def prepare_target(self, frame):
         return SimpleNamespace(node=int(round(frame.stamp)), ok=True)
@@ -118,6 +121,9 @@ class TruthRegistration:
         T_true = invert(self.T_route_l[target.node]) @ self.world.T_route_base @ T_BR
         if self.noise_m:
             T_true = T_true @ from_xyz_yaw(*self.rng.normal(0, self.noise_m, 2), 0.0, 0.0)
+        if self.yaw_bias_deg is not None:
+            T_true = T_true @ from_xyz_yaw(0.0, 0.0, 0.0, math.radians(self.yaw_bias_deg(self.calls)))
+        self.calls += 1
         ok = not self.fail and len(radar) >= 8
         return RegistrationResult(T_l_r=T_true if ok else prior, score=0.8 if ok else 0.0, success=ok, time_ms=1.0,
                                   method=self.name)
@@ -145,14 +151,18 @@ def _pipeline(tmp_path, cfg: RepeatConfig | None = None, noise_m: float = 0.0):
     return pipe, world, method, T_route_l
 
 
-def _drive(pipe, world, rng, steps: int, t0: float = 0.0, hook=None, wheel: bool = False, v0: float = 0.0):
+FIXED_WHEEL_COV = np.diag([0.02, 0.02, 0.005, 0.01, 0.01, 0.02]) ** 2
+
+
+def _drive(pipe, world, rng, steps: int, t0: float = 0.0, hook=None, wheel: bool = False, v0: float = 0.0,
+           wheel_cov: np.ndarray | None = FIXED_WHEEL_COV):
     """Unicycle integration of the pipeline's commands at the radar rate; ``wheel``: each frame
     also gets the base's true motion since the previous frame as its wheel odometry (carried
-    over from the previous call through ``world.last_step``)."""
+    over from the previous call through ``world.last_step``) with ``wheel_cov`` (None: the
+    pipeline's ``wheel_noise`` model)."""
     v, w = v0, 0.0
     results = []
     step_T = getattr(world, "last_step", np.eye(4))
-    wheel_cov = np.diag([0.02, 0.02, 0.005, 0.01, 0.01, 0.02]) ** 2
     for k in range(steps):
         t = t0 + k / RATE
         frame = _radar_frame(t, v, w, rng)
@@ -642,3 +652,51 @@ def test_on_a_3d_route_frames_get_the_ground_as_a_prior(tmp_path):
     assert off._terrain_prior(level @ T_BR) is None
     flat, *_ = _pipeline(tmp_path / "flat")
     assert flat._terrain_prior(np.eye(4)) is None
+
+
+# ----------------------------------------------------------------------------- wheel noise model
+
+
+def test_wheel_noise_model_sigmas_follow_the_motion():
+    """``fixed``: the same sigmas for any motion; ``motion``: yaw from the floor, the distance
+    and the angle turned, x and y from the distance; roll, pitch and z the fixed ones."""
+    fixed = WheelNoiseConfig()
+    straight, turn = from_xyz_yaw(0.1, 0.0, 0.0, 0.0), from_xyz_yaw(0.1, 0.0, 0.0, 0.05)
+    for T in (np.eye(4), straight, turn):
+        np.testing.assert_allclose(fixed.covariance(T), np.diag(np.square(fixed.fixed_sigmas)))
+    m = WheelNoiseConfig(mode="motion")
+    sig = np.sqrt(np.diag(m.covariance(straight)))
+    assert sig[2] == pytest.approx(math.radians(0.02 + 0.2 * 0.1))
+    assert sig[3] == sig[4] == pytest.approx(0.002 + 0.1 * 0.1)
+    np.testing.assert_allclose(sig[[0, 1, 5]], np.array(m.fixed_sigmas)[[0, 1, 5]])
+    assert np.sqrt(m.covariance(turn)[2, 2]) == pytest.approx(sig[2] + 0.08 * 0.05)
+    assert np.sqrt(m.covariance(np.eye(4))[2, 2]) == pytest.approx(math.radians(0.02))  # at rest: the floor
+    assert sig[2] < 0.2 * fixed.fixed_sigmas[2]  # a straight frame: far tighter than the fixed 0.005 rad
+
+
+def test_wheels_hold_the_heading_against_a_drifting_registration(tmp_path):
+    """Registrations whose heading drifts 6 deg over 100 frames (~8 m; the small network on
+    `riverbank`'s last nodes), true wheel odometry, its covariance left to the pipeline
+    (``wheel=(T, None)``). With the fixed 0.005 rad a frame (and the 0.1 deg floor it had
+    from the motion factors) the estimate follows most of the drift; with the motion model
+    and the wheel factor's own small floor, the wheels hold the heading: well under the
+    fixed model's error."""
+
+    def final_heading_error(mode: str, wheel_floor_deg: float) -> float:
+        cfg = RepeatConfig()
+        cfg.wheel_noise.mode = mode
+        cfg.graph.motion_sigma_floor_rot_deg, cfg.graph.motion_sigma_floor_t_m = 0.1, 0.005  # config/ltr2.yaml
+        cfg.graph.wheel_sigma_floor_rot_deg, cfg.graph.wheel_sigma_floor_t_m = wheel_floor_deg, 0.001
+        pipe, world, method, _ = _pipeline(tmp_path / mode, cfg)
+        rng = np.random.default_rng(21)
+        _drive(pipe, world, rng, steps=40, wheel=True, wheel_cov=None)
+        start = method.calls
+        method.yaw_bias_deg = lambda k: min(6.0, 0.06 * (k - start))
+        res = _drive(pipe, world, rng, steps=100, t0=40 / RATE, wheel=True, wheel_cov=None, v0=1.0)
+        assert all(r.registration_ok for r in res)  # a slow drift passes every gate
+        E = invert(world.T_route_base @ invert(world.last_step)) @ res[-1].T_route_base
+        return abs(math.degrees(math.atan2(E[1, 0], E[0, 0])))
+
+    fixed, motion = final_heading_error("fixed", 0.1), final_heading_error("motion", 0.01)
+    assert fixed > 4.5, fixed
+    assert motion < 0.6 * fixed, (motion, fixed)

@@ -65,6 +65,11 @@ class RepeatGraphConfig(BaseModel):
     robust_k: PositiveFloat = 1.0
     motion_sigma_floor_t_m: PositiveFloat = 0.02
     motion_sigma_floor_rot_deg: PositiveFloat = 0.5
+    #: the wheel odometry factor's own floors (it had the motion floors before): a floor of
+    #: 0.5 deg a frame is 6 deg a metre at 1.2 m/s, which left the heading to the registrations
+    #: whatever the wheel covariance said
+    wheel_sigma_floor_t_m: PositiveFloat = 0.02
+    wheel_sigma_floor_rot_deg: PositiveFloat = 0.5
     missing_motion_sigma_t_m: PositiveFloat = 1.0
     missing_motion_sigma_rot_deg: PositiveFloat = 20.0
     initial_prior_sigma_t_m: PositiveFloat = 1.0
@@ -158,6 +163,11 @@ class _FactorBuilder:
         floored = add_floors(cov, np.radians(c.motion_sigma_floor_rot_deg), c.motion_sigma_floor_t_m)
         return gaussian_from_covariance(floored)
 
+    def wheel_noise(self, cov: np.ndarray | None) -> gtsam.noiseModel.Base:
+        c = self.cfg
+        floored = add_floors(cov, np.radians(c.wheel_sigma_floor_rot_deg), c.wheel_sigma_floor_t_m)
+        return gaussian_from_covariance(floored)
+
     def registration_noise(self, cov: np.ndarray | None) -> gtsam.noiseModel.Base:
         base = gaussian_from_covariance(self.registration_cov if cov is None else cov)
         return robust(base, self.cfg.robust_kernel, self.cfg.robust_k)
@@ -179,7 +189,7 @@ class _FactorBuilder:
                 factors.append(gtsam.BetweenFactorPose3(pk, key, gtsam.Pose3(used), self.missing_noise))
             if rec.wheel is not None:
                 W, wcov = rec.wheel
-                factors.append(gtsam.BetweenFactorPose3(pk, key, gtsam.Pose3(W), self.motion_noise(wcov)))
+                factors.append(gtsam.BetweenFactorPose3(pk, key, gtsam.Pose3(W), self.wheel_noise(wcov)))
         reg_factor = None
         if rec.registration is not None:
             T_route_ln, T_ln_rm, cov = rec.registration

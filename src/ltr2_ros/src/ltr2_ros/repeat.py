@@ -133,7 +133,8 @@ class WheelNoiseConfig(BaseModel):
     fixed_sigmas: tuple[float, float, float, float, float, float] = (0.02, 0.02, 0.005, 0.01, 0.01, 0.02)
     yaw_per_turned: float = Field(0.08, ge=0.0)  #: 1-sigma yaw error per radian turned
     yaw_deg_per_m: float = Field(0.2, ge=0.0)  #: 1-sigma yaw error per metre driven
-    translation_per_m: float = Field(0.05, ge=0.0)  #: 1-sigma x and y error per metre driven
+    #: 1-sigma x and y error per metre driven: the 1 % slip the repeat does not calibrate, skids
+    translation_per_m: float = Field(0.1, ge=0.0)
     floor_deg: float = Field(0.02, gt=0.0)  #: per frame, at rest too
     floor_m: float = Field(0.002, gt=0.0)
 
