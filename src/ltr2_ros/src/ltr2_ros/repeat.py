@@ -128,7 +128,7 @@ class WheelNoiseConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    mode: Literal["fixed", "motion"] = "fixed"
+    mode: Literal["fixed", "motion"] = "motion"
     #: roll pitch yaw (rad), x y z (m) per frame; roll, pitch and z are also ``motion``'s
     fixed_sigmas: tuple[float, float, float, float, float, float] = (0.02, 0.02, 0.005, 0.01, 0.01, 0.02)
     yaw_per_turned: float = Field(0.08, ge=0.0)  #: 1-sigma yaw error per radian turned
