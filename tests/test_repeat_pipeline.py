@@ -660,7 +660,7 @@ def test_on_a_3d_route_frames_get_the_ground_as_a_prior(tmp_path):
 def test_wheel_noise_model_sigmas_follow_the_motion():
     """``fixed``: the same sigmas for any motion; ``motion``: yaw from the floor, the distance
     and the angle turned, x and y from the distance; roll, pitch and z the fixed ones."""
-    fixed = WheelNoiseConfig()
+    fixed = WheelNoiseConfig(mode="fixed")
     straight, turn = from_xyz_yaw(0.1, 0.0, 0.0, 0.0), from_xyz_yaw(0.1, 0.0, 0.0, 0.05)
     for T in (np.eye(4), straight, turn):
         np.testing.assert_allclose(fixed.covariance(T), np.diag(np.square(fixed.fixed_sigmas)))
