@@ -159,7 +159,7 @@ repeat:                # Sec. III-D; read by ltr2_ros.repeat.RepeatConfig
     sigma_roll_pitch_deg: 0.5
     sigma_z_m: 0.05
   wheel_noise:                  # the wheel odometry's between factor, per radar frame (RepeatPipeline; beyond the paper)
-    mode: motion                # motion: from the frame's motion (skid-steer: yaw error grows with the turn) | fixed: fixed_sigmas
+    mode: fixed                 # fixed: fixed_sigmas | motion: from the frame's motion (skid-steer; measured: README, Repeat)
     fixed_sigmas: [0.02, 0.02, 0.005, 0.01, 0.01, 0.02]  # roll pitch yaw (rad), x y z (m)
     yaw_per_turned: 0.08        # motion: 1-sigma yaw per radian turned (the sim's Scout slips 4 % +- 2 %)
     yaw_deg_per_m: 0.2          # motion: 1-sigma yaw per metre driven
@@ -206,8 +206,8 @@ repeat:                # Sec. III-D; read by ltr2_ros.repeat.RepeatConfig
     robust_k: 1.0
     motion_sigma_floor_t_m: 0.005     # per frame (0.085 m at 1.2 m/s and 14 Hz)
     motion_sigma_floor_rot_deg: 0.1
-    wheel_sigma_floor_t_m: 0.001      # the wheel factor's floors (repeat.wheel_noise is its covariance);
-    wheel_sigma_floor_rot_deg: 0.01   # the motion floors above (0.1 deg a frame) left the heading to the registrations
+    wheel_sigma_floor_t_m: 0.005      # the wheel factor's floors (repeat.wheel_noise is its covariance); with
+    wheel_sigma_floor_rot_deg: 0.1    # wheel_noise.mode=motion, 0.001 / 0.01 let the wheels hold the heading
     smoother: batch
   health:                       # ltr2_ros.health.HealthConfig
     min_score_ok: 0.35            # CMR scores of good registrations: 0.35-0.75 (kernel inlier fraction)

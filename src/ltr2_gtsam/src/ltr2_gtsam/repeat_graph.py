@@ -65,11 +65,12 @@ class RepeatGraphConfig(BaseModel):
     robust_k: PositiveFloat = 1.0
     motion_sigma_floor_t_m: PositiveFloat = 0.02
     motion_sigma_floor_rot_deg: PositiveFloat = 0.5
-    #: the wheel odometry factor's own floors (it had the motion floors before: at 0.1-0.5 deg a
-    #: frame, 1.2-6 deg a metre at 1.2 m/s, they left the heading to the registrations whatever
-    #: the wheel covariance said; ``riverbank`` seed 100's last 15 m drifted 8 deg with them)
-    wheel_sigma_floor_t_m: PositiveFloat = 0.001
-    wheel_sigma_floor_rot_deg: PositiveFloat = 0.01
+    #: the wheel odometry factor's own floors (as the motion floors by default, which it shared
+    #: before): at 0.1-0.5 deg a frame, 1.2-6 deg a metre at 1.2 m/s, they leave the heading to
+    #: the registrations whatever the wheel covariance says; lower them for a wheel model that
+    #: should hold it (``RepeatConfig.wheel_noise``)
+    wheel_sigma_floor_t_m: PositiveFloat = 0.02
+    wheel_sigma_floor_rot_deg: PositiveFloat = 0.5
     missing_motion_sigma_t_m: PositiveFloat = 1.0
     missing_motion_sigma_rot_deg: PositiveFloat = 20.0
     initial_prior_sigma_t_m: PositiveFloat = 1.0

@@ -124,11 +124,18 @@ class WheelNoiseConfig(BaseModel):
     frame to frame. Used when a caller passes the wheel motion without a covariance
     (``process(wheel=(T, None))``): the node and ``ltr2 repeat`` do; a caller that knows better
     (an odometry message's covariance) passes its own.
+
+    ``motion`` (with the graph's wheel floors at 0.01 deg / 0.001 m) was measured against
+    ``fixed`` on the 3-D routes: ``riverbank`` seed 100, which failed 0.3 m before its end
+    after its registrations drifted 8 deg in heading over the last 15 m, succeeds with it;
+    ``slopes`` seed 101 was lost at 6.5 m (a start that is marginal with either), and
+    ``campus-long`` (ATE 0.079 -> 0.090 m) and ``corridor`` seed 101 (localization error
+    0.22 -> 0.68 m) were worse. So ``fixed`` stays the default (README, Repeat).
     """
 
     model_config = ConfigDict(extra="forbid")
 
-    mode: Literal["fixed", "motion"] = "motion"
+    mode: Literal["fixed", "motion"] = "fixed"
     #: roll pitch yaw (rad), x y z (m) per frame; roll, pitch and z are also ``motion``'s
     fixed_sigmas: tuple[float, float, float, float, float, float] = (0.02, 0.02, 0.005, 0.01, 0.01, 0.02)
     yaw_per_turned: float = Field(0.08, ge=0.0)  #: 1-sigma yaw error per radian turned
