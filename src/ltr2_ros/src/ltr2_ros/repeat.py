@@ -128,9 +128,10 @@ class WheelNoiseConfig(BaseModel):
     ``motion`` (with the graph's wheel floors at 0.01 deg / 0.001 m) was measured against
     ``fixed`` on the 3-D routes: ``riverbank`` seed 100, which failed 0.3 m before its end
     after its registrations drifted 8 deg in heading over the last 15 m, succeeds with it;
-    ``slopes`` seed 101 was lost at 6.5 m (a start that is marginal with either), and
-    ``campus-long`` (ATE 0.079 -> 0.090 m) and ``corridor`` seed 101 (localization error
-    0.22 -> 0.68 m) were worse. So ``fixed`` stays the default (README, Repeat).
+    on seed 101 ``slopes`` was lost at 6.5 m (a start that is marginal with either), and
+    ``campus-long`` (ATE 0.079 -> 0.090 m), ``corridor`` (localization error 0.22 -> 0.68 m)
+    and ``riverbank`` (0.230 -> 0.253 m) were worse. So ``fixed`` stays the default (README,
+    Closed-loop repeat).
     """
 
     model_config = ConfigDict(extra="forbid")
