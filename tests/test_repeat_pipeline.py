@@ -151,7 +151,7 @@ def _pipeline(tmp_path, cfg: RepeatConfig | None = None, noise_m: float = 0.0):
     return pipe, world, method, T_route_l
 
 
-FIXED_WHEEL_COV = np.diag([0.02, 0.02, 0.005, 0.01, 0.01, 0.02]) ** 2
+FIXED_WHEEL_COV = WheelNoiseConfig(mode="fixed").covariance(np.eye(4))  # the config's fixed sigmas
 
 
 def _drive(pipe, world, rng, steps: int, t0: float = 0.0, hook=None, wheel: bool = False, v0: float = 0.0,

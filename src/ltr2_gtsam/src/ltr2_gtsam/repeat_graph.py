@@ -161,13 +161,13 @@ class _FactorBuilder:
 
     def motion_noise(self, cov: np.ndarray | None) -> gtsam.noiseModel.Base:
         c = self.cfg
-        floored = add_floors(cov, np.radians(c.motion_sigma_floor_rot_deg), c.motion_sigma_floor_t_m)
-        return gaussian_from_covariance(floored)
+        return gaussian_from_covariance(add_floors(cov, np.radians(c.motion_sigma_floor_rot_deg),
+                                                   c.motion_sigma_floor_t_m))
 
     def wheel_noise(self, cov: np.ndarray | None) -> gtsam.noiseModel.Base:
         c = self.cfg
-        floored = add_floors(cov, np.radians(c.wheel_sigma_floor_rot_deg), c.wheel_sigma_floor_t_m)
-        return gaussian_from_covariance(floored)
+        return gaussian_from_covariance(add_floors(cov, np.radians(c.wheel_sigma_floor_rot_deg),
+                                                   c.wheel_sigma_floor_t_m))
 
     def registration_noise(self, cov: np.ndarray | None) -> gtsam.noiseModel.Base:
         base = gaussian_from_covariance(self.registration_cov if cov is None else cov)

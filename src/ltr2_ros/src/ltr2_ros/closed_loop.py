@@ -245,8 +245,10 @@ def run_closed_loop(cfg: ClosedLoopConfig, out: Path, progress: bool = True) -> 
                 # the registration's prior and raw result against the truth, in the target node's
                 # frame: the network's own error, apart from what the graph made of it
                 if res.registration_node >= 0:
-                    t_reg = float(np.clip(route.stamps[res.registration_node], gt_t[0], gt_t[-1]))
-                    T_w_lr = bagio.interpolate_pose(gt_t, gt_T, t_reg) @ T_bl
+                    T_w_lr = T_w_ln  # the registration's node, unless the target switched after it
+                    if res.registration_node != n:
+                        t_reg = float(np.clip(route.stamps[res.registration_node], gt_t[0], gt_t[-1]))
+                        T_w_lr = bagio.interpolate_pose(gt_t, gt_T, t_reg) @ T_bl
                     for key, T_rel in (("prior", res.T_node_radar_prior), ("reg", res.T_node_radar_registered)):
                         if T_rel is not None:
                             parts = _localization_error_parts(T_w_lr @ T_rel, T_true)
