@@ -32,6 +32,8 @@ def add_repeat_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-wheel", action="store_true", help="do not fuse the wheel odometry (/odom)")
     p.add_argument("--max-wall", type=float, default=None, metavar="S",
                    help="give up after S seconds of wall-clock time (a slow baseline in lockstep can take hours)")
+    p.add_argument("--lidar-voxel", type=float, default=None, metavar="M",
+                   help="lidar-gicp: voxel (m) the repeat sweep is thinned to (default 0.3; 0: every point)")
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--set", dest="overrides", type=parse_set, action="append", default=[], metavar="repeat.KEY=VALUE",
                    help="override a repeat setting, e.g. --set tracking.speed_mps=1.0")
@@ -47,6 +49,8 @@ def cmd_repeat(args: argparse.Namespace) -> int:
     cfg = ClosedLoopConfig(route=str(args.route), scenario=args.scenario, seed=args.seed, length_m=args.length,
                            method=args.method, checkpoint=args.checkpoint, overrides=dict(args.overrides),
                            use_wheel_odometry=not args.no_wheel, max_wall_s=args.max_wall)
+    if args.lidar_voxel is not None:
+        cfg.lidar_source_voxel_m = args.lidar_voxel
     try:
         res = run_closed_loop(cfg, args.out, progress=not args.quiet)
     except (RouteError, RepeatError, ClosedLoopError) as exc:

@@ -51,6 +51,14 @@ class ClosedLoopConfig:
     method: str = "cmr"
     checkpoint: str | None = None
     max_deviation_m: float = 1.0  #: farther from the teach path: a collision (the sim has no contact physics)
+    #: the run ends (the pipeline says the route is done) farther than this from the teach path's
+    #: end: it did not reach the end, whatever the estimate believed (a lost LiDAR baseline in
+    #: smoke "finished" 9.6 m short on the tiny test route). Along-track stop errors of the
+    #: successful runs so far reach 1.0 m.
+    max_end_distance_m: float = 1.5
+    #: LiDAR baseline: voxel size (m) the repeat sweep is thinned to before GICP, like the node
+    #: clouds (registration.voxel_m); 0 registers all ~55 k points (0.3-5 s a frame on one core)
+    lidar_source_voxel_m: float = 0.3
     max_stop_s: float = 15.0  #: stopped (lost, stale) longer than this: failure
     timeout_factor: float = 3.0  #: give up after this multiple of the route's length / speed
     #: give up after this much wall-clock time (None: no limit). Lockstep makes the simulated
@@ -107,6 +115,18 @@ def _lidar_frame_from_scan(scan: Any, v: float, w: float, T_base_lidar: np.ndarr
         T = frame_motion(-v_l, 1.0 / abs(dt), angular_velocity=-w_l) if dt < 0 else np.eye(4)
         out[sel] = pts[sel] @ T[:3, :3].T + T[:3, 3]
     return LidarFrame(stamp=float(scan.stamp), points=out, intensity=scan.intensity.reshape(-1)[ok].astype(float))
+
+
+def _voxel_thin(frame: LidarFrame, voxel_m: float) -> LidarFrame:
+    """One point (the centroid) per ``voxel_m`` voxel, by open3d's voxel grid. The intensity is
+    dropped (zeros): the LiDAR baseline's GICP uses the geometry only."""
+    if voxel_m <= 0 or len(frame.points) == 0:
+        return frame
+    import open3d as o3d
+
+    thin = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(frame.points)).voxel_down_sample(voxel_m)
+    pts = np.asarray(thin.points)
+    return LidarFrame(stamp=frame.stamp, points=pts, intensity=np.zeros(len(pts)), frame_id=frame.frame_id)
 
 
 def _radar_node_frames(route: Any, source_bag: Path, T_lr: np.ndarray) -> dict[int, LidarFrame]:
@@ -200,7 +220,7 @@ def run_closed_loop(cfg: ClosedLoopConfig, out: Path, progress: bool = True) -> 
                 wheel_twist = (float(ev.linear[0]), float(ev.angular[2]))
                 continue
             if mode == "lidar" and isinstance(ev, LidarScan):
-                frame_l = _lidar_frame_from_scan(ev, *wheel_twist, T_bl)
+                frame_l = _voxel_thin(_lidar_frame_from_scan(ev, *wheel_twist, T_bl), cfg.lidar_source_voxel_m)
                 frame = RadarFrame(stamp=frame_l.stamp, points=frame_l.points, doppler=np.zeros(len(frame_l)),
                                    power_db=np.zeros(len(frame_l)), frame_id="rslidar")
                 motion = None
@@ -283,11 +303,13 @@ def run_closed_loop(cfg: ClosedLoopConfig, out: Path, progress: bool = True) -> 
     bar.close()
     pipeline.close()
     wall = time.perf_counter() - t_wall
+    end_gap = float(np.linalg.norm(sim.T_world_base[:2, 3] - teach_xy[-1]))
     if not failure and not pipeline.finished:
         failure = f"timeout after {sim.time:.0f} s"
+    if not failure and end_gap > cfg.max_end_distance_m:
+        failure = f"stopped {end_gap:.2f} m from the route's end (the estimate believed it had arrived)"
     lat = np.asarray(pipeline.latencies_ms)
     reg_ms = np.asarray([r["times_ms"].get("registration", np.nan) for r in rows], float)
-    end_gap = float(np.linalg.norm(sim.T_world_base[:2, 3] - teach_xy[-1]))
     result = {
         "benchmark": "closed_loop_repeat",
         "scenario": scenario, "seed": int(seed), "length_m": length, "method": cfg.method, "mode": mode,

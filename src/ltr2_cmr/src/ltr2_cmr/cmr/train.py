@@ -99,6 +99,9 @@ class TrainConfig(BaseModel):
     device: str = "auto"  #: auto | cpu | cuda | cuda:N
     find_unused_parameters: bool = True  #: DDP
     ddp_timeout_s: float = Field(7200.0, gt=0.0)  #: rank 0 builds the data cache meanwhile
+    #: start from this checkpoint's weights (and loss scales) instead of a random init: a variant
+    #: of a trained network (another model config is allowed where every tensor's shape matches)
+    init_from: str | None = None
 
 
 # ----------------------------------------------------------------------------- model backend
@@ -462,6 +465,17 @@ def _train(cfg: TrainConfig, name: str, model_cfg: Any, m_dict: dict[str, Any], 
     torch.manual_seed(cfg.seed)
     model = backend.build_model(model_cfg)
     loss_fn = backend.build_loss(model_cfg, cfg.loss.model_dump())
+    if cfg.init_from and ck is None:
+        init = load_checkpoint(cfg.init_from)
+        try:
+            model.load_state_dict(init["model"])
+            if "loss" in init:
+                loss_fn.load_state_dict(init["loss"])
+        except RuntimeError as exc:
+            raise TrainError(f"train.init_from {cfg.init_from}: its weights do not fit this model config "
+                             f"({str(exc).splitlines()[0]})") from None
+        log(f"initialised from {cfg.init_from} (config '{init.get('config', {}).get('name', '?')}', "
+            f"epoch {init.get('epoch', '?')})")
     net = _Net(model, loss_fn).to(dev)
     ddp = net
     if dist.world > 1:
