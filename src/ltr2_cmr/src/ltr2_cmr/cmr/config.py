@@ -75,7 +75,8 @@ class CMRModelConfig(BaseModel):
             raise ValueError("stage channels used as assoc_dim must be divisible by assoc_heads")
         if self.k_neighbours > self.search_window[0] * self.search_window[1]:
             raise ValueError("k_neighbours exceeds the search window's pixel count")
-        if self.finest_full_resolution and self.k_neighbours > self.finest_search_window[0] * self.finest_search_window[1]:
+        fh, fw = self.finest_search_window
+        if self.finest_full_resolution and self.k_neighbours > fh * fw:
             raise ValueError("k_neighbours exceeds finest_search_window's pixel count")
         if self.shift >= self.window and self.shift > 0:
             raise ValueError("shift must be smaller than window")
