@@ -242,6 +242,25 @@ def test_checkpoint_round_trips_with_weights_only_and_refuses_another_config(sho
         train(other_cfg, [bags], out, resume=True, cache_dir=cache_dir, progress=False)
 
 
+def test_init_from_starts_from_a_checkpoints_weights_and_refuses_other_shapes(short_run, bags, cache_dir,
+                                                                               tiny_config, tmp_path):
+    """``train.init_from``: a new run (fresh optimiser and schedule) starts from a trained
+    network's weights and loss scales; weights of another shape are refused in one line."""
+    out, _ = short_run
+    init = load_checkpoint(out / "best.pt")
+    res = train(tiny_config, [bags], tmp_path / "ft", cache_dir=cache_dir, progress=False,
+                overrides={"train.init_from": str(out / "best.pt"), "train.lr": 1e-12, "train.lr_min": 1e-13})
+    assert "initialised from" in (tmp_path / "ft" / "train.log").read_text()
+    for k, v in res["model"].state_dict().items():  # lr 1e-12: one epoch leaves the init in place
+        assert torch.allclose(v, init["model"][k], atol=1e-6), k
+    assert float(res["loss"].s_q.detach()) == pytest.approx(float(init["loss"]["s_q"]), abs=1e-6)
+    other_cfg = _write_config(tmp_path / "other.yaml", {**MODEL, "channels": [8, 16]})
+    with pytest.raises(TrainError, match="do not fit this model config") as exc:
+        train(other_cfg, [bags], tmp_path / "bad", cache_dir=cache_dir, progress=False,
+              overrides={"train.init_from": str(out / "best.pt")})
+    assert "\n" not in str(exc.value)
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

@@ -308,6 +308,7 @@ def test_repeat_closed_loop_on_the_tiny_route_reaches_the_end(fixed_route, tmp_p
     assert r["latency_ms_median"] > 0 and r["latency_ms_p95"] >= r["latency_ms_median"]
     rows = [json.loads(line) for line in (out / "frames.jsonl").read_text().splitlines()]
     assert len(rows) == r["frames"] and rows[-1]["cmd"] == [0.0, 0.0]  # stopped at the route's end
+    assert r["end_distance_m"] < 1.5  # ClosedLoopConfig.max_end_distance_m: the robot, not only its estimate
     # the raw registration and its prior against the truth (the network's own error, before
     # the graph): logged on the registered frames; sideways and in heading it is decimetre-
     # and degree-level here (along the track this small route's nodes leave it ~0.6 m behind,
@@ -319,6 +320,49 @@ def test_repeat_closed_loop_on_the_tiny_route_reaches_the_end(fixed_route, tmp_p
     assert np.median(np.abs([row["reg_err_rpy_deg"][2] for row in regs])) < 2.0
     assert np.median(np.linalg.norm(reg_err[:, :2] - loc_err[:, :2], axis=1)) < 0.15
     assert (out / "repeat.png").stat().st_size > 10_000
+
+
+@pytest.fixture(scope="module")
+def clear_route(tmp_path_factory) -> Path:
+    """A 10 m route in clear air (campus-long, seed 7), fixed selection, ground-truth odometry."""
+    from ltr2_sim.record import record
+
+    d = tmp_path_factory.mktemp("clear")
+    assert record("campus-long", 7, d / "teach.bag", "teach", LENGTH_M, progress=False).reached_end
+    proc = run("teach", "--bag", str(d / "teach.bag"), "--out", str(d / "route.db"), "--selection", FIXED,
+               "--odometry", GT_ODOM, "--quiet")
+    assert proc.returncode == 0, proc.stderr
+    return d / "route.db"
+
+
+def test_lidar_baseline_reaches_the_end_in_clear_air_and_is_lost_in_smoke(clear_route, fixed_route, tmp_path):
+    """``--method lidar-gicp`` (LiDAR-teach LiDAR-repeat, the paper's LiDAR baseline): in clear
+    air it tracks the route to its end; inside the smoke cloud (the smoke route lies wholly in
+    it, 20 m x 20 m) the early returns defeat it, the robot stays stopped and the run fails,
+    where the radar-only CMR reaches the end of the same route (the test above)."""
+    from ltr2_ros.closed_loop import ClosedLoopConfig, run_closed_loop
+
+    clear = run_closed_loop(ClosedLoopConfig(route=str(clear_route), method="lidar-gicp"), tmp_path / "clear",
+                            progress=False)
+    assert clear["mode"] == "lidar" and clear["success"], clear["failure"]
+    assert clear["end_distance_m"] < 1.0 and clear["localization_error_m"] < 0.3
+    assert clear["registration_accept_rate"] > 0.9
+    smoke = run_closed_loop(ClosedLoopConfig(route=str(fixed_route[0]), method="lidar-gicp", max_stop_s=3.0),
+                            tmp_path / "smoke", progress=False)
+    assert not smoke["success"] and smoke["failure"].startswith("stopped for 3 s ("), smoke["failure"]
+    assert smoke["max_run_distance_m"] < 0.2 * smoke["route_length_m"]
+    assert smoke["registration_accept_rate"] < 0.2
+
+
+def test_repeat_closed_loop_fails_a_run_that_stops_short_of_the_end(fixed_route, tmp_path):
+    """Success needs the robot (ground truth) near the route's end, not only the estimate's
+    belief that it arrived: with no tolerance at all the same good run fails, and says why."""
+    from ltr2_ros.closed_loop import ClosedLoopConfig, run_closed_loop
+
+    r = run_closed_loop(ClosedLoopConfig(route=str(fixed_route[0]), max_end_distance_m=0.0), tmp_path / "end",
+                        progress=False)
+    assert not r["success"] and r["failure"].startswith(f"stopped {r['end_distance_m']:.2f} m from the route's end")
+    assert r["max_run_distance_m"] >= 0.9 * r["route_length_m"]  # it drove the route: only the end check failed
 
 
 def test_bench_nodes_with_closed_loop_rows(tiny_bag, tmp_path):

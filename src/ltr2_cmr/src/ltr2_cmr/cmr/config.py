@@ -50,11 +50,6 @@ class CMRModelConfig(BaseModel):
     patch_grid: tuple[int, int] = (2, 4)  #: (rows, cols) pixels of a refinement patch at its stage
     cross_patch_heads: int = Field(2, ge=1)
     detach_between_levels: bool = False  #: stop gradients through the pose used to warp the next level
-    #: beyond the paper: the finest pose level registers to the full-resolution LiDAR pixels (their
-    #: own xyz, its stage's features upsampled) instead of its stage's pooled pixels, whose masked
-    #: mean xyz over a 2 x 4 footprint is too coarse a target for centimetres
-    finest_full_resolution: bool = False
-    finest_search_window: tuple[int, int] = (3, 11)  #: (rows, cols) full-resolution window of that level
 
     @model_validator(mode="after")
     def _check(self) -> CMRModelConfig:
@@ -75,9 +70,6 @@ class CMRModelConfig(BaseModel):
             raise ValueError("stage channels used as assoc_dim must be divisible by assoc_heads")
         if self.k_neighbours > self.search_window[0] * self.search_window[1]:
             raise ValueError("k_neighbours exceeds the search window's pixel count")
-        fh, fw = self.finest_search_window
-        if self.finest_full_resolution and self.k_neighbours > fh * fw:
-            raise ValueError("k_neighbours exceeds finest_search_window's pixel count")
         if self.shift >= self.window and self.shift > 0:
             raise ValueError("shift must be smaller than window")
         return self

@@ -475,8 +475,6 @@ class LidarFeatures:
     valid: list[torch.Tensor]
     row_elevation: torch.Tensor
     image_size: tuple[int, int] = field(default=(0, 0))
-    full_xyz: torch.Tensor | None = None  #: (B, H, W, 3) own xyz per pixel (``finest_full_resolution``)
-    full_valid: torch.Tensor | None = None  #: (B, H, W) bool
 
     @property
     def batch_size(self) -> int:
@@ -562,13 +560,10 @@ class AssociationLevel(nn.Module):
     pixels) plus cross-patch attention (``cross_patch``, levels 1..), and the pose head."""
 
     def __init__(self, cfg: CMRModelConfig, level: int, lidar_dim: int, radar_dim: int, two_way: bool,
-                 cross_patch: bool, search_window: tuple[int, int] | None = None,
-                 patch_grid: tuple[int, int] | None = None):
+                 cross_patch: bool):
         super().__init__()
         d = cfg.level_dims()[level]
         self.cfg, self.d, self.heads = cfg, d, cfg.assoc_heads
-        self.search_window = tuple(search_window or cfg.search_window)
-        self.patch_grid = tuple(patch_grid or cfg.patch_grid)
         self.k, self.kr = cfg.k_neighbours, cfg.radar_neighbours
         self.two_way, self.cross_patch = two_way, cross_patch
         self.lidar_in = nn.Sequential(nn.Linear(lidar_dim, d), nn.LayerNorm(d))
@@ -616,7 +611,7 @@ class AssociationLevel(nn.Module):
         cfg = self.cfg
         B, M, _ = pts.shape
         Hs, Ws = grid
-        sh, sw = self.search_window
+        sh, sw = cfg.search_window
         dr = torch.arange(sh, device=pts.device) - sh // 2
         dc = torch.arange(sw, device=pts.device) - sw // 2
         rows = pix[..., 0, None, None] + dr[:, None]  # (B, M, sh, 1)
@@ -697,7 +692,7 @@ class AssociationLevel(nn.Module):
         """Patch tokens (mean of their points' embeddings), self-attention across patches,
         and each point gets its patch's output back. emb (B, M, d) -> (B, M, d)."""
         B, M, d = emb.shape
-        gh, gw = self.patch_grid
+        gh, gw = self.cfg.patch_grid
         nph, npw = _ceil_div(grid[0], gh), _ceil_div(grid[1], gw)
         pid = (pix[..., 0] // gh).clamp(0, nph - 1) * npw + (pix[..., 1] // gw).clamp(0, npw - 1)  # (B, M)
         okf = ok.to(emb.dtype)[..., None]
@@ -739,26 +734,16 @@ class CMRNet(nn.Module):
             self.lidar_int = SwinEncoder(1, cfg)
             self.radar_int = SwinEncoder(1, cfg)
         mult = 2 if cfg.use_intensity else 1
-        ph, pw = cfg.patch_size
-        self.stage_factor = [(ph * 2 ** s, pw * 2 ** s) for s in range(len(cfg.channels))]
         self.levels = nn.ModuleList()
         for lvl in range(cfg.n_scales):
-            s = cfg.level_stage(lvl)
-            c = cfg.channels[s]
-            window = grid = None
-            if self._full_resolution(lvl):  # same patch footprint, in full-resolution pixels
-                fh, fw = self.stage_factor[s]
-                window, grid = cfg.finest_search_window, (cfg.patch_grid[0] * fh, cfg.patch_grid[1] * fw)
+            c = cfg.channels[cfg.level_stage(lvl)]
             self.levels.append(AssociationLevel(cfg, lvl, lidar_dim=mult * c + 3,
                                                 radar_dim=mult * c + (1 if cfg.use_intensity else 0),
-                                                two_way=lvl == 0, cross_patch=lvl > 0,
-                                                search_window=window, patch_grid=grid))
+                                                two_way=lvl == 0, cross_patch=lvl > 0))
+        ph, pw = cfg.patch_size
+        self.stage_factor = [(ph * 2 ** s, pw * 2 ** s) for s in range(len(cfg.channels))]
 
     # -- helpers --------------------------------------------------------------------------
-
-    def _full_resolution(self, level: int) -> bool:
-        """Whether pose ``level`` registers to the full-resolution LiDAR pixels."""
-        return self.cfg.finest_full_resolution and level == self.cfg.n_scales - 1 and level > 0
 
     def _check(self, batch: dict[str, torch.Tensor], key: str) -> None:
         H, W = batch[key].shape[-2:]
@@ -831,13 +816,8 @@ class CMRNet(nn.Module):
             i_feats, _ = self.lidar_int(batch["lidar_intensity"].float(), mask)
         shapes = [tuple(v.shape[1:3]) for v in masks]
         xyz = self._masked_xyz_pyramid(geo, mask, shapes)
-        full_xyz = full_valid = None
-        if self.cfg.finest_full_resolution:
-            full_valid = mask[:, 0] & torch.isfinite(geo).all(1)
-            full_xyz = torch.where(full_valid[:, None], geo, torch.zeros_like(geo)).permute(0, 2, 3, 1)
         return LidarFeatures(geometry=g_feats, intensity=i_feats, xyz=xyz, valid=masks,
-                             row_elevation=self._row_elevation(geo, mask), image_size=tuple(geo.shape[-2:]),
-                             full_xyz=full_xyz, full_valid=full_valid)
+                             row_elevation=self._row_elevation(geo, mask), image_size=tuple(geo.shape[-2:]))
 
     def forward(self, batch: dict[str, torch.Tensor]) -> CMROutput:
         return self.forward_radar(self.encode_lidar(batch), batch)
@@ -888,28 +868,17 @@ class CMRNet(nn.Module):
             rfeat = r_stages[s].lookup(rp)
             if ri_stages is not None:  # + the point's own pseudo intensity
                 rfeat = torch.cat([rfeat, ri_stages[s].lookup(rp), pvals], -1)
-            # LiDAR pixel channel [xyz / scale, f_geo (, f_int)] at this stage, or at full
-            # resolution (own xyz, the stage's features repeated over their footprint)
-            feats = [lidar.geometry[s]] + ([lidar.intensity[s]] if lidar.intensity is not None else [])
-            full = self._full_resolution(lvl)
-            if full:
-                if lidar.full_xyz is None:
-                    raise ValueError("LiDAR features without full-resolution xyz: encode_lidar of another config")
-                Hs, Ws = lidar.full_valid.shape[1:3]
-                fh, fw = self.stage_factor[s]
-                feats = [f.repeat_interleave(fh, 1).repeat_interleave(fw, 2)[:, :Hs, :Ws] for f in feats]
-                lxyz_img, lval_img = lidar.full_xyz, lidar.full_valid
-            else:
-                lxyz_img, lval_img = lidar.xyz[s], lidar.valid[s]
-            lflat = torch.cat([lxyz_img / cfg.xyz_scale] + feats, -1).reshape(B, Hs * Ws, -1)
-            lxyz = lxyz_img.reshape(B, Hs * Ws, 3)
-            lval = lval_img.reshape(B, Hs * Ws)
+            # LiDAR pixel channel [xyz / scale, f_geo (, f_int)] at this stage
+            parts = [lidar.xyz[s] / cfg.xyz_scale, lidar.geometry[s]]
+            if lidar.intensity is not None:
+                parts.append(lidar.intensity[s])
+            lflat = torch.cat(parts, -1).reshape(B, Hs * Ws, -1)
+            lxyz = lidar.xyz[s].reshape(B, Hs * Ws, 3)
+            lval = lidar.valid[s].reshape(B, Hs * Ws)
             if lvl > 0:
                 qw, tw = (q.detach(), t.detach()) if cfg.detach_between_levels else (q, t)
                 pts = transform_points(qw, tw, pts0)
-            pix = self._project(pts, row_elev)
-            if not full:
-                pix = self._stage_pix(pix, s)
+            pix = self._stage_pix(self._project(pts, row_elev), s)
             dq, dt, info = level(pts, rfeat, rvalid, pix, lflat, lxyz, lval, (Hs, Ws), radar_nbr)
             q, t = compose_pose(dq, dt, q, t)
             q = quat_normalize(q)
