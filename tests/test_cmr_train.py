@@ -161,6 +161,28 @@ def test_priors_are_fresh_per_epoch_for_training_and_fixed_for_validation(cache)
     assert errs[:, 1].max() <= 12.0 + 1e-6 and errs[:, 0].mean() > 0.1 and errs[:, 1].mean() > 1.0
 
 
+def test_tracking_fraction_draws_tracking_sized_training_priors_only(cache):
+    """``augment.tracking_fraction``: that share of the training priors has the tracking sigmas
+    (the closed loop's regime); validation priors keep the nominal ones."""
+    aug = AugmentConfig(sigma_t_m=0.25, sigma_yaw_deg=5.0, tracking_fraction=0.5, tracking_sigma_t_m=0.02,
+                        tracking_sigma_yaw_deg=0.2)
+    tr = CMRDataset([cache], aug, train=True, seed=3)
+    errs = []
+    for e in range(60):
+        tr.set_epoch(e)
+        s = tr[e % len(tr)]
+        errs.append(relative_pose_error(s["T_true"].double().numpy(), s["T_prior"].double().numpy()))
+    t_err = np.asarray(errs)[:, 0]
+    small = t_err < 0.1  # 0.02 m per axis: well under 0.1 m; 0.25 m per axis: rarely
+    assert 0.3 < small.mean() < 0.7 and np.median(t_err[~small]) > 0.2
+    va = CMRDataset([cache], aug, train=False, seed=3)
+    v_err = [relative_pose_error(va[i]["T_true"].double().numpy(), va[i]["T_prior"].double().numpy())[0]
+             for i in range(len(va))]
+    plain = CMRDataset([cache], aug.model_copy(update={"tracking_fraction": 0.0}), train=False, seed=3)
+    assert all(torch.equal(va[i]["T_prior"], plain[i]["T_prior"]) for i in range(len(va)))
+    assert np.mean(v_err) > 0.15
+
+
 def test_single_bag_pairs_by_time_with_odometry(bags, cache_dir):
     cfg = DataConfig(**{**DATA, "max_pairs_per_source": 6, "radar_per_lidar": 2})
     c = build_cache(Source("single", (bags / "tiny_repeat.bag",)), cfg, cache_dir)

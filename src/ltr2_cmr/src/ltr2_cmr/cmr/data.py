@@ -95,6 +95,13 @@ class AugmentConfig(_Model):
     max_yaw_deg: float = Field(15.0, gt=0.0)  #: yaw draws beyond are redrawn
     max_t_m: float = Field(1.0, gt=0.0)  #: horizontal draws beyond are redrawn
     sigma_roll_pitch_deg: float = Field(1.0, ge=0.0)
+    #: training only: this fraction of the priors is drawn with the tracking-sized sigmas below
+    #: instead. In closed loop the prior is the graph's prediction (~0.1 m, ~1 deg); trained on
+    #: the sigmas above alone, the small network's refinement levels turned a 0.1 m prior into a
+    #: 0.19 m estimate (they had only learnt large corrections). Validation keeps the sigmas above.
+    tracking_fraction: float = Field(0.0, ge=0.0, le=1.0)
+    tracking_sigma_t_m: float = Field(0.07, ge=0.0)
+    tracking_sigma_yaw_deg: float = Field(1.0, ge=0.0)
 
 
 class DataConfig(_Model):
@@ -530,16 +537,20 @@ def build_cache(source: Source, cfg: DataConfig, cache_dir: str | os.PathLike[st
 # ----------------------------------------------------------------------------- samples
 
 
-def draw_prior(T_true: np.ndarray, rng: np.random.Generator, aug: AugmentConfig) -> np.ndarray:
+def draw_prior(T_true: np.ndarray, rng: np.random.Generator, aug: AugmentConfig, train: bool = False) -> np.ndarray:
     """``T_true`` perturbed in the radar's own frame: x, y and yaw by
     ``ltr2_ros.openloop.perturb_prior`` (redrawn beyond ``max_t_m`` / ``max_yaw_deg``), then
-    small z, roll and pitch."""
+    small z, roll and pitch. ``train``: ``aug.tracking_fraction`` of the draws use the
+    tracking-sized sigmas."""
     from ltr2_gtsam.metrics import relative_pose_error
     from ltr2_gtsam.se3 import from_xyz_rpy
     from ltr2_ros.openloop import perturb_prior
 
+    sigma_t, sigma_yaw = aug.sigma_t_m, aug.sigma_yaw_deg
+    if train and aug.tracking_fraction > 0 and rng.random() < aug.tracking_fraction:
+        sigma_t, sigma_yaw = aug.tracking_sigma_t_m, aug.tracking_sigma_yaw_deg
     for _ in range(20):
-        P = perturb_prior(T_true, rng, aug.sigma_t_m, aug.sigma_yaw_deg, 0.0)
+        P = perturb_prior(T_true, rng, sigma_t, sigma_yaw, 0.0)
         t_err, yaw_err = relative_pose_error(T_true, P)
         if t_err <= aug.max_t_m and yaw_err <= aug.max_yaw_deg:
             break
@@ -683,7 +694,7 @@ class CMRDataset(torch.utils.data.Dataset):
         it = self.items[index]
         cache = self.caches[it.source]
         li, ri, T_true = cache.pair(it.pair)
-        T_prior = draw_prior(T_true, self.prior_rng(index), self.augment)
+        T_prior = draw_prior(T_true, self.prior_rng(index), self.augment, train=self.train)
         lg, lint, lmask = cache.lidar_images(li)
         pts, vals, dop = cache.radar_points(ri)
         pts_l = pts @ T_prior[:3, :3].T + T_prior[:3, 3]
