@@ -240,6 +240,30 @@ def test_forward_equals_cached_lidar(head):
     assert torch.allclose(out3.T[0], out4.T[0], atol=1e-5) and torch.allclose(out3.T[1], out4.T[0], atol=1e-5)
 
 
+def test_full_resolution_levels_share_the_pooled_models_weights_and_cache():
+    """``full_resolution_levels``: the refinements register to the LiDAR's own pixels. The
+    parameters are those of the pooled model (so a trained one fine-tunes into it), the
+    cached-LiDAR path equals the direct one, the pose differs, and gradients stay finite."""
+    torch.manual_seed(0)
+    pooled = build_model(tiny_cfg()).eval()
+    full = build_model(tiny_cfg(full_resolution_levels=[1, 2], full_resolution_search_window=(3, 5))).eval()
+    full.load_state_dict(pooled.state_dict())  # strict: the same tensors and shapes
+    batch = synthetic_batch()
+    with torch.no_grad():
+        out = full(batch)
+        cached = full.forward_radar(full.encode_lidar(batch), batch)
+        out_pooled = pooled(batch)
+    assert torch.allclose(out.T, cached.T) and torch.isfinite(out.T).all()
+    assert torch.allclose(out.poses[0][1], out_pooled.poses[0][1])  # the association level is shared
+    assert not torch.allclose(out.T, out_pooled.T)  # the refinements saw other pixels
+    full.train()
+    loss = CMRLoss()(full(batch), batch["T_delta"])[0]
+    loss.backward()
+    assert all(torch.isfinite(p.grad).all() for p in full.parameters() if p.grad is not None)
+    with pytest.raises(ValueError, match="refinement levels"):
+        tiny_cfg(full_resolution_levels=[0])
+
+
 def test_lidar_features_do_not_depend_on_prior():
     model = build_model(tiny_cfg()).eval()
     batch = synthetic_batch()

@@ -50,6 +50,14 @@ class CMRModelConfig(BaseModel):
     patch_grid: tuple[int, int] = (2, 4)  #: (rows, cols) pixels of a refinement patch at its stage
     cross_patch_heads: int = Field(2, ge=1)
     detach_between_levels: bool = False  #: stop gradients through the pose used to warp the next level
+    #: beyond the paper: these refinement levels (1 .. n_scales - 1) register to the full-
+    #: resolution LiDAR pixels (their own xyz; the level's stage features repeated over their
+    #: footprint) instead of their stage's pooled pixels. A pooled pixel's xyz is the mean over
+    #: its footprint (8 x 16 pixels at the small size's level 1), ground and walls at several
+    #: ranges averaged into one point; from an exact prior those levels moved the small
+    #: network's estimate 0.12 -> 0.18 m off (benchmarks/cmr_levels.py).
+    full_resolution_levels: list[int] = Field(default_factory=list)
+    full_resolution_search_window: tuple[int, int] = (5, 15)  #: (rows, cols) full-resolution pixels
 
     @model_validator(mode="after")
     def _check(self) -> CMRModelConfig:
@@ -70,6 +78,11 @@ class CMRModelConfig(BaseModel):
             raise ValueError("stage channels used as assoc_dim must be divisible by assoc_heads")
         if self.k_neighbours > self.search_window[0] * self.search_window[1]:
             raise ValueError("k_neighbours exceeds the search window's pixel count")
+        if any(not 0 < lvl < self.n_scales for lvl in self.full_resolution_levels):
+            raise ValueError("full_resolution_levels are refinement levels: 1 .. n_scales - 1")
+        fh, fw = self.full_resolution_search_window
+        if self.full_resolution_levels and self.k_neighbours > fh * fw:
+            raise ValueError("k_neighbours exceeds full_resolution_search_window's pixel count")
         if self.shift >= self.window and self.shift > 0:
             raise ValueError("shift must be smaller than window")
         return self

@@ -475,6 +475,8 @@ class LidarFeatures:
     valid: list[torch.Tensor]
     row_elevation: torch.Tensor
     image_size: tuple[int, int] = field(default=(0, 0))
+    full_xyz: torch.Tensor | None = None  #: (B, H, W, 3) own xyz per pixel (``full_resolution_levels``)
+    full_valid: torch.Tensor | None = None  #: (B, H, W) bool
 
     @property
     def batch_size(self) -> int:
@@ -560,10 +562,13 @@ class AssociationLevel(nn.Module):
     pixels) plus cross-patch attention (``cross_patch``, levels 1..), and the pose head."""
 
     def __init__(self, cfg: CMRModelConfig, level: int, lidar_dim: int, radar_dim: int, two_way: bool,
-                 cross_patch: bool):
+                 cross_patch: bool, search_window: tuple[int, int] | None = None,
+                 patch_grid: tuple[int, int] | None = None):
         super().__init__()
         d = cfg.level_dims()[level]
         self.cfg, self.d, self.heads = cfg, d, cfg.assoc_heads
+        self.search_window = tuple(search_window or cfg.search_window)
+        self.patch_grid = tuple(patch_grid or cfg.patch_grid)
         self.k, self.kr = cfg.k_neighbours, cfg.radar_neighbours
         self.two_way, self.cross_patch = two_way, cross_patch
         self.lidar_in = nn.Sequential(nn.Linear(lidar_dim, d), nn.LayerNorm(d))
@@ -599,19 +604,21 @@ class AssociationLevel(nn.Module):
 
     def forward(self, pts: torch.Tensor, rfeat: torch.Tensor, rvalid: torch.Tensor, pix: torch.Tensor,
                 lidar_flat: torch.Tensor, lidar_xyz: torch.Tensor, lidar_valid: torch.Tensor,
-                grid: tuple[int, int], radar_nbr: torch.Tensor
+                grid: tuple[int, int], radar_nbr: torch.Tensor, stage_index: torch.Tensor | None = None
                 ) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
         """One level on radar points ``pts`` (B, M, 3) warped by the current pose.
 
         rfeat (B, M, Cr) radar point features; rvalid (B, M); pix (B, M, 2) long (row, col)
         of ``pts`` at this stage; lidar_flat (B, Hs*Ws, Cl), lidar_xyz (B, Hs*Ws, 3),
         lidar_valid (B, Hs*Ws); grid (Hs, Ws); radar_nbr (B, M, kr) radar kNN indices.
+        A full-resolution level passes its stage's features as lidar_flat (B, Hs'*Ws', C),
+        without xyz, and ``stage_index`` (H*W,) long: the stage pixel under each pixel.
         Returns the residual (dq (B,4), dt (B,3)) and diagnostics.
         """
         cfg = self.cfg
         B, M, _ = pts.shape
         Hs, Ws = grid
-        sh, sw = cfg.search_window
+        sh, sw = self.search_window
         dr = torch.arange(sh, device=pts.device) - sh // 2
         dc = torch.arange(sw, device=pts.device) - sw // 2
         rows = pix[..., 0, None, None] + dr[:, None]  # (B, M, sh, 1)
@@ -626,7 +633,11 @@ class AssociationLevel(nn.Module):
         nbr_ok = torch.isfinite(dist_k) & rvalid[..., None]
         nbr = torch.gather(cand, 2, sel)
         l_xyz = _gather_rows(lidar_xyz, nbr)  # (B, M, k, 3)
-        l_tok = _gather_rows(self.lidar_in(lidar_flat), nbr)  # (B, M, k, d), projected before the gather
+        if stage_index is None:
+            l_tok = _gather_rows(self.lidar_in(lidar_flat), nbr)  # (B, M, k, d), projected before the gather
+        else:  # full resolution: H*W >> M*k pixels, so gather first (the same rows, fewer of them)
+            feats = _gather_rows(lidar_flat, stage_index[nbr])
+            l_tok = self.lidar_in(torch.cat([l_xyz / cfg.xyz_scale, feats], -1))
         r_tok = self.radar_in(torch.cat([rfeat, pts / cfg.xyz_scale], -1))  # (B, M, d)
         off = l_xyz - pts[:, :, None]
         off4 = torch.cat([off, off.norm(dim=-1, keepdim=True)], -1)
@@ -692,7 +703,7 @@ class AssociationLevel(nn.Module):
         """Patch tokens (mean of their points' embeddings), self-attention across patches,
         and each point gets its patch's output back. emb (B, M, d) -> (B, M, d)."""
         B, M, d = emb.shape
-        gh, gw = self.cfg.patch_grid
+        gh, gw = self.patch_grid
         nph, npw = _ceil_div(grid[0], gh), _ceil_div(grid[1], gw)
         pid = (pix[..., 0] // gh).clamp(0, nph - 1) * npw + (pix[..., 1] // gw).clamp(0, npw - 1)  # (B, M)
         okf = ok.to(emb.dtype)[..., None]
@@ -734,16 +745,26 @@ class CMRNet(nn.Module):
             self.lidar_int = SwinEncoder(1, cfg)
             self.radar_int = SwinEncoder(1, cfg)
         mult = 2 if cfg.use_intensity else 1
-        self.levels = nn.ModuleList()
-        for lvl in range(cfg.n_scales):
-            c = cfg.channels[cfg.level_stage(lvl)]
-            self.levels.append(AssociationLevel(cfg, lvl, lidar_dim=mult * c + 3,
-                                                radar_dim=mult * c + (1 if cfg.use_intensity else 0),
-                                                two_way=lvl == 0, cross_patch=lvl > 0))
         ph, pw = cfg.patch_size
         self.stage_factor = [(ph * 2 ** s, pw * 2 ** s) for s in range(len(cfg.channels))]
+        self.levels = nn.ModuleList()
+        for lvl in range(cfg.n_scales):
+            s = cfg.level_stage(lvl)
+            c = cfg.channels[s]
+            window = grid = None
+            if self._full_resolution(lvl):  # same patch footprint, in full-resolution pixels
+                fh, fw = self.stage_factor[s]
+                window, grid = cfg.full_resolution_search_window, (cfg.patch_grid[0] * fh, cfg.patch_grid[1] * fw)
+            self.levels.append(AssociationLevel(cfg, lvl, lidar_dim=mult * c + 3,
+                                                radar_dim=mult * c + (1 if cfg.use_intensity else 0),
+                                                two_way=lvl == 0, cross_patch=lvl > 0,
+                                                search_window=window, patch_grid=grid))
 
     # -- helpers --------------------------------------------------------------------------
+
+    def _full_resolution(self, level: int) -> bool:
+        """Whether pose ``level`` registers to the full-resolution LiDAR pixels."""
+        return level in self.cfg.full_resolution_levels
 
     def _check(self, batch: dict[str, torch.Tensor], key: str) -> None:
         H, W = batch[key].shape[-2:]
@@ -816,8 +837,13 @@ class CMRNet(nn.Module):
             i_feats, _ = self.lidar_int(batch["lidar_intensity"].float(), mask)
         shapes = [tuple(v.shape[1:3]) for v in masks]
         xyz = self._masked_xyz_pyramid(geo, mask, shapes)
+        full_xyz = full_valid = None
+        if self.cfg.full_resolution_levels:
+            full_valid = mask[:, 0] & torch.isfinite(geo).all(1)
+            full_xyz = torch.where(full_valid[:, None], geo, torch.zeros_like(geo)).permute(0, 2, 3, 1)
         return LidarFeatures(geometry=g_feats, intensity=i_feats, xyz=xyz, valid=masks,
-                             row_elevation=self._row_elevation(geo, mask), image_size=tuple(geo.shape[-2:]))
+                             row_elevation=self._row_elevation(geo, mask), image_size=tuple(geo.shape[-2:]),
+                             full_xyz=full_xyz, full_valid=full_valid)
 
     def forward(self, batch: dict[str, torch.Tensor]) -> CMROutput:
         return self.forward_radar(self.encode_lidar(batch), batch)
@@ -868,18 +894,34 @@ class CMRNet(nn.Module):
             rfeat = r_stages[s].lookup(rp)
             if ri_stages is not None:  # + the point's own pseudo intensity
                 rfeat = torch.cat([rfeat, ri_stages[s].lookup(rp), pvals], -1)
-            # LiDAR pixel channel [xyz / scale, f_geo (, f_int)] at this stage
-            parts = [lidar.xyz[s] / cfg.xyz_scale, lidar.geometry[s]]
-            if lidar.intensity is not None:
-                parts.append(lidar.intensity[s])
-            lflat = torch.cat(parts, -1).reshape(B, Hs * Ws, -1)
-            lxyz = lidar.xyz[s].reshape(B, Hs * Ws, 3)
-            lval = lidar.valid[s].reshape(B, Hs * Ws)
+            # LiDAR pixel channel [xyz / scale, f_geo (, f_int)] at this stage, or at full
+            # resolution: each pixel's own xyz with the features of the stage pixel under it
+            feats = [lidar.geometry[s]] + ([lidar.intensity[s]] if lidar.intensity is not None else [])
+            full = self._full_resolution(lvl)
+            stage_index = None
+            if full:
+                if lidar.full_xyz is None:
+                    raise ValueError("LiDAR features without full-resolution xyz: encode_lidar of another config")
+                Hf, Wf = lidar.full_valid.shape[1:3]
+                fh, fw = self.stage_factor[s]
+                rows = torch.arange(Hf, device=pts0.device) // fh
+                cols = torch.arange(Wf, device=pts0.device) // fw
+                stage_index = (rows[:, None] * Ws + cols[None, :]).reshape(-1)  # full pixel -> stage pixel
+                lflat = torch.cat(feats, -1).reshape(B, Hs * Ws, -1)  # the level adds the own xyz
+                Hs, Ws = Hf, Wf
+                lxyz_img, lval_img = lidar.full_xyz, lidar.full_valid
+            else:
+                lxyz_img, lval_img = lidar.xyz[s], lidar.valid[s]
+                lflat = torch.cat([lxyz_img / cfg.xyz_scale] + feats, -1).reshape(B, Hs * Ws, -1)
+            lxyz = lxyz_img.reshape(B, Hs * Ws, 3)
+            lval = lval_img.reshape(B, Hs * Ws)
             if lvl > 0:
                 qw, tw = (q.detach(), t.detach()) if cfg.detach_between_levels else (q, t)
                 pts = transform_points(qw, tw, pts0)
-            pix = self._stage_pix(self._project(pts, row_elev), s)
-            dq, dt, info = level(pts, rfeat, rvalid, pix, lflat, lxyz, lval, (Hs, Ws), radar_nbr)
+            pix = self._project(pts, row_elev)
+            if not full:
+                pix = self._stage_pix(pix, s)
+            dq, dt, info = level(pts, rfeat, rvalid, pix, lflat, lxyz, lval, (Hs, Ws), radar_nbr, stage_index)
             q, t = compose_pose(dq, dt, q, t)
             q = quat_normalize(q)
             poses.append((q, t))

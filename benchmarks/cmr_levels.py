@@ -1,0 +1,123 @@
+"""What each pose level of the CMR network does to its prior's error (issue: CMR network).
+
+Pairs from simulator teach/repeat bags (the checkpoint's own ``train.data`` pairing: each
+repeat radar frame with a teach LiDAR frame 0-5 m ahead), three prior regimes with fixed
+seeds, and for each the mean translation / rotation error after every level (coarse ->
+fine; the loss's per-level statistics) next to the prior's:
+
+- ``exact``: the true pose (a registration should stay there);
+- ``tracking``: N(0, 0.07 m) per horizontal axis and N(0, 1 deg) of yaw, the size of the
+  graph's prediction in closed loop;
+- ``nominal``: the training augmentation's sigmas (0.25 m, 5 deg), the validation regime.
+
+  scripts/env.sh python3 benchmarks/cmr_levels.py --checkpoint models/cmr_small.pt [--checkpoint B.pt ...] \\
+      --data runs/val_bags --cache runs/train/cache [--pairs 120] --out runs/bench/cmr_levels.json
+
+Writes the JSON (config included) and, beside it, a PNG of the per-level translation errors.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+REGIMES = {  # name: (sigma_t_m per horizontal axis, sigma_yaw_deg, sigma_z_m, sigma_roll_pitch_deg)
+    "exact": (0.0, 0.0, 0.0, 0.0),
+    "tracking": (0.07, 1.0, 0.0, 0.0),
+    "nominal": (0.25, 5.0, 0.02, 1.0),
+}
+
+
+def level_errors(checkpoint: str, data: list[str], cache: str, pairs: int, seed: int = 0) -> dict:
+    """Per regime: the prior's and every level's mean errors over ``pairs`` evenly spaced pairs."""
+    from ltr2_cmr.cmr.data import AugmentConfig, CMRDataset, DataConfig, build_cache, collate, discover_sources
+    from ltr2_cmr.cmr.loss import CMRLoss
+    from ltr2_cmr.cmr.train import load_model
+    from ltr2_gtsam.metrics import relative_pose_error
+
+    model, ck = load_model(checkpoint)
+    dcfg = DataConfig(**ck["config"]["train"]["data"])
+    caches = [build_cache(s, dcfg, cache) for s in discover_sources(data)]
+    loss = CMRLoss()
+    out: dict = {"checkpoint": checkpoint, "config_hash": ck["config_hash"], "regimes": {}}
+    for name, (s_t, s_yaw, s_z, s_rp) in REGIMES.items():
+        aug = AugmentConfig(sigma_t_m=s_t, sigma_yaw_deg=s_yaw, sigma_z_m=s_z, sigma_roll_pitch_deg=s_rp)
+        ds = CMRDataset(caches, aug, train=False, seed=seed)
+        idx = np.unique(np.linspace(0, len(ds) - 1, min(pairs, len(ds))).round().astype(int))
+        stats: dict[str, list[float]] = {}
+        prior_t, prior_r = [], []
+        for j in range(0, len(idx), 8):
+            batch = collate([ds[int(i)] for i in idx[j:j + 8]])
+            with torch.no_grad():
+                _, st = loss(model(batch), batch["T_delta"])
+            for k, v in st.items():
+                stats.setdefault(k, []).append(v * len(batch["T_delta"]))
+            for T_t, T_p in zip(batch["T_true"].double().numpy(), batch["T_prior"].double().numpy(), strict=True):
+                e_t, e_r = relative_pose_error(T_t, T_p)
+                prior_t.append(e_t)
+                prior_r.append(e_r)
+        n = len(idx)
+        levels = len(model.levels)
+        out["regimes"][name] = {
+            "sigmas": {"t_m": s_t, "yaw_deg": s_yaw, "z_m": s_z, "roll_pitch_deg": s_rp}, "pairs": int(n),
+            "prior_trans_m": round(float(np.mean(prior_t)), 4), "prior_yaw_deg": round(float(np.mean(prior_r)), 3),
+            "level_trans_m": [round(sum(stats[f"trans_err_m/l{i}"]) / n, 4) for i in range(levels)],
+            "level_rot_deg": [round(sum(stats[f"rot_err_deg/l{i}"]) / n, 3) for i in range(levels)],
+        }
+    return out
+
+
+def plot(results: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(REGIMES), figsize=(5 * len(REGIMES), 4), sharey=False)
+    for ax, name in zip(axes, REGIMES, strict=True):
+        for r in results:
+            reg = r["regimes"][name]
+            (line,) = ax.plot(range(len(reg["level_trans_m"])), reg["level_trans_m"], "o-",
+                              label=Path(r["checkpoint"]).name)
+            ax.axhline(reg["prior_trans_m"], color=line.get_color(), ls=":", lw=1)
+        ax.set_title(f"{name} prior (dotted: the prior's error)")
+        ax.set_xlabel("pose level (0 = coarse association)")
+        ax.set_ylabel("mean translation error (m)")
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--checkpoint", action="append", required=True)
+    ap.add_argument("--data", nargs="+", required=True, help="teach/repeat bags or directories (held out)")
+    ap.add_argument("--cache", default="runs/train/cache")
+    ap.add_argument("--pairs", type=int, default=120)
+    ap.add_argument("--out", type=Path, default=Path("runs/bench/cmr_levels.json"))
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    t0 = time.perf_counter()
+    results = [level_errors(c, args.data, args.cache, args.pairs) for c in args.checkpoint]
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    doc = {"benchmark": "cmr_levels", "data": args.data, "pairs": args.pairs, "regimes": REGIMES,
+           "results": results, "seconds": round(time.perf_counter() - t0, 1)}
+    args.out.write_text(json.dumps(doc, indent=1))
+    plot(results, args.out.with_suffix(".png"))
+    for r in results:
+        for name, reg in r["regimes"].items():
+            print(f"{Path(r['checkpoint']).name:28s} {name:9s} prior {reg['prior_trans_m']:.3f} m "
+                  f"{reg['prior_yaw_deg']:.2f} deg | levels " + " ".join(f"{x:.3f}" for x in reg["level_trans_m"])
+                  + " m | " + " ".join(f"{x:.2f}" for x in reg["level_rot_deg"]) + " deg")
+    print(f"wrote {args.out} and {args.out.with_suffix('.png')}")
+
+
+if __name__ == "__main__":
+    main()
