@@ -8,7 +8,8 @@ fine; the loss's per-level statistics) next to the prior's:
 - ``exact``: the true pose (a registration should stay there);
 - ``tracking``: N(0, 0.07 m) per horizontal axis and N(0, 1 deg) of yaw, the size of the
   graph's prediction in closed loop;
-- ``nominal``: the training augmentation's sigmas (0.25 m, 5 deg), the validation regime.
+- ``nominal``: 0.25 m and 5 deg, the small configs' training and validation sigmas (fixed
+  here, so that checkpoints trained otherwise are compared on the same priors).
 
   scripts/env.sh python3 benchmarks/cmr_levels.py --checkpoint models/cmr_small.pt [--checkpoint B.pt ...] \\
       --data runs/val_bags --cache runs/train/cache [--pairs 120] --out runs/bench/cmr_levels.json

@@ -33,7 +33,7 @@ def add_repeat_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-wall", type=float, default=None, metavar="S",
                    help="give up after S seconds of wall-clock time (a slow baseline in lockstep can take hours)")
     p.add_argument("--lidar-voxel", type=float, default=None, metavar="M",
-                   help="lidar-gicp: voxel (m) the repeat sweep is thinned to (default 0.3; 0: every point)")
+                   help="lidar-gicp: voxel (m) the sweep is thinned to (default: registration.voxel_m; 0: none)")
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--set", dest="overrides", type=parse_set, action="append", default=[], metavar="repeat.KEY=VALUE",
                    help="override a repeat setting, e.g. --set tracking.speed_mps=1.0")

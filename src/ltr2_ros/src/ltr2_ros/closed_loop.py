@@ -56,9 +56,9 @@ class ClosedLoopConfig:
     #: smoke "finished" 9.6 m short on the tiny test route). Along-track stop errors of the
     #: successful runs so far reach 1.0 m.
     max_end_distance_m: float = 1.5
-    #: LiDAR baseline: voxel size (m) the repeat sweep is thinned to before GICP, like the node
-    #: clouds (registration.voxel_m); 0 registers all ~55 k points (0.3-5 s a frame on one core)
-    lidar_source_voxel_m: float = 0.3
+    #: LiDAR baseline: voxel size (m) the repeat sweep is thinned to before GICP; None: the node
+    #: clouds' (registration.voxel_m, 0.3 m); 0 registers all ~55 k points (0.3-5 s a frame)
+    lidar_source_voxel_m: float | None = None
     max_stop_s: float = 15.0  #: stopped (lost, stale) longer than this: failure
     timeout_factor: float = 3.0  #: give up after this multiple of the route's length / speed
     #: give up after this much wall-clock time (None: no limit). Lockstep makes the simulated
@@ -118,14 +118,13 @@ def _lidar_frame_from_scan(scan: Any, v: float, w: float, T_base_lidar: np.ndarr
 
 
 def _voxel_thin(frame: LidarFrame, voxel_m: float) -> LidarFrame:
-    """One point (the centroid) per ``voxel_m`` voxel, by open3d's voxel grid. The intensity is
-    dropped (zeros): the LiDAR baseline's GICP uses the geometry only."""
+    """The sweep thinned to one point per ``voxel_m`` voxel; the intensity is dropped (zeros):
+    the LiDAR baseline's GICP uses the geometry only."""
+    from ltr2_cmr.registration.base import voxel_downsample
+
     if voxel_m <= 0 or len(frame.points) == 0:
         return frame
-    import open3d as o3d
-
-    thin = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(frame.points)).voxel_down_sample(voxel_m)
-    pts = np.asarray(thin.points)
+    pts = voxel_downsample(frame.points, voxel_m)
     return LidarFrame(stamp=frame.stamp, points=pts, intensity=np.zeros(len(pts)), frame_id=frame.frame_id)
 
 
@@ -184,6 +183,7 @@ def run_closed_loop(cfg: ClosedLoopConfig, out: Path, progress: bool = True) -> 
     mode = "lidar" if cfg.method in LIDAR_METHODS else "radar-teach" if cfg.method in RADAR_TEACH_METHODS else "radar"
     reg_name = LIDAR_METHODS.get(cfg.method) or RADAR_TEACH_METHODS.get(cfg.method) or cfg.method
     method = build_registration(reg_name, load_registration_config(), checkpoint=cfg.checkpoint or rcfg.checkpoint)
+    lidar_voxel_m = method.cfg.voxel_m if cfg.lidar_source_voxel_m is None else cfg.lidar_source_voxel_m
 
     sim = Simulator(scenario, int(seed), length, "repeat", driver="external", render_lidar=(mode == "lidar"))
     T_bl, T_br = sim.extrinsics.T_base_lidar, sim.extrinsics.T_base_radar
@@ -220,7 +220,7 @@ def run_closed_loop(cfg: ClosedLoopConfig, out: Path, progress: bool = True) -> 
                 wheel_twist = (float(ev.linear[0]), float(ev.angular[2]))
                 continue
             if mode == "lidar" and isinstance(ev, LidarScan):
-                frame_l = _voxel_thin(_lidar_frame_from_scan(ev, *wheel_twist, T_bl), cfg.lidar_source_voxel_m)
+                frame_l = _voxel_thin(_lidar_frame_from_scan(ev, *wheel_twist, T_bl), lidar_voxel_m)
                 frame = RadarFrame(stamp=frame_l.stamp, points=frame_l.points, doppler=np.zeros(len(frame_l)),
                                    power_db=np.zeros(len(frame_l)), frame_id="rslidar")
                 motion = None

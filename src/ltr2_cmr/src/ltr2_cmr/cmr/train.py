@@ -138,16 +138,19 @@ def model_config_dict(model_cfg: Any) -> dict[str, Any]:
     raise TypeError(f"unsupported model config type {type(model_cfg).__name__}")
 
 
-#: model options added after checkpoints were shipped, with their defaults (JSON form): left out
-#: of the hash while at the default, so a config that does not use them keeps its older hash
-_HASH_OMITTED_DEFAULTS = {"full_resolution_levels": [], "full_resolution_search_window": [5, 15]}
+#: model options added after checkpoints were shipped: left out of the hash while at their
+#: defaults, so a config that does not use them keeps its older hash
+_HASH_OMITTED_AT_DEFAULT = ("full_resolution_levels", "full_resolution_search_window")
 
 
 def config_hash(model_cfg: Any) -> str:
     """sha256 of the canonical JSON of a model config (pydantic model or dict)."""
+    from ltr2_cmr.cmr.config import CMRModelConfig
+
     d = model_config_dict(model_cfg)
-    for key, default in _HASH_OMITTED_DEFAULTS.items():
-        if key in d and d[key] == default:
+    defaults = CMRModelConfig().model_dump(mode="json")
+    for key in _HASH_OMITTED_AT_DEFAULT:
+        if key in d and d[key] == defaults[key]:
             del d[key]
     blob = json.dumps(d, sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(blob.encode()).hexdigest()

@@ -215,6 +215,17 @@ def finite_rows(points: Any) -> tuple[np.ndarray, np.ndarray]:
     return np.ascontiguousarray(arr[idx]), idx
 
 
+def voxel_downsample(points: np.ndarray, voxel_m: float) -> np.ndarray:
+    """One point (the centroid) per ``voxel_m`` voxel, by open3d's voxel grid; (N, 3) float64.
+    ``voxel_m <= 0`` or no points: the points as they are."""
+    if voxel_m <= 0.0 or len(points) == 0:
+        return points
+    import open3d as o3d
+
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    return np.asarray(pcd.voxel_down_sample(voxel_m).points, dtype=np.float64)
+
+
 def finite_points(points: Any) -> np.ndarray:
     """(N, 3) float64 rows of ``points`` that are all finite; (0, 3) for anything unusable."""
     return finite_rows(points)[0]
@@ -310,13 +321,8 @@ class Registration(abc.ABC):
         return target
 
     def _downsample(self, pts: np.ndarray) -> np.ndarray:
-        """Voxel-grid downsampling of the LiDAR target (open3d), none when voxel_m is 0."""
-        if self.cfg.voxel_m <= 0.0:
-            return pts
-        import open3d as o3d
-
-        pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
-        return np.asarray(pcd.voxel_down_sample(self.cfg.voxel_m).points, dtype=np.float64)
+        """Voxel-grid downsampling of the LiDAR target, none when voxel_m is 0."""
+        return voxel_downsample(pts, self.cfg.voxel_m)
 
     @abc.abstractmethod
     def _prepare(self, down: np.ndarray, raw: np.ndarray) -> dict[str, Any]:
