@@ -112,6 +112,43 @@ def test_covariance_is_inflated_along_the_weak_axis_in_the_radar_frame():
     np.testing.assert_allclose(cov, cov.T)
 
 
+def _slide_along_track(sigma_degenerate_m):
+    """One pose under a degenerate registration (the node's LiDAR frame pitched 0.25 deg) and a
+    prior that holds only its height, 1.4 cm below the registration's, with its own axes level
+    (the terrain prior); returns how far the estimate moved along the corridor."""
+    import gtsam
+
+    cfg = DegeneracyConfig(sigma_degenerate_m=sigma_degenerate_m)
+    deg = analyse_scan(_corridor(), cfg)
+    tilt = math.radians(0.25)
+    T_route_l = np.eye(4)
+    T_route_l[:3, :3] = np.array([[math.cos(tilt), 0, math.sin(tilt)], [0, 1, 0], [-math.sin(tilt), 0, math.cos(tilt)]])
+    T_l_r = from_xyz_yaw(0.3, 0.0, -0.3, 0.0)
+    cov = registration_covariance(T_l_r, deg, math.radians(2.0), 0.2, cfg)
+    T_reg = T_route_l @ T_l_r
+    T_height = np.eye(4)
+    T_height[:3, 3] = T_reg[:3, 3] - [0.0, 0.0, 0.014]
+    key = gtsam.symbol("x", 0)
+    graph = gtsam.NonlinearFactorGraph()
+    graph.add(gtsam.PriorFactorPose3(key, gtsam.Pose3(T_reg), gtsam.noiseModel.Gaussian.Covariance(cov)))
+    height_cov = np.diag([1e6, 1e6, 1e6, 1e6, 1e6, 0.05**2])
+    graph.add(gtsam.PriorFactorPose3(key, gtsam.Pose3(T_height), gtsam.noiseModel.Gaussian.Covariance(height_cov)))
+    values = gtsam.Values()
+    values.insert(key, gtsam.Pose3(T_reg))
+    out = gtsam.LevenbergMarquardtOptimizer(graph, values).optimize().atPose3(key).matrix()
+    return float(out[0, 3] - T_reg[0, 3])
+
+
+def test_a_height_difference_does_not_slide_the_estimate_along_the_corridor():
+    # The height prior's error lives in its own (level) axes, the estimate's in the tilted
+    # ones: Pose3's chart couples a slide s along the track into the height error by about
+    # s * tilt / 2, so a nearly free axis buys back the millimetres left of the 1.4 cm by
+    # sliding. At the old 10 m that is 7 cm from one frame, and it accumulates frame by frame
+    # (each prior starts from the last estimate); at the default 1 m, under a millimetre.
+    assert abs(_slide_along_track(DegeneracyConfig().sigma_degenerate_m)) < 0.002
+    assert abs(_slide_along_track(10.0)) > 0.05
+
+
 # ----------------------------------------------------------------------------- pipeline
 
 

@@ -51,9 +51,12 @@ class DegeneracyConfig(BaseModel):
     #: campus and the other scenarios 0.10-0.99 (medians 0.36-0.72)
     ratio_degenerate: float = Field(0.05, gt=0)
     ratio_observed: float = Field(0.10, gt=0)  #: at or above: fully observed; log-linear in between
-    #: registration sigma along a fully degenerate direction (the remapped translation there is
-    #: the prior's, so this only keeps the graph from taking it as information)
-    sigma_degenerate_m: float = Field(10.0, gt=0)
+    #: registration sigma along a fully degenerate direction. The remapped translation there is
+    #: the prior's, so the factor adds no information of its own, but it must still hold the
+    #: estimate: at 10 m the axis was so free that millimetre residuals across it (e.g. the height
+    #: against the terrain prior, through the Pose3 chart's rotation-translation coupling) slid
+    #: the corridor's estimate 0.36-0.67 m along it within 500 frames; at 1 m, 0.08 m (README, Repeat)
+    sigma_degenerate_m: float = Field(1.0, gt=0)
 
 
 @dataclass(frozen=True)
