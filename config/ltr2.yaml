@@ -197,7 +197,7 @@ repeat:                # Sec. III-D; read by ltr2_ros.repeat.RepeatConfig
     min_normals: 50             # fewer structure normals: no verdict
     ratio_degenerate: 0.05      # weak/strong eigenvalue of sum(n n^T): corridor nodes 0.03-0.12,
     ratio_observed: 0.10        # every other scenario's nodes 0.10-0.99 (measured)
-    sigma_degenerate_m: 1.0     # 10 m let centimetre residuals slide the estimate along the corridor (README)
+    sigma_degenerate_m: 1.0     # 10 m let millimetre residuals slide the estimate along the corridor (README)
   graph:                        # ltr2_gtsam.repeat_graph.RepeatGraphConfig
     lag_s: 3.0
     registration_sigma_t_m: 0.20      # the small CMR's error at node offsets (measured, README)
