@@ -11,8 +11,9 @@ import pytest
 from test_repeat_pipeline import T_BL, T_BR, TruthRegistration, _drive, _route_poses, _write_route
 
 from ltr2_cmr.degeneracy import DegeneracyConfig, analyse_scan, registration_covariance, remap_translation
+from ltr2_gtsam.noise import gaussian_from_covariance
 from ltr2_gtsam.route_db import Route
-from ltr2_gtsam.se3 import from_xyz_yaw, invert
+from ltr2_gtsam.se3 import from_xyz_rpy, from_xyz_yaw, invert, make_transform
 from ltr2_ros.repeat import RepeatConfig, RepeatPipeline
 
 
@@ -120,19 +121,16 @@ def _slide_along_track(sigma_degenerate_m):
 
     cfg = DegeneracyConfig(sigma_degenerate_m=sigma_degenerate_m)
     deg = analyse_scan(_corridor(), cfg)
-    tilt = math.radians(0.25)
-    T_route_l = np.eye(4)
-    T_route_l[:3, :3] = np.array([[math.cos(tilt), 0, math.sin(tilt)], [0, 1, 0], [-math.sin(tilt), 0, math.cos(tilt)]])
+    T_route_l = from_xyz_rpy([0.0, 0.0, 0.0], [0.0, math.radians(0.25), 0.0])
     T_l_r = from_xyz_yaw(0.3, 0.0, -0.3, 0.0)
     cov = registration_covariance(T_l_r, deg, math.radians(2.0), 0.2, cfg)
     T_reg = T_route_l @ T_l_r
-    T_height = np.eye(4)
-    T_height[:3, 3] = T_reg[:3, 3] - [0.0, 0.0, 0.014]
+    T_height = make_transform(translation=T_reg[:3, 3] - [0.0, 0.0, 0.014])
     key = gtsam.symbol("x", 0)
     graph = gtsam.NonlinearFactorGraph()
-    graph.add(gtsam.PriorFactorPose3(key, gtsam.Pose3(T_reg), gtsam.noiseModel.Gaussian.Covariance(cov)))
+    graph.add(gtsam.PriorFactorPose3(key, gtsam.Pose3(T_reg), gaussian_from_covariance(cov)))
     height_cov = np.diag([1e6, 1e6, 1e6, 1e6, 1e6, 0.05**2])
-    graph.add(gtsam.PriorFactorPose3(key, gtsam.Pose3(T_height), gtsam.noiseModel.Gaussian.Covariance(height_cov)))
+    graph.add(gtsam.PriorFactorPose3(key, gtsam.Pose3(T_height), gaussian_from_covariance(height_cov)))
     values = gtsam.Values()
     values.insert(key, gtsam.Pose3(T_reg))
     out = gtsam.LevenbergMarquardtOptimizer(graph, values).optimize().atPose3(key).matrix()
