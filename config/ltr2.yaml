@@ -198,6 +198,7 @@ repeat:                # Sec. III-D; read by ltr2_ros.repeat.RepeatConfig
     ratio_degenerate: 0.05      # weak/strong eigenvalue of sum(n n^T): corridor nodes 0.03-0.12,
     ratio_observed: 0.10        # every other scenario's nodes 0.10-0.99 (measured)
     sigma_degenerate_m: 1.0     # 10 m let millimetre residuals slide the estimate along the corridor (README)
+    min_observed_fix: 0.5       # a registration to a node observed at least this much ends weak-axis dead reckoning
   graph:                        # ltr2_gtsam.repeat_graph.RepeatGraphConfig
     lag_s: 3.0
     registration_sigma_t_m: 0.20      # the small CMR's error at node offsets (measured, README)
@@ -218,6 +219,12 @@ repeat:                # Sec. III-D; read by ltr2_ros.repeat.RepeatConfig
     lost_after_failures: 5
     recover_after_successes: 3
     max_dead_reckoning_m: 3.0
+    # along degenerate nodes (a corridor) the registrations are accepted but the along-track
+    # position is the Doppler's and the wheels': bound it. 350 m: where the simulator's measured
+    # along-track drift (0.51 m over 300 m of corridor, 0.17 %) reaches max_correction_m (0.6 m),
+    # beyond which the first registration out of the corridor would be rejected. Set it from the
+    # robot's own odometry drift: max_correction_m / drift rate
+    max_weak_axis_dead_reckoning_m: 350.0
     stale_sensor_s: 0.5
     max_time_jump_back_s: 0.05
   tracking:                     # ltr2_ros.tracking.TrackingConfig

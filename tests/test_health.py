@@ -199,3 +199,21 @@ def test_config_is_strict():
     with pytest.raises(ValidationError):
         HealthConfig(min_score_ok=0.3, min_score_degraded=0.5)
     assert HealthConfig.from_yaml_dict({"health": {"lost_after_failures": 7}}).lost_after_failures == 7
+
+
+def test_dead_reckoning_along_a_weak_axis_beyond_its_limit_is_lost_even_when_registrations_are_good():
+    mon, t = _localized()
+    limit = CFG.max_weak_axis_dead_reckoning_m
+    st = _good(mon, t + PERIOD, weak_axis_distance_m=limit - 1.0)
+    assert st.state is HealthState.OK  # a corridor within the bound drives on
+    st = _good(mon, t + 2 * PERIOD, weak_axis_distance_m=limit + 1.0)
+    assert st.state is HealthState.LOST and not st.may_drive and st.request_relocalization
+    assert f"dead reckoning {limit + 1.0:.1f} m" in st.reason and "degenerate" in st.reason
+    # a relocalization against another degenerate node does not end it: still beyond, still lost
+    mon.relocalized(True, t + 3 * PERIOD)
+    st = _good(mon, t + 3 * PERIOD, weak_axis_distance_m=limit + 1.1)
+    assert st.state is HealthState.LOST
+    # one against a node that observes the axis does (the caller restarts the distance)
+    mon.relocalized(True, t + 4 * PERIOD)
+    st = _good(mon, t + 4 * PERIOD, weak_axis_distance_m=0.0)
+    assert st.state is HealthState.DEGRADED and st.may_drive

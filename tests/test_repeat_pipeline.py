@@ -10,6 +10,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
+from ltr2_cmr.degeneracy import Degeneracy
 from ltr2_cmr.frames import RadarFrame
 from ltr2_cmr.registration.base import RegistrationResult
 from ltr2_gtsam.route_db import CompactScan, Route, RouteWriter
@@ -296,6 +297,42 @@ def test_a_long_sparse_stretch_stops_the_robot_at_the_blind_budget(tmp_path):
     assert blind[-1].status.state == HealthState.LOST
     assert blind[-1].command.v == 0.0 and blind[-1].command.omega == 0.0
     assert pipe.blind_m == pytest.approx(0.3, abs=0.1)  # it stopped counting where the budget ran out
+
+
+def _corridor_nodes(pipe, degenerate) -> None:
+    """Nodes for which ``degenerate(n)`` holds get a scan that does not observe its x axis."""
+    deg = Degeneracy(information=np.diag([0.01, 1.0]), weak_direction=np.array([1.0, 0.0]), ratio=0.01,
+                     observed=0.0, num_normals=500)
+    pipe.targets.degeneracy = lambda n: deg if degenerate(n) else None
+
+
+def test_dead_reckoning_along_a_corridor_stops_the_robot_at_its_bound(tmp_path):
+    cfg = RepeatConfig()
+    cfg.health.max_weak_axis_dead_reckoning_m = 6.0
+    pipe, world, _, _ = _pipeline(tmp_path, cfg)
+    _corridor_nodes(pipe, lambda n: True)
+    start = world.T_route_base[:2, 3].copy()
+    res = _drive(pipe, world, np.random.default_rng(21), steps=300)
+    assert all(r.registration_ok for r in res[:40]), "the corridor's registrations are accepted ..."
+    assert res[40].weak_axis_m > 1.0 and pipe.dead_reckoning_m == 0.0  # ... and the distance still grows
+    last = res[-1]
+    assert last.status.state == HealthState.LOST and "degenerate" in last.status.reason
+    assert last.command.v == 0.0 and last.command.omega == 0.0
+    assert not pipe.finished  # relocalizations against corridor nodes did not let it go on
+    travelled = float(np.linalg.norm(world.T_route_base[:2, 3] - start))
+    assert 6.0 <= pipe.weak_axis_m < 7.0 and travelled < 7.5, (pipe.weak_axis_m, travelled)
+
+
+def test_a_registration_that_observes_the_axis_ends_the_corridor_dead_reckoning(tmp_path):
+    cfg = RepeatConfig()
+    cfg.health.max_weak_axis_dead_reckoning_m = 6.0
+    pipe, world, _, T_route_l = _pipeline(tmp_path, cfg)
+    _corridor_nodes(pipe, lambda n: n < 3)  # the first 4 m of nodes, then observed structure
+    res = _drive(pipe, world, np.random.default_rng(22), steps=1400)
+    assert pipe.finished, res[-1].status.reason
+    peak = max(r.weak_axis_m for r in res)
+    assert 2.0 < peak < 6.0 and res[-1].weak_axis_m == 0.0
+    assert not any(r.status.state == HealthState.LOST for r in res[1:])
 
 
 def test_sparse_frames_without_wheels_or_with_nan_points_are_failures(tmp_path):

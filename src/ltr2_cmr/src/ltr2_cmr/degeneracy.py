@@ -57,6 +57,10 @@ class DegeneracyConfig(BaseModel):
     #: against the terrain prior, through the Pose3 chart's rotation-translation coupling) slid
     #: the corridor's estimate 0.36-0.67 m along it within 500 frames; at 1 m, 0.08 m (README, Repeat)
     sigma_degenerate_m: float = Field(1.0, gt=0)
+    #: a registration against a node with ``observed`` at or above this fixes the position along
+    #: the node's weak direction; below, the repeat counts the distance as dead reckoning along
+    #: it (``health.max_weak_axis_dead_reckoning_m`` bounds it)
+    min_observed_fix: float = Field(0.5, ge=0, le=1)
 
 
 @dataclass(frozen=True)

@@ -324,6 +324,8 @@ def run_closed_loop(cfg: ClosedLoopConfig, out: Path, progress: bool = True) -> 
         "localization_error_m": _stat(loc_err, np.mean),
         "registration_hz": round(1e3 / float(np.nanmean(reg_ms)), 2) if np.isfinite(reg_ms).any() else None,
         "registration_accept_rate": round(float(np.mean([r["registration_ok"] for r in rows])), 4) if rows else None,
+        #: the longest stretch dead-reckoned along degenerate nodes' weak direction (a corridor)
+        "max_weak_axis_m": round(max((r.get("weak_axis_m", 0.0) for r in rows), default=0.0), 2),
         "latency_ms_median": _stat(lat, np.median), "latency_ms_p95": _stat(lat, lambda a: np.percentile(a, 95)),
         "frames": frames, "sim_seconds": round(sim.time, 2), "wall_seconds": round(wall, 1),
         "states": {s: sum(1 for r in rows if r["state"] == s) for s in sorted({r["state"] for r in rows})},

@@ -13,7 +13,10 @@ Localization states: ``OK`` (full speed), ``DEGRADED`` (drive at ``degraded_spee
 ``LOST`` (zero velocity, relocalization requested; only a successful relocalization leaves
 it, then ``recover_after_successes`` good frames reach OK). ``LOST`` follows
 ``lost_after_failures`` consecutive bad frames, or dead reckoning beyond
-``max_dead_reckoning_m`` since the last accepted registration, whatever the scores.
+``max_dead_reckoning_m`` since the last accepted registration, whatever the scores, or
+beyond ``max_weak_axis_dead_reckoning_m`` since the last accepted registration that observed
+its node's weakest direction (a corridor's axis: the registrations there hold the cross-track
+position and the heading, the along-track position is the Doppler's and the wheels').
 
 ``STOPPED`` is the safe state above localization: stale radar (cleared by the next frame,
 which also drops OK to DEGRADED), a time jump backwards, a fault or the route end (both
@@ -44,6 +47,9 @@ class HealthConfig(BaseModel):
     lost_after_failures: int = Field(5, ge=1)  #: consecutive bad frames → LOST
     recover_after_successes: int = Field(3, ge=0)  #: consecutive good frames DEGRADED → OK
     max_dead_reckoning_m: float = Field(3.0, gt=0.0)  #: distance since the last accepted registration
+    #: distance since the last accepted registration whose node observed its weak direction
+    #: (``ltr2_cmr.degeneracy``): along a corridor only the motion carries the along-track position
+    max_weak_axis_dead_reckoning_m: float = Field(350.0, gt=0.0)
     stale_sensor_s: float = Field(0.5, gt=0.0)  #: no radar frame for this long → STOPPED
     max_time_jump_back_s: float = Field(0.05, ge=0.0)  #: stamps older than the last by more → STOPPED
     degraded_speed_scale: float = Field(0.5, ge=0.0, le=1.0)  #: speed factor in DEGRADED
@@ -173,7 +179,8 @@ class HealthMonitor:
     def update_frame(self, stamp: float, registration_ok: bool, score: float | None,
                      innovation_m: float | None = None, innovation_rad: float | None = None,
                      position_sigma_m: float | None = None, distance_since_last_accept_m: float | None = None,
-                     received: float | None = None, blind: str | None = None) -> HealthStatus:
+                     received: float | None = None, blind: str | None = None,
+                     weak_axis_distance_m: float | None = None) -> HealthStatus:
         """Grade one radar frame's registration and update the state.
 
         ``innovation_rad`` is the rotation angle of the innovation (radians; the limit is the
@@ -183,6 +190,8 @@ class HealthMonitor:
         ``blind`` (the reason) marks a frame that could not be registered at all but whose
         motion was measured (a sparse scene, dead-reckoned on the wheels): DEGRADED, neither a
         failure nor a success; ``distance_since_last_accept_m`` still bounds it.
+        ``weak_axis_distance_m`` is the distance since the last accepted registration whose node
+        observed its weak direction; beyond ``max_weak_axis_dead_reckoning_m`` it is LOST too.
         """
         cfg = self.config
         if self._stop_kind == _LATCHED:
@@ -226,6 +235,12 @@ class HealthMonitor:
                 self._set_loc(HealthState.LOST, f"lost: dead reckoning {dr:.2f} m beyond "
                               f"{cfg.max_dead_reckoning_m:.2f} m since the last accepted registration; "
                               "relocalization requested")
+        elif weak_axis_distance_m is not None and not (math.isfinite(weak_axis_distance_m)
+                                                       and weak_axis_distance_m <= cfg.max_weak_axis_dead_reckoning_m):
+            # a relocalization against a node that does not observe the axis cannot end this
+            self._set_loc(HealthState.LOST, f"lost: dead reckoning {weak_axis_distance_m:.1f} m beyond "
+                          f"{cfg.max_weak_axis_dead_reckoning_m:.1f} m along degenerate nodes (a corridor: "
+                          "no registration observed the along-track position); relocalization requested")
         elif self._loc is HealthState.LOST:
             pass  # only relocalized(True) leaves LOST
         elif quality == "blind":

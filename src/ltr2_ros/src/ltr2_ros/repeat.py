@@ -474,6 +474,8 @@ class FrameResult:
     relocalized: bool = False
     message: str = ""
     moving_points: int = 0  #: Doppler outliers (moving objects, ghosts); dropped with drop_moving_points
+    #: distance since the last accepted registration that observed its node's weak direction
+    weak_axis_m: float = 0.0
     times_ms: dict[str, float] = field(default_factory=dict)
     #: this frame's registration prior and raw registration (T_node_radar, target node), before
     #: the graph: the evaluation compares them with the truth to tell the network's error from
@@ -489,6 +491,7 @@ class FrameResult:
                "correction_m": _r(self.correction_m), "correction_deg": _r(self.correction_deg),
                "chi2": _r(self.chi2), "doppler": self.doppler_status, "speed_mps": _r(self.speed_mps),
                "relocalized": self.relocalized, "message": self.message, "moving_points": self.moving_points,
+               "weak_axis_m": round(self.weak_axis_m, 2),
                "times_ms": {k: round(v, 2) for k, v in self.times_ms.items()}}
         if self.T_route_base is not None:
             T = self.T_route_base
@@ -552,6 +555,8 @@ class RepeatPipeline:
         self.last_motion: np.ndarray | None = None
         self.switched_last = False
         self.dead_reckoning_m = 0.0
+        #: dead-reckoned since an accepted registration observed its node's weak direction (health bound)
+        self.weak_axis_m = 0.0
         self.blind_m = 0.0  #: dead-reckoned in a row over frames too sparse to register
         #: (m, deg) the local relocalizations have moved the estimate since it last tracked well
         self.relocalization_used: tuple[float, float] = (0.0, 0.0)
@@ -764,7 +769,8 @@ class RepeatPipeline:
                 self.latencies_ms.append(times["total"])
             T_rs = self.last_T_route_s
             return FrameResult(stamp, m, status, command, None if T_rs is None else T_rs @ invert(self.T_bs), T_rs,
-                               self.target, times_ms=times, moving_points=moving, **kw)
+                               self.target, times_ms=times, moving_points=moving, weak_axis_m=self.weak_axis_m,
+                               **kw)
 
         # time checks
         if self.last_stamp is not None and stamp < self.last_stamp - self.cfg.health.max_time_jump_back_s:
@@ -779,8 +785,8 @@ class RepeatPipeline:
             message = f"only {len(frame)} finite points"
             if len(frame) == n_raw and self._may_dead_reckon_blind(wheel, dt):
                 return self._blind_frame(m, stamp, dt, wheel, message, done)
-            status = self.health.update_frame(stamp, False, None,
-                                              distance_since_last_accept_m=self.dead_reckoning_m)
+            status = self.health.update_frame(stamp, False, None, distance_since_last_accept_m=self.dead_reckoning_m,
+                                              weak_axis_distance_m=self.weak_axis_m)
             return done(status, self._command(status, dt), message=message)
         self.blind_m = 0.0
 
@@ -804,6 +810,7 @@ class RepeatPipeline:
                 motion = D if D is not None else np.eye(4)
                 self.last_T_route_s = self._on_terrain(self.last_T_route_s @ motion)
                 self.dead_reckoning_m += float(np.linalg.norm(motion[:3, 3]))
+                self.weak_axis_m += float(np.linalg.norm(motion[:3, 3]))
                 if self._local_failures >= pr.local_attempts_before_reset:
                     self.relocalization_used = (0.0, 0.0)
                     self._local_failures = 0
@@ -823,7 +830,8 @@ class RepeatPipeline:
             if found is None:
                 self.health.relocalized(False, stamp)
                 status = self.health.update_frame(stamp, False, None,
-                                                  distance_since_last_accept_m=self.dead_reckoning_m)
+                                                  distance_since_last_accept_m=self.dead_reckoning_m,
+                                                  weak_axis_distance_m=self.weak_axis_m)
                 return done(status, self.controller.stop("not localized"), message="place recognition failed",
                             doppler_status=ego.status)
             n, res = found
@@ -838,9 +846,11 @@ class RepeatPipeline:
             self.initialized = True
             self.health.relocalized(True, stamp)
             self.dead_reckoning_m = 0.0
+            self._advance_weak_axis(n, 0.0)
             self.last_T_route_s = T_route_s
             self.last_T_ln_s = res.T_l_r
-            status = self.health.update_frame(stamp, True, res.score, 0.0, 0.0, None, 0.0)
+            status = self.health.update_frame(stamp, True, res.score, 0.0, 0.0, None, 0.0,
+                                              weak_axis_distance_m=self.weak_axis_m)
             self._switch()
             return done(status, self._command(status, dt), relocalized=True, registration_ok=True,
                         registration_score=res.score, doppler_status=ego.status, speed_mps=ego.speed)
@@ -889,6 +899,7 @@ class RepeatPipeline:
             self.last_motion = D
         step = float(np.linalg.norm(motion[:3, 3]))
         self.dead_reckoning_m = 0.0 if accepted else self.dead_reckoning_m + step
+        self._advance_weak_axis(n if accepted else None, step)
         if accepted:
             self._tracked_since_relocalization_m += step
             if self._tracked_since_relocalization_m >= self.cfg.place_recognition.relocalization_memory_m:
@@ -902,7 +913,7 @@ class RepeatPipeline:
         except Exception:  # noqa: BLE001 - marginals are a health input, not essential
             sigma = None
         status = self.health.update_frame(stamp, accepted, res.score, corr_m, math.radians(corr_deg), sigma,
-                                          self.dead_reckoning_m)
+                                          self.dead_reckoning_m, weak_axis_distance_m=self.weak_axis_m)
         switched = self._switch()
         t0 = time.perf_counter()
         cmd = self._command(status, dt)
@@ -912,6 +923,20 @@ class RepeatPipeline:
                     speed_mps=ego.speed, message=graph_message or (res.message if not res.success else ""),
                     T_node_radar_prior=prior, T_node_radar_registered=res.T_l_r if res.success else None,
                     registration_node=n)
+
+    def _advance_weak_axis(self, node: int | None, step: float) -> None:
+        """Count ``step`` as dead reckoning along a weak axis unless an accepted registration
+        against ``node`` (None: none accepted) observed that node's weak direction.
+
+        Along a corridor every registration is accepted, but its along-track translation is the
+        prior's (``ltr2_cmr.degeneracy``), so only the Doppler and the wheels carry that position:
+        ``dead_reckoning_m`` stays at 0 while this grows. Distance travelled, not the projection
+        on the axis: conservative where the corridor turns. A node without a verdict (degeneracy
+        disabled, a radar-teach route) counts as observed.
+        """
+        deg = None if node is None else self.targets.degeneracy(node)
+        observed = node is not None and (deg is None or deg.observed >= self.cfg.degeneracy.min_observed_fix)
+        self.weak_axis_m = 0.0 if observed else self.weak_axis_m + float(step)
 
     def _on_terrain(self, T_route_s: np.ndarray) -> np.ndarray:
         """A sensor pose with the teach track's roll, pitch and height where it is (``teach_attitude``)."""
@@ -944,11 +969,12 @@ class RepeatPipeline:
         step = float(np.linalg.norm(motion[:3, 3]))
         self.blind_m += step
         self.dead_reckoning_m += step
+        self.weak_axis_m += step
         self.last_T_route_s = T_route_s
         self.last_T_ln_s = invert(self.targets.T_route_l[self.target]) @ T_route_s
         reason = f"{message}, {self.blind_m:.2f} of {self.cfg.blind_dead_reckoning_m:.2f} m blind on the wheels"
         status = self.health.update_frame(stamp, False, None, distance_since_last_accept_m=self.dead_reckoning_m,
-                                          blind=reason)
+                                          blind=reason, weak_axis_distance_m=self.weak_axis_m)
         switched = self._switch()
         return done(status, self._command(status, dt), switched=switched, message=reason)
 
