@@ -1,9 +1,11 @@
 #!/usr/bin/env bash
-# Reproduce the shipped CMR checkpoints (models/cmr_small.pt, models/cmr_small_no_intensity.pt):
-# record the training and validation bags from the simulator (seeds 1 and 2; the benchmarks
-# use seed 100), train both sizes side by side (one core each on a 2-core machine, ~35 min),
-# and export the best epoch of each as a slim checkpoint. Both shipped checkpoints (v2) ran
-# the first 16 epochs of a 30-epoch schedule (validation RTE flat from epoch 11 on):
+# Reproduce the shipped CMR checkpoints: record the training and validation bags from the
+# simulator (seeds 1 and 2; the benchmarks use seed 100), train v2 (models/cmr_small.pt) and
+# its no-intensity ablation (models/cmr_small_no_intensity.pt) side by side (one core each on
+# a 2-core machine, ~35 min) and export the best epoch of each as a slim checkpoint; both ran
+# the first 16 epochs of a 30-epoch schedule (validation RTE flat from epoch 11 on). Then the
+# two fine-tunes that lead to the default, each from the one before (train.init_from):
+# models/cmr_small_fullres.pt (6 epochs, ~30 min) and models/cmr_small_v4.pt (3 epochs, ~10 min).
 #   scripts/train_shipped.sh [EPOCHS [STOP_AFTER]]        (default 30 16)
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -38,4 +40,11 @@ done
 for pid in "${pids[@]}"; do wait "$pid"; done
 for cfg in small small_no_intensity; do
     $ENV python3 -c "from ltr2_cmr.cmr.export import slim_checkpoint as s; print(s('runs/train/$cfg/best.pt', 'models/cmr_$cfg.pt'))"
+done
+# the fine-tunes, exported from their last epoch (small_fullres: its best was epoch 1 of 6)
+for cfg in small_fullres small_v4; do
+    OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 $ENV ltr2 train --config "config/cmr/$cfg.yaml" --data "${DATA[@]}" \
+        --val runs/val_bags --out "runs/train/$cfg" --cache runs/train/cache --set train.num_workers=0 \
+        --quiet > "runs/train/$cfg.log" 2>&1
+    $ENV python3 -c "from ltr2_cmr.cmr.export import slim_checkpoint as s; print(s('runs/train/$cfg/last.pt', 'models/cmr_$cfg.pt'))"
 done

@@ -9,7 +9,7 @@ from ltr2_cmr.cmr.train import TrainError, load_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
 SHIPPED = [("cmr_small.pt", "small.yaml"), ("cmr_small_no_intensity.pt", "small_no_intensity.yaml"),
-           ("cmr_small_fullres.pt", "small_fullres.yaml")]
+           ("cmr_small_fullres.pt", "small_fullres.yaml"), ("cmr_small_v4.pt", "small_v4.yaml")]
 
 
 @pytest.mark.parametrize("checkpoint, config", SHIPPED)

@@ -284,7 +284,7 @@ def test_teach_adaptive_selection_with_the_shipped_cmr(tiny_bag, tmp_path):
     assert frames[0] == 0 and frames[-1] == n - 1
     assert meta["selection_method"] == "adaptive"
     assert meta["registration_method"] == "cmr" and meta["checkpoint_hash"]
-    assert Path(meta["checkpoint"]).name == "cmr_small.pt"
+    assert Path(meta["checkpoint"]).name == "cmr_small_v4.pt"
     assert meta["parameters"]["teach"]["node_selection"]["stage1_stride"] == 4
     print(f"adaptive: {info['nodes']} nodes, {rep['stage1_registrations']} registrations, {rep['stage1_s']} s")
 

@@ -30,7 +30,7 @@ def add_route_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--odometry", default=None, help="kiss-icp (default) or topic:/odom_topic")
     p.add_argument("--selection", default=None, help="adaptive (default) or fixed:DIST_M,YAW_DEG")
     p.add_argument("--method", default=None, help="registration method of stage 1 (default cmr)")
-    p.add_argument("--checkpoint", default=None, help="CMR checkpoint (default models/cmr_small.pt)")
+    p.add_argument("--checkpoint", default=None, help="CMR checkpoint (default models/cmr_small_v4.pt)")
     p.add_argument("--config", type=Path, default=None, help="config file (default config/ltr2.yaml)")
     p.add_argument("--set", dest="overrides", type=parse_set, action="append", default=[], metavar="teach.KEY=VALUE",
                    help="override a teach setting, e.g. --set node_selection.stage1_stride=4")

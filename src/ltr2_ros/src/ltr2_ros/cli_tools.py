@@ -53,7 +53,7 @@ def add_bench_parser(sub: argparse._SubParsersAction) -> None:
                     help="comma-separated registration methods (icp, gicp, ndt, gicp_sg, vgicp, adpgicp, cmr, "
                          "cmr-no-intensity)")
     ol.add_argument("--checkpoint", type=Path, default=None,
-                    help="checkpoint of the cmr method (default: the shipped models/cmr_small.pt)")
+                    help="checkpoint of the cmr method (default: the shipped models/cmr_small_v4.pt)")
     ol.add_argument("--checkpoint-no-intensity", type=Path, default=None,
                     help="checkpoint of cmr-no-intensity (default: models/cmr_small_no_intensity.pt)")
     ol.add_argument("--yaw-noise-deg", type=_floats, default=[0.0, 5.0, 15.0, 30.0],

@@ -163,7 +163,7 @@ class RepeatConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     method: str = "cmr"  #: registration method (cmr, cmr-gicp, cmr-no-intensity, icp, gicp, ndt, adpgicp, ...)
-    checkpoint: str | None = None  #: CMR checkpoint (default models/cmr_small.pt)
+    checkpoint: str | None = None  #: CMR checkpoint (default models/cmr_small_v4.pt)
     switch_delta_m: float = 0.12  #: δ (paper Tab. param), between base poses
     switch_when_behind: bool = True  #: also switch once the node lies behind the robot
     max_switch_per_frame: int = 2  #: nodes the target may advance per radar frame

@@ -42,8 +42,9 @@ METHODS: dict[str, type[Registration]] = {
 
 
 #: learned methods -> the checkpoint shipped for them under models/ (override with ``checkpoint``)
-LEARNED_METHODS: dict[str, str] = {"cmr": "cmr_small.pt", "cmr-no-intensity": "cmr_small_no_intensity.pt",
-                                   "cmr-gicp": "cmr_small.pt"}  # cmr-gicp: the CMR's pose refined by GICP
+#: (the no-intensity ablation has v2's architecture: compare it with v2, models/cmr_small.pt)
+LEARNED_METHODS: dict[str, str] = {"cmr": "cmr_small_v4.pt", "cmr-no-intensity": "cmr_small_no_intensity.pt",
+                                   "cmr-gicp": "cmr_small_v4.pt"}  # cmr-gicp: the CMR's pose refined by GICP
 
 #: every method name build_registration accepts
 ALL_METHODS: tuple[str, ...] = tuple(METHODS) + tuple(LEARNED_METHODS)

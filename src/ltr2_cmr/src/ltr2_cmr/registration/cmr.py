@@ -22,8 +22,8 @@ import torch
 from ltr2_cmr.frames import LidarFrame, RadarFrame
 from ltr2_cmr.registration.base import PreparedTarget, Registration, RegistrationConfig, pose_delta
 
-#: The checkpoint shipped in the repository (trained on simulator data; see README).
-SHIPPED_CHECKPOINT = Path(__file__).resolve().parents[5] / "models" / "cmr_small.pt"
+#: The default checkpoint shipped in the repository (v4, trained on simulator data; see README).
+SHIPPED_CHECKPOINT = Path(__file__).resolve().parents[5] / "models" / "cmr_small_v4.pt"
 
 
 def nominal_T_l_r() -> np.ndarray:
