@@ -565,6 +565,7 @@ def test_moving_points_are_kept_out_of_the_registration(tmp_path, drop):
 
     results = _drive(pipe, world, rng, steps=60, hook=with_person)
     moving = [r.moving_points for r in results[1:]]
+    assert {r.radar_points for r in results} == {150 + n_person}  # every point is finite and counted
     assert min(moving) >= n_person, f"the person's {n_person} returns are outliers of every fit: {moving[:10]}"
     assert max(moving) < n_person + 15, "the static points stay inliers"
     person_seen = [int(np.count_nonzero(p == 99.0)) for p in seen[1:]]

@@ -474,6 +474,7 @@ class FrameResult:
     relocalized: bool = False
     message: str = ""
     moving_points: int = 0  #: Doppler outliers (moving objects, ghosts); dropped with drop_moving_points
+    radar_points: int = 0  #: finite points of the frame (the registration's cost grows with them)
     #: distance since the last accepted registration that observed its node's weak direction
     weak_axis_m: float = 0.0
     times_ms: dict[str, float] = field(default_factory=dict)
@@ -491,6 +492,7 @@ class FrameResult:
                "correction_m": _r(self.correction_m), "correction_deg": _r(self.correction_deg),
                "chi2": _r(self.chi2), "doppler": self.doppler_status, "speed_mps": _r(self.speed_mps),
                "relocalized": self.relocalized, "message": self.message, "moving_points": self.moving_points,
+               "radar_points": self.radar_points,
                "weak_axis_m": round(self.weak_axis_m, 2),
                "times_ms": {k: round(v, 2) for k, v in self.times_ms.items()}}
         if self.T_route_base is not None:
@@ -759,6 +761,7 @@ class RepeatPipeline:
             wheel = (wheel[0], self.cfg.wheel_noise.covariance(wheel[0]))
         times: dict[str, float] = {}
         moving = 0  # Doppler outliers in this frame (counted once the Doppler has run)
+        points = 0  # finite points (counted once the frame is cleaned)
         stamp = float(frame.stamp)
         self.m += 1
         m = self.m
@@ -769,8 +772,8 @@ class RepeatPipeline:
                 self.latencies_ms.append(times["total"])
             T_rs = self.last_T_route_s
             return FrameResult(stamp, m, status, command, None if T_rs is None else T_rs @ invert(self.T_bs), T_rs,
-                               self.target, times_ms=times, moving_points=moving, weak_axis_m=self.weak_axis_m,
-                               **kw)
+                               self.target, times_ms=times, moving_points=moving, radar_points=points,
+                               weak_axis_m=self.weak_axis_m, **kw)
 
         # time checks
         if self.last_stamp is not None and stamp < self.last_stamp - self.cfg.health.max_time_jump_back_s:
@@ -780,6 +783,7 @@ class RepeatPipeline:
         dt = None if self.last_stamp is None else stamp - self.last_stamp
         n_raw = len(frame)
         frame = self._clean(frame)
+        points = len(frame)
         if len(frame) < self.cfg.min_radar_points:
             self.last_stamp = stamp
             message = f"only {len(frame)} finite points"
