@@ -314,11 +314,13 @@ def test_dead_reckoning_along_a_corridor_stops_the_robot_at_its_bound(tmp_path):
     start = world.T_route_base[:2, 3].copy()
     res = _drive(pipe, world, np.random.default_rng(21), steps=300)
     assert all(r.registration_ok for r in res[:40]), "the corridor's registrations are accepted ..."
-    assert res[40].weak_axis_m > 1.0 and pipe.dead_reckoning_m == 0.0  # ... and the distance still grows
+    assert res[40].weak_axis_m > 1.0  # ... and the distance still grows
+    assert all(r.status.state != HealthState.LOST for r in res[1:41])  # the 3 m bound never trips
     last = res[-1]
     assert last.status.state == HealthState.LOST and "degenerate" in last.status.reason
     assert last.command.v == 0.0 and last.command.omega == 0.0
     assert not pipe.finished  # relocalizations against corridor nodes did not let it go on
+    assert pipe.dead_reckoning_m == 0.0  # they were accepted: it is the weak-axis bound that holds it
     travelled = float(np.linalg.norm(world.T_route_base[:2, 3] - start))
     assert 6.0 <= pipe.weak_axis_m < 7.0 and travelled < 7.5, (pipe.weak_axis_m, travelled)
 

@@ -813,8 +813,9 @@ class RepeatPipeline:
                 # lost a moment ago: the dead-reckoned estimate is still the best prior
                 motion = D if D is not None else np.eye(4)
                 self.last_T_route_s = self._on_terrain(self.last_T_route_s @ motion)
-                self.dead_reckoning_m += float(np.linalg.norm(motion[:3, 3]))
-                self.weak_axis_m += float(np.linalg.norm(motion[:3, 3]))
+                step = float(np.linalg.norm(motion[:3, 3]))
+                self.dead_reckoning_m += step
+                self._advance_weak_axis(None, step)
                 if self._local_failures >= pr.local_attempts_before_reset:
                     self.relocalization_used = (0.0, 0.0)
                     self._local_failures = 0
@@ -973,7 +974,7 @@ class RepeatPipeline:
         step = float(np.linalg.norm(motion[:3, 3]))
         self.blind_m += step
         self.dead_reckoning_m += step
-        self.weak_axis_m += step
+        self._advance_weak_axis(None, step)
         self.last_T_route_s = T_route_s
         self.last_T_ln_s = invert(self.targets.T_route_l[self.target]) @ T_route_s
         reason = f"{message}, {self.blind_m:.2f} of {self.cfg.blind_dead_reckoning_m:.2f} m blind on the wheels"
