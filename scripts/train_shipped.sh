@@ -5,7 +5,8 @@
 # a 2-core machine, ~35 min) and export the best epoch of each as a slim checkpoint; both ran
 # the first 16 epochs of a 30-epoch schedule (validation RTE flat from epoch 11 on). Then the
 # two fine-tunes that lead to the default, each from the one before (train.init_from):
-# models/cmr_small_fullres.pt (6 epochs, ~30 min) and models/cmr_small_v4.pt (3 epochs, ~10 min).
+# models/cmr_small_fullres.pt (6 epochs, ~30 min) and models/cmr_small_v4.pt (3 epochs, ~10 min),
+# and beside them the same chain without intensity (models/cmr_small_v4_no_intensity.pt).
 #   scripts/train_shipped.sh [EPOCHS [STOP_AFTER]]        (default 30 16)
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -41,10 +42,20 @@ for pid in "${pids[@]}"; do wait "$pid"; done
 for cfg in small small_no_intensity; do
     $ENV python3 -c "from ltr2_cmr.cmr.export import slim_checkpoint as s; print(s('runs/train/$cfg/best.pt', 'models/cmr_$cfg.pt'))"
 done
-# the fine-tunes, exported from their last epoch (small_fullres: its best was epoch 1 of 6)
-for cfg in small_fullres small_v4; do
+# the fine-tunes, each chain from the one before (train.init_from), the network and its
+# no-intensity ablation side by side (one core each). small_fullres (its best was epoch 1 of
+# 6) and v4 are exported from their last epoch; small_fullres_no_intensity is not shipped:
+# small_v4_no_intensity starts from runs/train/small_fullres_no_intensity/last.pt.
+finetune() {
+    local cfg=$1
     OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 $ENV ltr2 train --config "config/cmr/$cfg.yaml" --data "${DATA[@]}" \
         --val runs/val_bags --out "runs/train/$cfg" --cache runs/train/cache --set train.num_workers=0 \
         --quiet > "runs/train/$cfg.log" 2>&1
-    $ENV python3 -c "from ltr2_cmr.cmr.export import slim_checkpoint as s; print(s('runs/train/$cfg/last.pt', 'models/cmr_$cfg.pt'))"
-done
+}
+export_last() {
+    $ENV python3 -c "from ltr2_cmr.cmr.export import slim_checkpoint as s; print(s('runs/train/$1/last.pt', 'models/cmr_$1.pt'))"
+}
+(finetune small_fullres && export_last small_fullres && finetune small_v4 && export_last small_v4) &
+chain=$!
+finetune small_fullres_no_intensity && finetune small_v4_no_intensity && export_last small_v4_no_intensity
+wait "$chain"

@@ -105,21 +105,62 @@ def default_cmr_config_path(size: str = "small") -> Path:
     return default_config_dir() / "cmr" / f"{size}.yaml"
 
 
-def load_cmr_config(path: str | Path) -> tuple[str, CMRModelConfig, dict[str, Any]]:
-    """Read ``config/cmr/<size>.yaml``: ``(name, CMRModelConfig(model:), train: as a dict)``.
+def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    """``over`` on top of ``base``: mappings merge key by key, anything else (lists too) is replaced."""
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
 
-    ``path`` may also be a bare size name (``small``, ``paper``) looked up in ``config/cmr``.
-    """
+
+def _resolve_path(path: str | Path, relative_to: Path | None = None) -> Path:
+    """A config path, or a bare size name (``small``) looked up beside ``relative_to`` or in ``config/cmr``."""
     p = Path(path)
-    if not p.exists() and p.suffix == "" and len(p.parts) == 1:
-        p = default_cmr_config_path(str(path))
+    if p.suffix == "" and len(p.parts) == 1:
+        beside = None if relative_to is None else relative_to / f"{p.name}.yaml"
+        return beside if beside is not None and beside.exists() else default_cmr_config_path(p.name)
+    if relative_to is not None and not p.is_absolute():
+        return relative_to / p
+    return p
+
+
+def _read_tree(p: Path, chain: tuple[Path, ...] = ()) -> dict[str, Any]:
+    """The YAML of ``p`` with its ``base:`` chain merged under it (a variant names only what it changes)."""
+    key = p.resolve()
+    if key in chain:
+        raise ValueError(f"{p}: 'base' chain loops: " + " -> ".join(str(c.name) for c in (*chain, key)))
     with open(p) as fh:
         raw = yaml.safe_load(fh) or {}
     if not isinstance(raw, dict):
         raise ValueError(f"{p}: expected a mapping at the top level")
-    unknown = set(raw) - {"name", "model", "train"}
+    unknown = set(raw) - {"name", "base", "model", "train"}
     if unknown:
         raise ValueError(f"{p}: unknown top-level keys {sorted(unknown)}")
+    for section in ("model", "train"):
+        if raw.get(section) is not None and not isinstance(raw[section], dict):
+            raise ValueError(f"{p}: '{section}' must be a mapping")
+    base = raw.pop("base", None)
+    if base is None:
+        return raw
+    base_path = _resolve_path(str(base), p.parent)
+    if not base_path.exists():
+        raise FileNotFoundError(f"{p}: base config '{base}' not found ({base_path})")
+    tree = _read_tree(base_path, (*chain, key))
+    tree.pop("name", None)  # a variant is its own config: its name is its own or its file's
+    return _merge(tree, raw)
+
+
+def load_cmr_config(path: str | Path) -> tuple[str, CMRModelConfig, dict[str, Any]]:
+    """Read ``config/cmr/<size>.yaml``: ``(name, CMRModelConfig(model:), train: as a dict)``.
+
+    ``path`` may also be a bare size name (``small``, ``paper``) looked up in ``config/cmr``.
+    A file may start from another with ``base: <name or path>`` (relative to its own folder)
+    and give only what differs: mappings merge key by key, lists and values replace.
+    """
+    p = Path(path)
+    if not p.exists():
+        p = _resolve_path(path)
+    raw = _read_tree(p)
     name = str(raw.get("name") or p.stem)
     model = CMRModelConfig(**(raw.get("model") or {}))
     train = dict(raw.get("train") or {})
