@@ -264,6 +264,16 @@ def test_full_resolution_levels_share_the_pooled_models_weights_and_cache():
         tiny_cfg(full_resolution_levels=[0])
 
 
+def test_cached_lidar_xyz_is_laid_out_row_per_pixel():
+    """The levels gather pixel rows of the cached xyz every radar frame; a channel-strided
+    layout gives the same numbers at ~20x the cost of that gather (README, latency)."""
+    model = build_model(tiny_cfg(full_resolution_levels=[1, 2], full_resolution_search_window=(3, 5))).eval()
+    with torch.no_grad():
+        feats = model.encode_lidar(synthetic_batch())
+    assert feats.full_xyz.is_contiguous() and all(x.is_contiguous() for x in feats.xyz)
+    assert feats.full_xyz.shape[-1] == 3
+
+
 def test_lidar_features_do_not_depend_on_prior():
     model = build_model(tiny_cfg()).eval()
     batch = synthetic_batch()

@@ -821,7 +821,9 @@ class CMRNet(nn.Module):
             pad = (0, Ws * fw - W, 0, Hs * fh - H)
             s = F.avg_pool2d(F.pad(xyz * m, pad), (fh, fw))
             c = F.avg_pool2d(F.pad(m, pad), (fh, fw))
-            out.append((s / c.clamp_min(1e-6)).permute(0, 2, 3, 1))
+            # contiguous (B, Hs, Ws, 3): the levels gather rows of it every radar frame, and
+            # index_select over rows strided by Hs*Ws ran ~20x slower (1.9 ms a level, measured)
+            out.append((s / c.clamp_min(1e-6)).permute(0, 2, 3, 1).contiguous())
         return out
 
     # -- public API -----------------------------------------------------------------------
@@ -840,7 +842,7 @@ class CMRNet(nn.Module):
         full_xyz = full_valid = None
         if self.cfg.full_resolution_levels:
             full_valid = mask[:, 0] & torch.isfinite(geo).all(1)
-            full_xyz = torch.where(full_valid[:, None], geo, torch.zeros_like(geo)).permute(0, 2, 3, 1)
+            full_xyz = torch.where(full_valid[:, None], geo, torch.zeros_like(geo)).permute(0, 2, 3, 1).contiguous()
         return LidarFeatures(geometry=g_feats, intensity=i_feats, xyz=xyz, valid=masks,
                              row_elevation=self._row_elevation(geo, mask), image_size=tuple(geo.shape[-2:]),
                              full_xyz=full_xyz, full_valid=full_valid)
