@@ -9,7 +9,8 @@ from ltr2_cmr.cmr.train import TrainError, load_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
 SHIPPED = [("cmr_small.pt", "small.yaml"), ("cmr_small_no_intensity.pt", "small_no_intensity.yaml"),
-           ("cmr_small_fullres.pt", "small_fullres.yaml"), ("cmr_small_v4.pt", "small_v4.yaml")]
+           ("cmr_small_fullres.pt", "small_fullres.yaml"), ("cmr_small_v4.pt", "small_v4.yaml"),
+           ("cmr_small_v4_no_intensity.pt", "small_v4_no_intensity.yaml")]
 
 
 @pytest.mark.parametrize("checkpoint, config", SHIPPED)
@@ -25,3 +26,11 @@ def test_a_checkpoint_of_another_config_is_refused():
     _, other, _ = load_cmr_config(ROOT / "config" / "cmr" / "small_no_intensity.yaml")
     with pytest.raises(TrainError, match="trained with another model config"):
         load_checkpoint(ROOT / "models" / "cmr_small.pt", expected_model_config=other)
+
+
+def test_the_default_ablation_is_the_default_network_without_intensity():
+    from ltr2_cmr.registration import build_registration
+
+    net, ablation = build_registration("cmr"), build_registration("cmr-no-intensity")
+    assert net.model.cfg.use_intensity and not ablation.model.cfg.use_intensity
+    assert ablation.model.cfg.model_copy(update={"use_intensity": True}) == net.model.cfg

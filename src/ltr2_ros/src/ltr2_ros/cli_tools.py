@@ -55,7 +55,7 @@ def add_bench_parser(sub: argparse._SubParsersAction) -> None:
     ol.add_argument("--checkpoint", type=Path, default=None,
                     help="checkpoint of the cmr method (default: the shipped models/cmr_small_v4.pt)")
     ol.add_argument("--checkpoint-no-intensity", type=Path, default=None,
-                    help="checkpoint of cmr-no-intensity (default: models/cmr_small_no_intensity.pt)")
+                    help="checkpoint of cmr-no-intensity (default: models/cmr_small_v4_no_intensity.pt)")
     ol.add_argument("--yaw-noise-deg", type=_floats, default=[0.0, 5.0, 15.0, 30.0],
                     help="extra prior yaw noise levels, degrees (default 0,5,15,30)")
     ol.add_argument("--stride", type=int, default=5, help="evaluate every N-th repeat radar frame (default 5)")

@@ -42,8 +42,9 @@ METHODS: dict[str, type[Registration]] = {
 
 
 #: learned methods -> the checkpoint shipped for them under models/ (override with ``checkpoint``)
-#: (the no-intensity ablation has v2's architecture: compare it with v2, models/cmr_small.pt)
-LEARNED_METHODS: dict[str, str] = {"cmr": "cmr_small_v4.pt", "cmr-no-intensity": "cmr_small_no_intensity.pt",
+#: (cmr-no-intensity: v4 without its intensity branches, trained the same way; v2's ablation,
+#: models/cmr_small_no_intensity.pt, compares with v2, models/cmr_small.pt)
+LEARNED_METHODS: dict[str, str] = {"cmr": "cmr_small_v4.pt", "cmr-no-intensity": "cmr_small_v4_no_intensity.pt",
                                    "cmr-gicp": "cmr_small_v4.pt"}  # cmr-gicp: the CMR's pose refined by GICP
 
 #: every method name build_registration accepts
