@@ -121,3 +121,43 @@ def test_a_finished_prefetch_taken_before_its_callback_gives_the_target_not_the_
         assert 12.5 in targets.prepare_ms
     finally:
         targets.close()
+
+
+_ORPHAN_SCRIPT = """
+import multiprocessing as mp, os, sys, time
+from ltr2_ros.repeat import _exit_with_parent
+
+def worker(q):
+    _exit_with_parent(os.getppid(), period_s=0.05)  # what the prefetch process's initializer does
+    q.put(os.getpid())
+    time.sleep(60)  # an idle prefetch process waiting for work
+
+if __name__ == "__main__":
+    ctx = mp.get_context("spawn")
+    q = ctx.Queue()
+    ctx.Process(target=worker, args=(q,)).start()
+    print(q.get(timeout=60), flush=True)
+    os._exit(0)  # the repeat dies without its shutdown (as under SIGKILL)
+"""
+
+
+def test_the_prefetch_process_ends_when_the_repeat_dies_without_closing_it(tmp_path):
+    import subprocess
+    import sys
+
+    script = tmp_path / "orphan.py"
+    script.write_text(_ORPHAN_SCRIPT)
+    out = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120, check=True)
+    pid = int(out.stdout.split()[-1])
+    deadline = time.monotonic() + 10.0
+    while time.monotonic() < deadline:
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return  # gone
+        with open(f"/proc/{pid}/stat") as fh:  # reaped by init? a zombie counts as gone
+            if fh.read().split(")")[-1].split()[0] == "Z":
+                return
+        time.sleep(0.05)
+    os.kill(pid, 9)
+    pytest.fail("the orphaned prefetch process was still running 10 s after its parent died")

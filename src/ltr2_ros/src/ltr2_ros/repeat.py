@@ -252,6 +252,7 @@ def _worker_init(route_path: str, method: Any, node_frames: dict[int, LidarFrame
         os.nice(5)
     except OSError:  # not permitted here: run at the normal priority
         pass
+    _exit_with_parent(os.getppid())
     from ltr2_gtsam.route_db import Route
 
     _WORKER["targets"] = RouteTargets(Route.open(route_path, require_complete=True), method,
@@ -264,6 +265,22 @@ class _Prefetched(NamedTuple):
     target: Any
     degeneracy: Degeneracy | None
     prepare_ms: float
+
+
+def _exit_with_parent(parent: int, period_s: float = 1.0) -> threading.Thread:
+    """End this process once ``parent`` is gone. A repeat killed without its shutdown (SIGKILL,
+    a crash) otherwise leaves the idle prefetch process behind, holding the route's memory
+    (seen: one stayed 25 min after its run was killed with SIGTERM)."""
+    import os
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(period_s)
+        os._exit(0)
+
+    th = threading.Thread(target=watch, name="ltr2-prefetch-parent-watch", daemon=True)
+    th.start()
+    return th
 
 
 def _worker_prepare(n: int) -> _Prefetched:
