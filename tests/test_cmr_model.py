@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import pytest
 
@@ -272,6 +273,46 @@ def test_cached_lidar_xyz_is_laid_out_row_per_pixel():
         feats = model.encode_lidar(synthetic_batch())
     assert feats.full_xyz.is_contiguous() and all(x.is_contiguous() for x in feats.xyz)
     assert feats.full_xyz.shape[-1] == 3
+
+
+@pytest.mark.parametrize("pickler", ["pickle", "forking"])
+def test_cached_lidar_features_pickle_as_one_buffer_and_give_the_same_pose(pickler):
+    """A prefetch process hands a node's features to the repeat: one flat buffer (cheap to
+    receive while a frame runs), the same tensors and the same pose to the last bit. torch's
+    ForkingPickler (what a process pool uses) takes the same path."""
+    import pickle
+    from multiprocessing.reduction import ForkingPickler
+
+    from ltr2_cmr.cmr.model import _unpack_lidar_features
+
+    model = build_model(tiny_cfg(full_resolution_levels=[1, 2], full_resolution_search_window=(3, 5))).eval()
+    batch = synthetic_batch()
+    with torch.no_grad():
+        feats = model.encode_lidar(batch)
+    assert feats.__reduce_ex__(5)[0] is _unpack_lidar_features
+    dumps, loads = (pickle.dumps, pickle.loads) if pickler == "pickle" else (ForkingPickler.dumps, ForkingPickler.loads)
+    back = loads(dumps(feats))
+    pairs = [(getattr(feats, k), getattr(back, k)) for k in ("row_elevation", "full_xyz", "full_valid")]
+    for k in ("geometry", "intensity", "xyz", "valid"):
+        pairs += list(zip(getattr(feats, k), getattr(back, k), strict=True))
+    for a, b in pairs:
+        assert a.dtype == b.dtype and a.shape == b.shape and a.stride() == b.stride() and torch.equal(a, b)
+    assert back.image_size == feats.image_size
+    with torch.no_grad():
+        assert torch.equal(model.forward_radar(back, batch).T, model.forward_radar(feats, batch).T)
+
+
+def test_lidar_features_outside_the_cache_layout_pickle_as_usual():
+    """A strided view (or a tensor in autograd) keeps torch's own pickling, strides included."""
+    import pickle
+
+    model = build_model(tiny_cfg()).eval()
+    with torch.no_grad():
+        feats = model.encode_lidar(synthetic_batch())
+    x = feats.xyz[0]
+    strided = replace(feats, xyz=[x.permute(0, 3, 1, 2).contiguous().permute(0, 2, 3, 1)] + feats.xyz[1:])
+    back = pickle.loads(pickle.dumps(strided))
+    assert back.xyz[0].stride() == strided.xyz[0].stride() and torch.equal(back.xyz[0], x)
 
 
 def test_lidar_features_do_not_depend_on_prior():

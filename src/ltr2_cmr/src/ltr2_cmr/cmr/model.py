@@ -67,7 +67,9 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, fields, replace
+from typing import Any
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -213,7 +215,7 @@ class SwinBlock(nn.Module):
         x = x + h[:, :H, :W]
         return x + self.mlp(self.norm2(x))
 
-    def sparse_plan(self, grid: _SparseGrid) -> _WindowPlan:
+    def sparse_plan(self, grid: _SparseGrid, device: torch.device) -> _WindowPlan:
         """Where each valid pixel of ``grid`` goes in this block's windows (mask-only work,
         shared by every encoder with the same geometry). A token's window is
         ``floor((row - shift) / wh), floor((col - shift) / ww)`` (the rolled, region-masked
@@ -221,16 +223,15 @@ class SwinBlock(nn.Module):
         only the occupied windows are built."""
         B, N = grid.valid.shape
         r, c = grid.coords[..., 0] - self.sh, grid.coords[..., 1] - self.sw
-        wr = torch.div(r, self.wh, rounding_mode="floor")
-        wc = torch.div(c, self.ww, rounding_mode="floor")
+        wr, wc = r // self.wh, c // self.ww  # numpy's // floors, as the shifted partition needs
         o_r, o_c = (1 if self.sh else 0), (1 if self.sw else 0)
         n_wr, n_wc = _ceil_div(grid.H, self.wh) + o_r, _ceil_div(grid.W, self.ww) + o_c
         wins = _SparseGrid.from_children((wr + o_r) * n_wc + (wc + o_c), grid.valid, n_wr, n_wc)
         S = self.wh * self.ww
         slot = wins.child_token * S + (r - wr * self.wh) * self.ww + (c - wc * self.ww)  # (B, N)
         fwd = _inverse_index(slot, grid.valid, wins.n * S, N)  # (B, nW*S), N = blank slot
-        bias = (fwd == N).float().mul(NEG_INF).view(B * wins.n, 1, S).expand(-1, S, -1)
-        return _WindowPlan(fwd=fwd, back=slot, bias=bias, n_windows=wins.n)
+        bias = _to_torch((fwd == N) * np.float32(NEG_INF), device).view(B * wins.n, 1, S).expand(-1, S, -1)
+        return _WindowPlan(fwd=_to_torch(fwd, device), back=_to_torch(slot, device), bias=bias, n_windows=wins.n)
 
     def forward_sparse(self, x: torch.Tensor, plan: _WindowPlan) -> torch.Tensor:
         """The same block on the valid pixels only, x (B, N, C) tokens: exactly the dense
@@ -307,28 +308,36 @@ class SwinEncoder(nn.Module):
     def sparse_plan(self, mask: torch.Tensor) -> SparsePlan:
         """All the mask-only bookkeeping of ``forward_sparse`` (pixel -> token grids, window
         and merge layouts per stage). Encoders built from the same config share a plan, so
-        the radar's geometry and intensity branches compute it once per frame."""
+        the radar's geometry and intensity branches compute it once per frame.
+
+        Built in numpy on the CPU and handed over as tensors at the end: it is a few hundred
+        small integer operations on ~300 pixels, each of which costs torch's per-op dispatch
+        (~10 us) against numpy's ~1 us, and it was a tenth of a radar frame in torch."""
         ph, pw = self.patch
         B, _, H, W = mask.shape
+        dev = mask.device
         H0, W0 = _ceil_div(H, ph), _ceil_div(W, pw)
-        pix, pix_ok = _compact(mask.reshape(B, H * W).bool())  # (B, P)
+        pix, pix_ok = _compact(mask.reshape(B, H * W).bool().cpu().numpy())  # (B, P)
         pr, pc = pix // W, pix % W
         grid = _SparseGrid.from_children((pr // ph) * W0 + pc // pw, pix_ok, H0, W0)
-        plan = SparsePlan(pix=pix, pix_ok=pix_ok, sub=(pr % ph) * pw + (pc % pw), pix_token=grid.child_token)
+        plan = SparsePlan(pix=_to_torch(pix, dev), pix_ok=_to_torch(pix_ok, dev),
+                          sub=_to_torch((pr % ph) * pw + (pc % pw), dev), pix_token=_to_torch(grid.child_token, dev))
         for s, blocks in enumerate(self.stages):
             wins: dict[tuple[int, int, int, int], _WindowPlan] = {}
             for blk in blocks:
                 key = (blk.wh, blk.ww, blk.sh, blk.sw)
                 if key not in wins:
-                    wins[key] = blk.sparse_plan(grid)
+                    wins[key] = blk.sparse_plan(grid, dev)
             merge = nxt = None
             if s < len(self.merges):
                 r, c = grid.coords[..., 0], grid.coords[..., 1]
                 Hn, Wn = _ceil_div(grid.H, 2), _ceil_div(grid.W, 2)
                 nxt = _SparseGrid.from_children((r // 2) * Wn + c // 2, grid.valid, Hn, Wn)
                 slot = nxt.child_token * 4 + (r % 2) + 2 * (c % 2)  # PatchMerging's concatenation order
-                merge = _inverse_index(slot, grid.valid, nxt.n * 4, grid.n)
-            plan.stages.append(_StagePlan(grid=grid, windows=wins, merge=merge))
+                merge = _to_torch(_inverse_index(slot, grid.valid, nxt.n * 4, grid.n), dev)
+            plan.stages.append(_StagePlan(coords=_to_torch(grid.coords, dev), valid=_to_torch(grid.valid, dev),
+                                          idmap=_to_torch(grid.idmap, dev), H=grid.H, W=grid.W,
+                                          windows=wins, merge=merge))
             grid = nxt
         return plan
 
@@ -344,19 +353,19 @@ class SwinEncoder(nn.Module):
         vals = torch.cat([vals, torch.ones_like(vals[..., :1])], -1) * plan.pix_ok[..., None].to(x.dtype)
         wt = self.embed.weight.permute(2, 3, 0, 1).reshape(ph * pw, -1, cin + 1)  # (ph*pw, C0, cin+1)
         contrib = torch.einsum("bpi,bpoi->bpo", vals, wt[plan.sub])  # (B, P, C0)
-        st = plan.stages[0].grid
+        st = plan.stages[0]
         c0 = contrib.shape[-1]
         tok = x.new_zeros(B, st.n, c0).scatter_add_(1, plan.pix_token[..., None].expand(-1, -1, c0), contrib)
         f = self.embed_norm(tok + self.embed.bias) * st.valid[..., None]
         out: list[SparseStage] = []
         for s, blocks in enumerate(self.stages):
             sp = plan.stages[s]
-            vm = sp.grid.valid[..., None].to(f.dtype)
+            vm = sp.valid[..., None].to(f.dtype)
             for blk in blocks:
                 f = blk.forward_sparse(f, sp.windows[(blk.wh, blk.ww, blk.sh, blk.sw)]) * vm
-            out.append(SparseStage(f, sp.grid.coords, sp.grid.valid, sp.grid.idmap, (sp.grid.H, sp.grid.W)))
+            out.append(SparseStage(f, sp.coords, sp.valid, sp.idmap, (sp.H, sp.W)))
             if sp.merge is not None:
-                nxt = plan.stages[s + 1].grid
+                nxt = plan.stages[s + 1]
                 C = f.shape[-1]
                 cat = _gather_rows(F.pad(f, (0, 0, 0, 1)), sp.merge).view(B, nxt.n, 4 * C)
                 merge = self.merges[s]
@@ -364,32 +373,41 @@ class SwinEncoder(nn.Module):
         return out
 
 
-def _inverse_index(slot: torch.Tensor, ok: torch.Tensor, size: int, blank: int) -> torch.Tensor:
-    """slot (B, N) distinct targets in [0, size) for the ``ok`` entries -> (B, size) long: the
+def _to_torch(a: np.ndarray, device: torch.device) -> torch.Tensor:
+    """A plan array as a tensor (zero-copy on the CPU)."""
+    return torch.from_numpy(np.ascontiguousarray(a)).to(device)
+
+
+def _inverse_index(slot: np.ndarray, ok: np.ndarray, size: int, blank: int) -> np.ndarray:
+    """slot (B, N) distinct targets in [0, size) for the ``ok`` entries -> (B, size) int64: the
     entry that went to each target, ``blank`` where none did."""
-    B, N = slot.shape
-    inv = torch.full((B, size + 1), blank, dtype=torch.long, device=slot.device)
-    src = torch.arange(N, device=slot.device).expand(B, N)
-    inv.scatter_(1, torch.where(ok, slot, torch.full_like(slot, size)), src)
-    return inv[:, :size]
+    inv = np.full((slot.shape[0], size), blank, dtype=np.int64)
+    b, j = np.nonzero(ok)
+    inv[b, slot[b, j]] = j
+    return inv
 
 
-def _compact(occ: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def _compact(occ: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """occ (B, L) bool -> (indices (B, N), valid (B, N)): the occupied positions first (in
-    increasing order), N = the largest count in the batch (at least 1)."""
-    n = max(int(occ.sum(-1).max().item()) if occ.numel() else 0, 1)
-    order = torch.argsort((~occ).to(torch.int8), dim=1, stable=True)[:, :n]
-    return order, torch.gather(occ, 1, order)
+    increasing order), N = the largest count in the batch (at least 1). The indices past a
+    row's count are 0: they belong to invalid entries, which every user masks."""
+    counts = occ.sum(1)
+    n = max(int(counts.max()) if occ.size else 0, 1)
+    order = np.zeros((occ.shape[0], n), dtype=np.int64)
+    for b, row in enumerate(occ):  # one flatnonzero per row: far cheaper than a full argsort
+        idx = np.flatnonzero(row)
+        order[b, :idx.size] = idx
+    return order, np.arange(n) < counts[:, None]
 
 
 @dataclass
 class _SparseGrid:
-    """Occupied cells of an (H, W) grid as a compact token list."""
+    """Occupied cells of an (H, W) grid as a compact token list (numpy, while a plan is built)."""
 
-    coords: torch.Tensor  #: (B, N, 2) long (row, col)
-    valid: torch.Tensor  #: (B, N) bool
-    idmap: torch.Tensor  #: (B, H * W) long token index per cell, -1 where empty
-    child_token: torch.Tensor  #: (B, P) token index of each child (0 for invalid children)
+    coords: np.ndarray  #: (B, N, 2) int64 (row, col)
+    valid: np.ndarray  #: (B, N) bool
+    idmap: np.ndarray  #: (B, H * W) int64 token index per cell, -1 where empty
+    child_token: np.ndarray  #: (B, P) token index of each child (0 for invalid children)
     H: int
     W: int
 
@@ -398,17 +416,19 @@ class _SparseGrid:
         return self.coords.shape[1]
 
     @staticmethod
-    def from_children(parent: torch.Tensor, child_ok: torch.Tensor, H: int, W: int) -> _SparseGrid:
+    def from_children(parent: np.ndarray, child_ok: np.ndarray, H: int, W: int) -> _SparseGrid:
         B = parent.shape[0]
-        parent = torch.where(child_ok, parent, torch.zeros_like(parent))
-        occ = torch.zeros(B, H * W, dtype=torch.long, device=parent.device)
-        occ = occ.scatter_add_(1, parent, child_ok.long()) > 0
+        parent = np.where(child_ok, parent, 0)
+        rows = np.arange(B)[:, None]
+        occ = np.zeros((B, H * W), dtype=bool)
+        b, j = np.nonzero(child_ok)
+        occ[b, parent[b, j]] = True  # a cell is occupied if any valid child falls in it
         order, valid = _compact(occ)
-        ids = torch.arange(order.shape[1], device=parent.device).expand_as(order)
-        idmap = torch.full((B, H * W), -1, dtype=torch.long, device=parent.device)
-        idmap.scatter_(1, order, torch.where(valid, ids, torch.full_like(ids, -1)))
-        child = torch.gather(idmap, 1, parent).clamp_min(0)
-        coords = torch.stack([order // W, order % W], -1)
+        idmap = np.full((B, H * W), -1, dtype=np.int64)
+        b, j = np.nonzero(valid)
+        idmap[b, order[b, j]] = j
+        child = idmap[rows, parent].clip(min=0)
+        coords = np.stack([order // W, order % W], -1)
         return _SparseGrid(coords, valid, idmap, child, H, W)
 
 
@@ -422,9 +442,17 @@ class _WindowPlan:
 
 @dataclass
 class _StagePlan:
-    grid: _SparseGrid
+    coords: torch.Tensor  #: (B, N, 2) long (row, col) of the stage's tokens
+    valid: torch.Tensor  #: (B, N) bool
+    idmap: torch.Tensor  #: (B, H * W) long token index per pixel, -1 where blank
+    H: int
+    W: int
     windows: dict  #: (wh, ww, sh, sw) -> _WindowPlan
     merge: torch.Tensor | None  #: (B, N_next * 4) token feeding each merge slot (N: blank)
+
+    @property
+    def n(self) -> int:
+        return self.coords.shape[1]
 
 
 @dataclass
@@ -511,6 +539,54 @@ class LidarFeatures:
         if self.batch_size != 1:
             raise ValueError("expand needs a batch-1 LidarFeatures")
         return self._map(lambda t: t.expand((batch,) + t.shape[1:]))
+
+    def __reduce_ex__(self, protocol: int):
+        """Pickle as one flat byte buffer and a layout when every tensor is a contiguous CPU
+        tensor outside autograd (a cached node's features), else as usual.
+
+        A node's features are ~20 tensors. A prefetch process hands them to the repeat, and the
+        repeat's receiving thread holds the GIL while it unpickles them beside the frame in
+        flight: ~2 ms as torch tensors by value, ~8 ms through torch's shared memory (one file
+        descriptor per tensor), ~0.1 ms as one buffer (measured, v4)."""
+        slots: list[tuple[str, int | None, torch.Tensor]] = []  # (field, list index, tensor)
+        lists: dict[str, int] = {}
+        others: dict[str, Any] = {}
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, torch.Tensor):
+                slots.append((f.name, None, v))
+            elif isinstance(v, list):
+                lists[f.name] = len(v)
+                slots += [(f.name, i, t) for i, t in enumerate(v)]
+            else:
+                others[f.name] = v
+        if not all(t.device.type == "cpu" and not t.requires_grad and t.is_contiguous() for _, _, t in slots):
+            return super().__reduce_ex__(protocol)
+        parts, layout, off = [], [], 0
+        for name, i, t in slots:
+            a = t.numpy()
+            pad = -off % 64  # every tensor starts aligned
+            parts += [np.zeros(pad, np.uint8), a.reshape(-1).view(np.uint8)]
+            off += pad
+            layout.append((name, i, a.dtype.str, a.shape, off))
+            off += a.nbytes
+        buf = np.concatenate(parts) if parts else np.zeros(0, np.uint8)
+        return _unpack_lidar_features, (buf, layout, lists, others)
+
+
+def _unpack_lidar_features(buf: np.ndarray, layout: list, lists: dict[str, int], others: dict) -> LidarFeatures:
+    """Inverse of ``LidarFeatures.__reduce_ex__``: tensors as views of the one buffer."""
+    vals: dict = {name: [None] * n for name, n in lists.items()}
+    vals.update(others)
+    for name, i, dtype, shape, off in layout:
+        dt = np.dtype(dtype)
+        n = int(np.prod(shape, dtype=np.int64)) * dt.itemsize
+        t = torch.from_numpy(buf[off:off + n].view(dt).reshape(shape))
+        if i is None:
+            vals[name] = t
+        else:
+            vals[name][i] = t
+    return LidarFeatures(**vals)
 
 
 @dataclass

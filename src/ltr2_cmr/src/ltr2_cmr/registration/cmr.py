@@ -98,7 +98,7 @@ class CMRRegistration(Registration):
         batch = {k: v.to(self.device) for k, v in batch.items()}
         with torch.inference_mode():  # ~10 % faster than no_grad on the 2-core CPU (measured)
             features = self.model.encode_lidar(batch)
-        target.payload = {"batch": batch, "features": features}
+        target.payload = {"features": features}  # the LiDAR images themselves are not needed again
         if self._refiner is not None:  # GICP's target: the downsampled cloud with its normals
             target.payload["refine"] = self._refiner._prepare(target.points, target.points)
         target.prepare_ms = (time.perf_counter() - t0) * 1e3
@@ -133,7 +133,7 @@ class CMRRegistration(Registration):
             "radar_point_valid": torch.ones(1, len(pts), dtype=torch.bool),
             "T_prior": torch.from_numpy(T_init[None].astype(f32)),
         }
-        batch = {**target.payload["batch"], **{k: v.to(self.device) for k, v in radar_batch.items()}}
+        batch = {k: v.to(self.device) for k, v in radar_batch.items()}
         with torch.inference_mode():  # ~10 % faster than no_grad on the 2-core CPU (measured)
             out = self.model.forward_radar(target.payload["features"], batch)
         delta = out.T[0].detach().cpu().double().numpy()
