@@ -66,6 +66,36 @@ def test_process_prefetch_prepares_the_same_target_in_another_process(tmp_path):
         targets.close()
 
 
+def test_the_prefetch_process_starts_with_the_targets_not_at_the_first_switch(tmp_path):
+    """A pool spawns on its first job; spawning sends the method down a pipe the child reads
+    only after its imports, which held the first switch frame for over a second. The targets
+    start it at once."""
+    targets = _targets(tmp_path, ProcessMethod())
+    try:
+        assert targets._executor._processes, "no prefetch process right after construction"
+        assert targets._ready.result(timeout=60) != os.getpid()
+    finally:
+        targets.close()
+
+
+def test_a_prefetch_process_that_cannot_start_hands_over_to_a_thread(tmp_path, caplog):
+    targets = _targets(tmp_path, ProcessMethod())
+    try:
+        targets._ready.result(timeout=60)
+        for proc in list(targets._executor._processes.values()):
+            proc.kill()  # the worker is gone: the pool breaks
+            proc.join(timeout=30)
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and not targets._executor._broken:
+            time.sleep(0.02)
+        with caplog.at_level("WARNING"):
+            assert targets.prefetch(2)
+        assert targets.worker == "thread" and "prefetch process failed" in caplog.text
+        assert _wait_cached(targets, 2) and targets.target(2).pid == os.getpid()
+    finally:
+        targets.close()
+
+
 def test_a_target_the_process_has_not_finished_is_prepared_at_once(tmp_path):
     targets = _targets(tmp_path, ProcessMethod(delay_s=3.0))
     try:

@@ -35,6 +35,7 @@ import time
 from collections import OrderedDict
 from collections.abc import Callable
 from concurrent.futures import Future, ProcessPoolExecutor, ThreadPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal, NamedTuple
@@ -283,6 +284,13 @@ def _exit_with_parent(parent: int, period_s: float = 1.0) -> threading.Thread:
     return th
 
 
+def _worker_ready() -> int:
+    """The prefetch process's first job: it exists and has run its initializer."""
+    import os
+
+    return os.getpid()
+
+
 def _worker_prepare(n: int) -> _Prefetched:
     targets: RouteTargets = _WORKER["targets"]
     tgt = targets._prepare(n)
@@ -325,6 +333,7 @@ class RouteTargets:
         self._degeneracy: dict[int, Degeneracy] = {}
         self._executor: ThreadPoolExecutor | ProcessPoolExecutor | None = None
         self.worker = "inline"
+        self._ready: Future | None = None  #: the prefetch process's start-up job
         if background:
             route_path = getattr(route, "path", None)
             if worker == "process" and getattr(method, "prefetch_in_process", False) and route_path is not None:
@@ -332,6 +341,11 @@ class RouteTargets:
                     1, mp_context=multiprocessing.get_context("spawn"), initializer=_worker_init,
                     initargs=(str(route_path), method, node_frames, self.degeneracy_cfg))
                 self.worker = "process"
+                # Start the process now, not at the first prefetch: a pool spawns on its first
+                # job, and the spawn writes the method (the network) down a pipe that the child
+                # reads only once it has imported torch. At the first target switch that held
+                # one frame's command for 1.1-2.3 s (README, latency).
+                self._ready = self._executor.submit(_worker_ready)
             else:
                 self._executor = ThreadPoolExecutor(1, thread_name_prefix="ltr2-prefetch")
                 self.worker = "thread"
@@ -428,7 +442,11 @@ class RouteTargets:
                 self._file_degeneracy(n, out)
                 self._file_prefetched(n, fut, out.target)
 
-            fut = self._executor.submit(_worker_prepare, n)
+            try:
+                fut = self._executor.submit(_worker_prepare, n)
+            except (BrokenProcessPool, RuntimeError) as exc:  # the process died (its start-up failed)
+                self._fall_back_to_thread(exc)
+                return self.prefetch(n)
             with self._lock:
                 self._pending[n] = fut
             fut.add_done_callback(collect)
