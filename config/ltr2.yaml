@@ -174,6 +174,7 @@ repeat:                # Sec. III-D; read by ltr2_ros.repeat.RepeatConfig
   prefetch_nodes: 2
   prefetch_background: true     # prepare upcoming nodes outside the frames' latency ...
   prefetch_worker: process      # ... in a second process for the CMR (a thread slowed the frames 2.5x: GIL)
+  freeze_gc_at_start: true      # gc.freeze() once localized: no 35-120 ms full collections inside frames
   place_recognition:
     node_stride: 1
     start_window: 8             # first localization tries the route's first nodes, then all (null: all at once)

@@ -201,6 +201,19 @@ def test_closed_loop_with_true_registrations_reaches_the_end_and_switches_in_ord
     assert results[-1].command.v == pytest.approx(0.0, abs=1e-6)
 
 
+@pytest.mark.parametrize("freeze", [True, False])
+def test_the_first_localization_freezes_the_start_up_objects_out_of_the_collector(tmp_path, freeze):
+    """Full collections walk every tracked object (35-120 ms inside a frame with torch and a
+    route loaded); the start-up's objects are frozen once the robot is localized, still standing."""
+    import gc
+
+    gc.unfreeze()
+    pipe, world, _, _ = _pipeline(tmp_path, RepeatConfig(freeze_gc_at_start=freeze))
+    _drive(pipe, world, np.random.default_rng(1), steps=1)
+    assert pipe.initialized
+    assert (gc.get_freeze_count() > 0) == freeze
+
+
 def test_switch_with_lateral_offset_larger_than_delta_uses_the_behind_rule(tmp_path):
     pipe, world, _, T_route_l = _pipeline(tmp_path)
     # put the robot 0.5 m to the side of node 3 (offset > δ = 0.12 m: the δ rule alone never fires)

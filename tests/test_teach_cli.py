@@ -305,7 +305,7 @@ def test_repeat_closed_loop_on_the_tiny_route_reaches_the_end(fixed_route, tmp_p
     assert r["success"], r["failure"]
     assert r["max_run_distance_m"] >= 0.9 * r["route_length_m"]
     assert 0.0 < r["ate_m"] < 0.3 and r["yae_deg"] < 5.0  # localization noise, not a lost robot
-    assert r["latency_ms_median"] > 0 and r["latency_ms_p95"] >= r["latency_ms_median"]
+    assert 0 < r["latency_ms_median"] <= r["latency_ms_p95"] and r["latency_ms_max"] >= r["latency_ms_median"]
     rows = [json.loads(line) for line in (out / "frames.jsonl").read_text().splitlines()]
     assert len(rows) == r["frames"] and rows[-1]["cmd"] == [0.0, 0.0]  # stopped at the route's end
     assert r["end_distance_m"] < 1.5  # ClosedLoopConfig.max_end_distance_m: the robot, not only its estimate

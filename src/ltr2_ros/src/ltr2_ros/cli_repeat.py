@@ -56,7 +56,8 @@ def cmd_repeat(args: argparse.Namespace) -> int:
     except (RouteError, RepeatError, ClosedLoopError) as exc:
         raise ToolError(str(exc)) from exc
     keys = ("success", "failure", "route_length_m", "max_run_distance_m", "ate_m", "ate_std_m", "yae_deg",
-            "yae_std_deg", "localization_error_m", "registration_hz", "latency_ms_median", "latency_ms_p95")
+            "yae_std_deg", "localization_error_m", "registration_hz", "latency_ms_median", "latency_ms_p95",
+            "latency_ms_max")
     print(json.dumps({k: res[k] for k in keys}, indent=1))
     print(f"wrote {args.out}/results.json, frames.jsonl, repeat.png")
     return 0 if res["success"] else 3

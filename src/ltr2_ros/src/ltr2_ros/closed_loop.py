@@ -198,7 +198,8 @@ def run_closed_loop(cfg: ClosedLoopConfig, out: Path, progress: bool = True) -> 
     teach_len = float(np.linalg.norm(np.diff(teach_xy, axis=0), axis=1).sum())
     timeout = cfg.timeout_factor * teach_len / max(rcfg.tracking.speed_mps, 0.1) + 60.0
 
-    rows, ate, yae, xy_rep, loc_err = [], [], [], [], []
+    frame_log: list[str] = []  #: frames.jsonl's rows as JSON, kept out of the garbage collector's scans
+    ate, yae, xy_rep, loc_err = [], [], [], []
     odom_prev: Any = None
     odom_last: Any = None
     wheel_twist = (0.0, 0.0)
@@ -275,7 +276,7 @@ def run_closed_loop(cfg: ClosedLoopConfig, out: Path, progress: bool = True) -> 
                             row[f"{key}_err_flu_m"] = parts["loc_err_flu_m"]
                             row[f"{key}_err_rpy_deg"] = parts["loc_err_rpy_deg"]
                 loc_err.append(row["loc_err_m"])
-            rows.append(row)
+            frame_log.append(json.dumps(row))
             if pipeline.initialized:
                 ate.append(float(d))
                 yae.append(e_yaw)
@@ -308,7 +309,11 @@ def run_closed_loop(cfg: ClosedLoopConfig, out: Path, progress: bool = True) -> 
         failure = f"timeout after {sim.time:.0f} s"
     if not failure and end_gap > cfg.max_end_distance_m:
         failure = f"stopped {end_gap:.2f} m from the route's end (the estimate believed it had arrived)"
+    rows = [json.loads(r) for r in frame_log]
     lat = np.asarray(pipeline.latencies_ms)
+    #: the slowest frame that did not run place recognition (the start's takes ~1 s, standing)
+    lat_tracking = [r["times_ms"]["total"] for r in rows
+                    if "total" in r["times_ms"] and "place_recognition" not in r["times_ms"]]
     reg_ms = np.asarray([r["times_ms"].get("registration", np.nan) for r in rows], float)
     result = {
         "benchmark": "closed_loop_repeat",
@@ -327,14 +332,16 @@ def run_closed_loop(cfg: ClosedLoopConfig, out: Path, progress: bool = True) -> 
         #: the longest stretch dead-reckoned along degenerate nodes' weak direction (a corridor)
         "max_weak_axis_m": round(max((r.get("weak_axis_m", 0.0) for r in rows), default=0.0), 2),
         "latency_ms_median": _stat(lat, np.median), "latency_ms_p95": _stat(lat, lambda a: np.percentile(a, 95)),
+        #: one long stall (a command held for a second) does not show in the p95
+        "latency_ms_max": _stat(lat_tracking, np.max),
         "frames": frames, "sim_seconds": round(sim.time, 2), "wall_seconds": round(wall, 1),
         "states": {s: sum(1 for r in rows if r["state"] == s) for s in sorted({r["state"] for r in rows})},
         "config": json.loads(rcfg.model_dump_json()), "closed_loop": cfg.__dict__, "git_revision": revision,
     }
     (out / "results.json").write_text(json.dumps(result, indent=2, default=str))
     with open(out / "frames.jsonl", "w") as f:
-        for r in rows:
-            f.write(json.dumps(r) + "\n")
+        for r in frame_log:
+            f.write(r + "\n")
     plot_repeat(out / "repeat.png", teach_xy, np.asarray(xy_rep).reshape(-1, 2), np.asarray(ate),
                 f"{scenario} seed {seed}, {cfg.method}: {'success' if not failure else failure[:60]}, "
                 f"ATE {result['ate_m']} m, YAE {result['yae_deg']} deg")

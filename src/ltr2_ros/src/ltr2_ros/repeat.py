@@ -27,6 +27,7 @@ No rospy here: numpy in, numpy out.
 
 from __future__ import annotations
 
+import gc
 import logging
 import math
 import multiprocessing
@@ -202,6 +203,10 @@ class RepeatConfig(BaseModel):
     #: where: "process" for methods whose preparation holds the GIL (the CMR's LiDAR branch: on a
     #: thread it made the frame's own registration 2.5x slower, measured), a thread for the rest
     prefetch_worker: Literal["process", "thread"] = "process"
+    #: once the first frame is localized, collect and freeze every object alive (``gc.freeze``):
+    #: the collector then never rescans the start-up's ~300 k objects (torch, the route, the
+    #: simulator). Without it, full collections inside a frame took 35-120 ms each (measured).
+    freeze_gc_at_start: bool = True
     place_recognition: PlaceRecognitionConfig = Field(default_factory=PlaceRecognitionConfig)
     #: along a direction a node's scan does not constrain (corridors), registrations keep the
     #: prior's translation and count as no information (``ltr2_cmr.degeneracy``)
@@ -238,6 +243,19 @@ def prior_after_switch(T_ln_lnext: np.ndarray, T_ln_rm: np.ndarray, T_rm_rnext: 
 
 _LOG = logging.getLogger(__name__)
 _WORKER: dict[str, Any] = {}  # the prefetch process's own RouteTargets
+
+
+def freeze_startup_objects() -> int:
+    """Collect, then move every object alive to the collector's permanent generation.
+
+    Python's full (generation-2) collections walk every tracked object; with torch, a route
+    and a simulator loaded that is ~300 k objects and 35-120 ms, spent inside whichever radar
+    frame triggers it. Objects frozen here are never collected (none of the start-up's are
+    garbage later in a repeat). Returns the number frozen.
+    """
+    gc.collect()
+    gc.freeze()
+    return gc.get_freeze_count()
 
 
 def _worker_init(route_path: str, method: Any, node_frames: dict[int, LidarFrame] | None,
@@ -883,6 +901,8 @@ class RepeatPipeline:
             self.m = m = 0
             self.graph.add_frame(0, stamp, None, None, self._registration_factor(n, res.T_l_r), T_route_s,
                                  terrain=self._terrain_prior(T_route_s))
+            if not self.initialized and self.cfg.freeze_gc_at_start:
+                freeze_startup_objects()  # the robot is still at its start: a good moment for a full collection
             self.initialized = True
             self.health.relocalized(True, stamp)
             self.dead_reckoning_m = 0.0
