@@ -78,7 +78,7 @@ def test_the_prefetch_process_starts_with_the_targets_not_at_the_first_switch(tm
         targets.close()
 
 
-def test_a_prefetch_process_that_cannot_start_hands_over_to_a_thread(tmp_path, caplog):
+def test_a_prefetch_process_that_dies_hands_over_to_a_thread(tmp_path, caplog):
     targets = _targets(tmp_path, ProcessMethod())
     try:
         targets._ready.result(timeout=60)

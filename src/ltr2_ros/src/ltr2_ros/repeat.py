@@ -205,7 +205,7 @@ class RepeatConfig(BaseModel):
     prefetch_worker: Literal["process", "thread"] = "process"
     #: once the first frame is localized, collect and freeze every object alive (``gc.freeze``):
     #: the collector then never rescans the start-up's ~300 k objects (torch, the route, the
-    #: simulator). Without it, full collections inside a frame took 35-120 ms each (measured).
+    #: simulator). Without it a full collection took 35-120 ms, inside whichever frame ran it (measured).
     freeze_gc_at_start: bool = True
     place_recognition: PlaceRecognitionConfig = Field(default_factory=PlaceRecognitionConfig)
     #: along a direction a node's scan does not constrain (corridors), registrations keep the
@@ -250,8 +250,9 @@ def freeze_startup_objects() -> int:
 
     Python's full (generation-2) collections walk every tracked object; with torch, a route
     and a simulator loaded that is ~300 k objects and 35-120 ms, spent inside whichever radar
-    frame triggers it. Objects frozen here are never collected (none of the start-up's are
-    garbage later in a repeat). Returns the number frozen.
+    frame triggers it. Frozen objects are still freed by reference counting; only a cycle
+    among them is never collected, so freeze once, when start-up is over. Returns the number
+    frozen.
     """
     gc.collect()
     gc.freeze()
@@ -462,7 +463,7 @@ class RouteTargets:
 
             try:
                 fut = self._executor.submit(_worker_prepare, n)
-            except (BrokenProcessPool, RuntimeError) as exc:  # the process died (its start-up failed)
+            except (BrokenProcessPool, RuntimeError) as exc:  # the process died, or its start-up failed
                 self._fall_back_to_thread(exc)
                 return self.prefetch(n)
             with self._lock:

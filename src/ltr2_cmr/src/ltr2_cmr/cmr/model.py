@@ -547,8 +547,8 @@ class LidarFeatures:
 
         A node's features are ~20 tensors. A prefetch process hands them to the repeat, and the
         repeat's receiving thread holds the GIL while it unpickles them beside the frame in
-        flight: ~2 ms as torch tensors by value, ~8 ms through torch's shared memory (one file
-        descriptor per tensor), ~0.1 ms as one buffer (measured, v4)."""
+        flight: 2.2 ms as torch tensors by value, 8.5 ms through torch's shared memory (one
+        file descriptor per tensor), 0.3-0.5 ms as one buffer (measured, v4)."""
         slots: list[tuple[str, int | None, torch.Tensor]] = []  # (field, list index, tensor)
         lists: dict[str, int] = {}
         others: dict[str, Any] = {}
