@@ -303,7 +303,7 @@ def test_cached_lidar_features_pickle_as_one_buffer_and_give_the_same_pose(pickl
 
 
 def test_lidar_features_outside_the_cache_layout_pickle_as_usual():
-    """A strided view (or a tensor in autograd) keeps torch's own pickling, strides included."""
+    """A strided view keeps torch's own pickling, strides included."""
     import pickle
 
     model = build_model(tiny_cfg()).eval()

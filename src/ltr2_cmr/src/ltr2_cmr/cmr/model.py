@@ -312,8 +312,8 @@ class SwinEncoder(nn.Module):
         the radar's geometry and intensity branches compute it once per frame.
 
         Built in numpy on the CPU and handed over as tensors at the end: it is a few hundred
-        small integer operations on ~300 pixels, each of which costs torch's per-op dispatch
-        (~10 us) against numpy's ~1 us, and it was a tenth of a radar frame in torch."""
+        small integer operations on ~300 pixels, where torch's per-op dispatch dominates
+        (3.7 ms a frame in torch, 1.7 ms in numpy, measured with v4)."""
         ph, pw = self.patch
         B, _, H, W = mask.shape
         dev = mask.device
