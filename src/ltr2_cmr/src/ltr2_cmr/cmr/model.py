@@ -87,6 +87,7 @@ from .geometry import (
     window_partition,
     window_reverse,
 )
+from .grouped import GroupedSparseSwin
 
 __all__ = ["CMRNet", "CMROutput", "LidarFeatures", "build_model", "NEG_INF", "masked_softmax", "softmax"]
 
@@ -342,22 +343,28 @@ class SwinEncoder(nn.Module):
             grid = nxt
         return plan
 
-    def forward_sparse(self, x: torch.Tensor, mask: torch.Tensor, plan: SparsePlan | None = None
-                       ) -> list[SparseStage]:
-        """The same encoder evaluated on the valid pixels only (for the sparse radar images):
-        equal to ``forward`` at every valid pixel of every stage, at a cost that scales with
-        the number of valid pixels instead of the image size. x (B, C, H, W), mask (B, 1, H, W)."""
-        plan = plan or self.sparse_plan(mask)
+    def embed_sparse(self, x: torch.Tensor, plan: SparsePlan) -> torch.Tensor:
+        """The patch embedding (conv) of the valid pixels, before its norm: (B, N0, C0) stage-0
+        tokens. x (B, C, H, W)."""
         ph, pw = self.patch
         B, cin, H, W = x.shape
         vals = _gather_rows(x.reshape(B, cin, H * W).transpose(1, 2), plan.pix)  # (B, P, cin)
         vals = torch.cat([vals, torch.ones_like(vals[..., :1])], -1) * plan.pix_ok[..., None].to(x.dtype)
         wt = self.embed.weight.permute(2, 3, 0, 1).reshape(ph * pw, -1, cin + 1)  # (ph*pw, C0, cin+1)
         contrib = torch.einsum("bpi,bpoi->bpo", vals, wt[plan.sub])  # (B, P, C0)
-        st = plan.stages[0]
         c0 = contrib.shape[-1]
-        tok = x.new_zeros(B, st.n, c0).scatter_add_(1, plan.pix_token[..., None].expand(-1, -1, c0), contrib)
-        f = self.embed_norm(tok + self.embed.bias) * st.valid[..., None]
+        tok = x.new_zeros(B, plan.stages[0].n, c0).scatter_add_(1, plan.pix_token[..., None].expand(-1, -1, c0),
+                                                                contrib)
+        return tok + self.embed.bias
+
+    def forward_sparse(self, x: torch.Tensor, mask: torch.Tensor, plan: SparsePlan | None = None
+                       ) -> list[SparseStage]:
+        """The same encoder evaluated on the valid pixels only (for the sparse radar images):
+        equal to ``forward`` at every valid pixel of every stage, at a cost that scales with
+        the number of valid pixels instead of the image size. x (B, C, H, W), mask (B, 1, H, W)."""
+        plan = plan or self.sparse_plan(mask)
+        B = x.shape[0]
+        f = self.embed_norm(self.embed_sparse(x, plan)) * plan.stages[0].valid[..., None]
         out: list[SparseStage] = []
         for s, blocks in enumerate(self.stages):
             sp = plan.stages[s]
@@ -625,6 +632,36 @@ def _mha(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, mask: torch.Tensor, 
     return out.transpose(1, 2).reshape(lead + (nq, d))
 
 
+def radar_knn(pts: torch.Tensor, valid: torch.Tensor, k: int) -> torch.Tensor:
+    """(B, M, k) long: for every point of pts (B, M, 3), its k nearest ``valid`` points in 3-D,
+    nearest first (a valid point finds itself first). Where fewer than k points are valid, the
+    rest point at an invalid one (callers mask neighbours by ``valid``).
+
+    On the CPU this is scipy's KD-tree (0.5-0.7 ms at M = 300, against 1.3-1.6 ms for the
+    dense cdist + topk, measured); elsewhere the dense form, which a GPU does in one go.
+    The indices carry no gradient either way."""
+    B, M, _ = pts.shape
+    if pts.device.type != "cpu":
+        d = torch.cdist(pts, pts).masked_fill(~valid[:, None, :], float("inf"))
+        return torch.topk(d, k, dim=-1, largest=False).indices
+    from scipy.spatial import cKDTree
+
+    p = pts.detach().numpy()
+    finite = np.isfinite(p).all(-1)
+    v = valid.numpy() & finite
+    p = np.where(finite[..., None], p, 0.0)  # the KD-tree refuses non-finite points (any row will do)
+    out = np.zeros((B, M, k), dtype=np.int64)
+    for b in range(B):
+        idx = np.flatnonzero(v[b])
+        if idx.size == 0:
+            continue  # every neighbour invalid: any index will do
+        _, nn_ = cKDTree(p[b, idx]).query(p[b], k)
+        # missing neighbours come back as idx.size: send them to an invalid point
+        fill = np.flatnonzero(~v[b])[:1] if idx.size < k else np.zeros(0, dtype=np.int64)
+        out[b] = np.concatenate([idx, fill])[np.asarray(nn_).reshape(M, k)]
+    return torch.from_numpy(out)
+
+
 def _gather_rows(flat: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     """flat (B, P, C), idx (B, ...) long in [0, P) -> (B, ..., C) (index_select: faster than gather)."""
     B, P, C = flat.shape
@@ -681,13 +718,15 @@ class AssociationLevel(nn.Module):
 
     def forward(self, pts: torch.Tensor, rfeat: torch.Tensor, rvalid: torch.Tensor, pix: torch.Tensor,
                 lidar_flat: torch.Tensor, lidar_xyz: torch.Tensor, lidar_valid: torch.Tensor,
-                grid: tuple[int, int], radar_nbr: torch.Tensor, stage_index: torch.Tensor | None = None
-                ) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
+                grid: tuple[int, int], radar_nbr: torch.Tensor, stage_index: torch.Tensor | None = None,
+                lidar_xyz_t: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
         """One level on radar points ``pts`` (B, M, 3) warped by the current pose.
 
         rfeat (B, M, Cr) radar point features; rvalid (B, M); pix (B, M, 2) long (row, col)
         of ``pts`` at this stage; lidar_flat (B, Hs*Ws, Cl), lidar_xyz (B, Hs*Ws, 3),
-        lidar_valid (B, Hs*Ws); grid (Hs, Ws); radar_nbr (B, M, kr) radar kNN indices.
+        lidar_valid (B, Hs*Ws); grid (Hs, Ws); radar_nbr (B, M, kr) radar kNN indices;
+        lidar_xyz_t (3, B*Hs*Ws) optional: lidar_xyz coordinate-major (levels on the same
+        pixels share it).
         A full-resolution level passes its stage's features as lidar_flat (B, Hs'*Ws', C),
         without xyz, and ``stage_index`` (H*W,) long: the stage pixel under each pixel.
         Returns the residual (dq (B,4), dt (B,3)) and diagnostics.
@@ -704,17 +743,26 @@ class AssociationLevel(nn.Module):
         cand = (rows.clamp(0, Hs - 1) * Ws + cols).reshape(B, M, sh * sw)
         cand_ok = in_rows.expand(B, M, sh, sw).reshape(B, M, sh * sw)
         cand_ok = cand_ok & torch.gather(lidar_valid, 1, cand.view(B, -1)).view(B, M, -1)
-        cand_xyz = _gather_rows(lidar_xyz, cand)  # (B, M, S, 3)
-        dist = (cand_xyz - pts[:, :, None]).norm(dim=-1).masked_fill(~cand_ok, float("inf"))
+        # squared 3-D distances, coordinate by coordinate: (x, y, z) as the last axis of 3 made
+        # the subtraction and the norm ~3x slower on the CPU (measured, ~0.25 ms a level)
+        P = lidar_xyz.shape[1]
+        lxyz_t = lidar_xyz.permute(2, 0, 1).reshape(3, B * P) if lidar_xyz_t is None else lidar_xyz_t
+        off_b = (torch.arange(B, device=pts.device) * P).view(B, 1, 1)
+        d = lxyz_t.index_select(1, (cand + off_b).reshape(-1)).view(3, B, M, -1) - pts.permute(2, 0, 1)[..., None]
+        dist = (d * d).sum(0).masked_fill(~cand_ok, float("inf"))  # (B, M, S)
         dist_k, sel = torch.topk(dist, self.k, dim=-1, largest=False)  # (B, M, k)
         nbr_ok = torch.isfinite(dist_k) & rvalid[..., None]
         nbr = torch.gather(cand, 2, sel)
         l_xyz = _gather_rows(lidar_xyz, nbr)  # (B, M, k, 3)
         if stage_index is None:
             l_tok = _gather_rows(self.lidar_in(lidar_flat), nbr)  # (B, M, k, d), projected before the gather
-        else:  # full resolution: H*W >> M*k pixels, so gather first (the same rows, fewer of them)
-            feats = _gather_rows(lidar_flat, stage_index[nbr])
-            l_tok = self.lidar_in(torch.cat([l_xyz / cfg.xyz_scale, feats], -1))
+        else:  # full resolution: each pixel's own xyz with the features of the stage pixel under it.
+            # The linear layer splits over [xyz / scale, feats]: the feature columns are applied
+            # at the stage's resolution (Hs*Ws rows, fewer than the M*k gathered pixels), then
+            # gathered d wide instead of C wide (the same sum; ~0.3 ms a level less, measured)
+            lin, norm = self.lidar_in
+            proj = F.linear(lidar_flat, lin.weight[:, 3:], lin.bias)  # (B, Hs*Ws, d)
+            l_tok = norm(_gather_rows(proj, stage_index[nbr]) + F.linear(l_xyz / cfg.xyz_scale, lin.weight[:, :3]))
         r_tok = self.radar_in(torch.cat([rfeat, pts / cfg.xyz_scale], -1))  # (B, M, d)
         off = l_xyz - pts[:, :, None]
         off4 = torch.cat([off, off.norm(dim=-1, keepdim=True)], -1)
@@ -729,19 +777,21 @@ class AssociationLevel(nn.Module):
             # radar point i. The relative-position terms are linear, K_jm = W_k r_m + A_k (x_m - l_j),
             # V_jm = W_v r_m + A_v (x_m - l_j): the A_k l_j part is constant over m and drops out of
             # the softmax, A_v l_j comes out of the sum, so nothing is (B, M, k, kr, d) sized.
-            rn_tok = _gather_rows(r_tok, radar_nbr)  # (B, M, kr, d)
-            rn_rel = _gather_rows(pts, radar_nbr) - pts[:, :, None]  # (B, M, kr, 3) x_m - x_i
+            # Both terms are linear, so they are computed on the M points and then gathered:
+            # W_kv r_m + A (x_m - x_i) = [W_kv r + A x]_m - A x_i (the same numbers as projecting
+            # the (B, M, kr, .) gathers, 8x fewer rows; ~1 ms a frame less, measured)
+            pos = self.pos_r(pts)  # (B, M, 2d)
+            kv = _gather_rows(self.l2r_kv(r_tok) + pos, radar_nbr) - pos[:, :, None]  # (B, M, kr, 2d)
             rn_ok = torch.gather(rvalid, 1, radar_nbr.reshape(B, -1)).view(radar_nbr.shape)  # (B, M, kr)
-            kv = self.l2r_kv(rn_tok) + self.pos_r(rn_rel)
             att = _mha(self.l2r_q(l_tok), kv[..., :self.d], kv[..., self.d:], rn_ok[:, :, None], self.heads)
             att = att - F.linear(off, self.pos_r.weight[self.d:])  # + A_v (x_i - l_j), off = l_j - x_i
             l_hat = self.l2r_norm(l_tok + self.l2r_out(att))  # (B, M, k, d)
             # pair embeddings -> soft association over the k pixels
-            e = self.pair(torch.cat([r_hat[:, :, None].expand(-1, -1, self.k, -1), l_hat, l_tok, off4], -1))
+            e = self._pair(r_hat, [l_hat, l_tok, off4])
         else:
             # PWC-style cost volume: [radar feature, LiDAR feature, offset] per pair
             r_hat = r_tok
-            e = self.pair(torch.cat([r_tok[:, :, None].expand(-1, -1, self.k, -1), l_tok, off4], -1))
+            e = self._pair(r_tok, [l_tok, off4])
         a = masked_softmax(self.pair_score(e).squeeze(-1), nbr_ok)  # (B, M, k)
         emb = (a[..., None] * e).sum(2)  # (B, M, d)
         corr = (a[..., None] * l_xyz).sum(2)  # (B, M, 3) soft correspondence
@@ -774,6 +824,15 @@ class AssociationLevel(nn.Module):
         dq = torch.where(has[:, None], dq, ident)
         dt = torch.where(has[:, None], dt, torch.zeros_like(dt))
         return dq, dt, {"corr": corr, "ok": ok, "weights": w}
+
+    def _pair(self, radar: torch.Tensor, per_pair: list[torch.Tensor]) -> torch.Tensor:
+        """``pair(cat([radar expanded over the k pixels, *per_pair], -1))``: the first layer's
+        radar columns applied once per point instead of k times (the same sum; the radar part is
+        a third to a half of its inputs). radar (B, M, d), per_pair[i] (B, M, k, .) -> (B, M, k, d)."""
+        first, act, last = self.pair
+        w = first.weight
+        h = F.linear(torch.cat(per_pair, -1), w[:, self.d:], first.bias) + F.linear(radar, w[:, :self.d])[:, :, None]
+        return last(act(h))
 
     def _cross_patch(self, emb: torch.Tensor, ok: torch.Tensor, pix: torch.Tensor, grid: tuple[int, int]
                      ) -> torch.Tensor:
@@ -821,6 +880,8 @@ class CMRNet(nn.Module):
         if cfg.use_intensity:
             self.lidar_int = SwinEncoder(1, cfg)
             self.radar_int = SwinEncoder(1, cfg)
+        # both radar branches in one pass (not a module: it holds no weights of its own)
+        self._radar_branches = GroupedSparseSwin([self.radar_geo, self.radar_int]) if cfg.use_intensity else None
         mult = 2 if cfg.use_intensity else 1
         ph, pw = cfg.patch_size
         self.stage_factor = [(ph * 2 ** s, pw * 2 ** s) for s in range(len(cfg.channels))]
@@ -937,9 +998,13 @@ class CMRNet(nn.Module):
             rgeo = torch.cat([rgeo, batch["radar_doppler"].float()], 1)
         # sparse evaluation of the radar Swin branches: only the radar's valid pixels (exact)
         plan = self.radar_geo.sparse_plan(rmask)  # shared by both radar branches
-        r_stages = self.radar_geo.forward_sparse(rgeo, rmask, plan)
-        ri_stages = self.radar_int.forward_sparse(batch["radar_intensity"].float(), rmask, plan) \
-            if cfg.use_intensity else None
+        if self._radar_branches is not None:
+            # geometry and intensity evaluated together; each stage's channels [f_geo, f_int]
+            geo, inten = self._radar_branches.forward_sparse([rgeo, batch["radar_intensity"].float()], plan)
+            r_stages = [SparseStage(torch.cat([g.feats, i.feats], -1), g.coords, g.valid, g.idmap, g.grid)
+                        for g, i in zip(geo, inten, strict=True)]
+        else:
+            r_stages = self.radar_geo.forward_sparse(rgeo, rmask, plan)
 
         pts0 = batch["radar_points"].float()
         rvalid = batch["radar_point_valid"].bool()
@@ -957,22 +1022,22 @@ class CMRNet(nn.Module):
         row_elev = lidar.row_elevation
         pix0 = self._project(pts0, row_elev)
         # radar kNN (3-D, at the prior; includes the point itself), shared by all levels
-        d = torch.cdist(pts0, pts0).masked_fill(~rvalid[:, None, :], float("inf"))
-        radar_nbr = torch.topk(d, min(cfg.radar_neighbours, M), dim=-1, largest=False).indices
+        radar_nbr = radar_knn(pts0, rvalid, min(cfg.radar_neighbours, M))
 
         q = quat_identity(B, pts0.device, pts0.dtype)
         t = pts0.new_zeros(B, 3)
         poses: list[tuple[torch.Tensor, torch.Tensor]] = []
         info: dict[str, torch.Tensor] = {}
         pts = pts0
+        full_xyz_t = None
         for lvl, level in enumerate(self.levels):
             s = cfg.level_stage(lvl)
             Hs, Ws = lidar.valid[s].shape[1:3]
             # radar point features: their own pixel (at the prior) in the radar maps
             rp = self._stage_pix(pix0, s)
             rfeat = r_stages[s].lookup(rp)
-            if ri_stages is not None:  # + the point's own pseudo intensity
-                rfeat = torch.cat([rfeat, ri_stages[s].lookup(rp), pvals], -1)
+            if cfg.use_intensity:  # + the point's own pseudo intensity
+                rfeat = torch.cat([rfeat, pvals], -1)
             # LiDAR pixel channel [xyz / scale, f_geo (, f_int)] at this stage, or at full
             # resolution: each pixel's own xyz with the features of the stage pixel under it
             feats = [lidar.geometry[s]] + ([lidar.intensity[s]] if lidar.intensity is not None else [])
@@ -994,13 +1059,19 @@ class CMRNet(nn.Module):
                 lflat = torch.cat([lxyz_img / cfg.xyz_scale] + feats, -1).reshape(B, Hs * Ws, -1)
             lxyz = lxyz_img.reshape(B, Hs * Ws, 3)
             lval = lval_img.reshape(B, Hs * Ws)
+            lxyz_t = None
+            if full:  # the full-resolution levels share one coordinate-major copy
+                if full_xyz_t is None:
+                    full_xyz_t = lxyz.permute(2, 0, 1).reshape(3, B * Hs * Ws)
+                lxyz_t = full_xyz_t
             if lvl > 0:
                 qw, tw = (q.detach(), t.detach()) if cfg.detach_between_levels else (q, t)
                 pts = transform_points(qw, tw, pts0)
             pix = self._project(pts, row_elev)
             if not full:
                 pix = self._stage_pix(pix, s)
-            dq, dt, info = level(pts, rfeat, rvalid, pix, lflat, lxyz, lval, (Hs, Ws), radar_nbr, stage_index)
+            dq, dt, info = level(pts, rfeat, rvalid, pix, lflat, lxyz, lval, (Hs, Ws), radar_nbr, stage_index,
+                                 lxyz_t)
             q, t = compose_pose(dq, dt, q, t)
             q = quat_normalize(q)
             poses.append((q, t))
