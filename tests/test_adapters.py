@@ -584,6 +584,12 @@ def test_bag_odometry_pairing_and_interpolation(sim_bag) -> None:
     with pytest.raises(ValueError, match="outside the pose samples"):
         bagio.interpolate_pose(st, T, st[0] - 0.5)
     np.testing.assert_allclose(bagio.interpolate_pose(st, T, st[-1] + 0.01, clamp_s=0.02), T[-1])
+    # built once, queried many times (the closed loop's evaluation): the same poses
+    interp = bagio.PoseInterpolator(st, T)
+    for t in tq:
+        np.testing.assert_allclose(interp(float(t)), bagio.interpolate_pose(st, T, float(t)), atol=1e-12)
+    with pytest.raises(ValueError, match="outside the pose samples"):
+        interp(st[-1] + 0.5)
 
 
 def test_pair_by_time_rules() -> None:

@@ -12,11 +12,11 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
+from test_cmr_model import H, W, synthetic_batch, tiny_cfg  # noqa: E402
+
 from ltr2_cmr.cmr import build_model, load_cmr_config  # noqa: E402
 from ltr2_cmr.cmr.grouped import GroupedSparseSwin  # noqa: E402
 from ltr2_cmr.cmr.model import SwinEncoder, radar_knn  # noqa: E402
-
-from test_cmr_model import H, W, synthetic_batch, tiny_cfg  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 torch.set_num_threads(1)
@@ -179,3 +179,17 @@ def test_shipped_network_gives_the_pose_it_gave_before_the_fast_paths(config, ch
     T, residual = GOLDEN[(config, checkpoint)]
     assert np.allclose(out.T[0, :3].numpy(), np.array(T), atol=2e-5)  # 20 um, 1e-3 deg
     assert abs(float(out.residual[0]) - residual) < 2e-5
+
+
+def test_single_query_attention_equals_the_batched_form():
+    """``_mha`` with one query per set takes its own path; it must equal the matrix form."""
+    from ltr2_cmr.cmr.model import _mha
+
+    g = torch.Generator().manual_seed(0)
+    q, k, v = (torch.randn(2, 7, n, 16, generator=g) for n in (1, 8, 8))
+    mask = torch.rand(2, 7, 1, 8, generator=g) > 0.3
+    mask[0, 0] = False  # an all-masked set stays finite
+    got = _mha(q, k, v, mask, 2)
+    want = _mha(torch.cat([q, q], 2), k, v, mask, 2)[:, :, :1]  # two queries: the bmm path
+    assert got.shape == (2, 7, 1, 16) and torch.isfinite(got).all()
+    assert torch.allclose(got, want, atol=1e-5)

@@ -363,35 +363,49 @@ def pair_by_time(lidar_stamps: Sequence[float] | np.ndarray, radar_stamps: Seque
     return out
 
 
+class PoseInterpolator:
+    """Poses at any time(s) from samples ``(stamps, T)``: slerp rotation, lerp translation.
+
+    Built once per trajectory: scipy's ``Slerp`` over thousands of samples costs ~40 ms to set
+    up, which the closed loop's evaluation paid every frame while it called
+    :func:`interpolate_pose` on the whole teach trajectory (measured). Duplicate stamps keep
+    their first sample."""
+
+    def __init__(self, stamps: Sequence[float] | np.ndarray, T: np.ndarray):
+        st = np.asarray(stamps, dtype=np.float64).reshape(-1)
+        Ts = np.asarray(T, dtype=np.float64).reshape(-1, 4, 4)
+        if st.size != Ts.shape[0] or st.size == 0:
+            raise ValueError(f"need as many poses as stamps (>0), got {Ts.shape[0]} and {st.size}")
+        order = np.argsort(st, kind="stable")
+        st, Ts = st[order], Ts[order]
+        keep = np.concatenate([[True], np.diff(st) > 0])
+        self.stamps, self.T = st[keep], Ts[keep]
+        self._slerp = Slerp(self.stamps, Rotation.from_matrix(self.T[:, :3, :3])) if self.stamps.size > 1 else None
+
+    def __call__(self, t: float | Sequence[float] | np.ndarray, *, clamp_s: float = 0.0) -> np.ndarray:
+        """``t`` a scalar gives (4, 4), an array (M, 4, 4). Times outside the samples raise
+        ``ValueError`` unless within ``clamp_s`` of the ends (then the end pose is used)."""
+        st, Ts = self.stamps, self.T
+        tq = np.asarray(t, dtype=np.float64)
+        scalar = tq.ndim == 0
+        tq = tq.reshape(-1)
+        outside = (tq < st[0] - clamp_s) | (tq > st[-1] + clamp_s)
+        if np.any(outside):
+            bad = tq[outside][0]
+            raise ValueError(f"time {bad:.6f} outside the pose samples [{st[0]:.6f}, {st[-1]:.6f}] (clamp {clamp_s} s)")
+        tq = np.clip(tq, st[0], st[-1])
+        out = np.tile(np.eye(4), (tq.size, 1, 1))
+        if self._slerp is None:
+            out[:] = Ts[0]
+        else:
+            out[:, :3, :3] = self._slerp(tq).as_matrix()
+            for k in range(3):
+                out[:, k, 3] = np.interp(tq, st, Ts[:, k, 3])
+        return out[0] if scalar else out
+
+
 def interpolate_pose(stamps: Sequence[float] | np.ndarray, T: np.ndarray, t: float | Sequence[float] | np.ndarray,
                      *, clamp_s: float = 0.0) -> np.ndarray:
-    """Pose at time(s) ``t`` from samples ``(stamps, T)``: slerp rotation, lerp translation.
-
-    ``t`` a scalar gives (4, 4), an array (M, 4, 4). Times outside the samples raise
-    ``ValueError`` unless within ``clamp_s`` of the ends (then the end pose is used).
-    Duplicate stamps keep their first sample.
-    """
-    st = np.asarray(stamps, dtype=np.float64).reshape(-1)
-    Ts = np.asarray(T, dtype=np.float64).reshape(-1, 4, 4)
-    if st.size != Ts.shape[0] or st.size == 0:
-        raise ValueError(f"need as many poses as stamps (>0), got {Ts.shape[0]} and {st.size}")
-    order = np.argsort(st, kind="stable")
-    st, Ts = st[order], Ts[order]
-    keep = np.concatenate([[True], np.diff(st) > 0])
-    st, Ts = st[keep], Ts[keep]
-    tq = np.asarray(t, dtype=np.float64)
-    scalar = tq.ndim == 0
-    tq = tq.reshape(-1)
-    outside = (tq < st[0] - clamp_s) | (tq > st[-1] + clamp_s)
-    if np.any(outside):
-        bad = tq[outside][0]
-        raise ValueError(f"time {bad:.6f} outside the pose samples [{st[0]:.6f}, {st[-1]:.6f}] (clamp {clamp_s} s)")
-    tq = np.clip(tq, st[0], st[-1])
-    out = np.tile(np.eye(4), (tq.size, 1, 1))
-    if st.size == 1:
-        out[:] = Ts[0]
-    else:
-        out[:, :3, :3] = Slerp(st, Rotation.from_matrix(Ts[:, :3, :3]))(tq).as_matrix()
-        for k in range(3):
-            out[:, k, 3] = np.interp(tq, st, Ts[:, k, 3])
-    return out[0] if scalar else out
+    """Pose at time(s) ``t`` from samples ``(stamps, T)`` (one-off :class:`PoseInterpolator`;
+    build one to query the same trajectory many times)."""
+    return PoseInterpolator(stamps, T)(t, clamp_s=clamp_s)

@@ -139,13 +139,14 @@ def _radar_node_frames(route: Any, source_bag: Path, T_lr: np.ndarray) -> dict[i
     topic = route.metadata.get("sensors", {}).get("radar_topic", sensors.radar.topic)
     stamps = bagio.topic_stamps(source_bag, topic, source="header")
     odo_t, odo_T = route.odometry()
+    odo_pose = bagio.PoseInterpolator(odo_t, odo_T)
     out = {}
     with bagio.Bag(source_bag) as bag:
         for n, t_node in enumerate(route.stamps):
             j = int(np.argmin(np.abs(stamps - t_node)))
             radar = bagio.radar_at(bag, sensors.radar, j, "pcl", topic=topic)
             tj = float(np.clip(stamps[j], odo_t[0], odo_t[-1]))
-            T_ln_lj = invert(route.poses[n]) @ bagio.interpolate_pose(odo_t, odo_T, tj)
+            T_ln_lj = invert(route.poses[n]) @ odo_pose(tj)
             T = T_ln_lj @ T_lr
             pts = radar.points @ T[:3, :3].T + T[:3, 3]
             out[n] = LidarFrame(stamp=float(t_node), points=pts, intensity=np.zeros(len(pts)))
@@ -192,6 +193,9 @@ def run_closed_loop(cfg: ClosedLoopConfig, out: Path, progress: bool = True) -> 
     pipeline = RepeatPipeline(route, rcfg, method, T_bl, T_br, load_doppler_config(), node_frames=node_frames,
                               T_base_sensor=T_bl if mode == "lidar" else None)
     gt_t, gt_T = teach_ground_truth(route_path, source_bag)
+    from ltr2_cmr.bagio import PoseInterpolator
+
+    gt_pose = PoseInterpolator(gt_t, gt_T)  # the teach truth at a node's stamp, every frame
     teach_xy = gt_T[:, :2, 3]
     teach_yaw = np.arctan2(gt_T[:, 1, 0], gt_T[:, 0, 0])
     tree = cKDTree(teach_xy)
@@ -255,9 +259,7 @@ def run_closed_loop(cfg: ClosedLoopConfig, out: Path, progress: bool = True) -> 
             if res.T_route_radar is not None and pipeline.initialized:
                 n = res.target_node
                 t_node = float(route.stamps[n])
-                from ltr2_cmr import bagio
-
-                T_w_bn = bagio.interpolate_pose(gt_t, gt_T, float(np.clip(t_node, gt_t[0], gt_t[-1])))
+                T_w_bn = gt_pose(float(np.clip(t_node, gt_t[0], gt_t[-1])))
                 T_w_ln = T_w_bn @ T_bl
                 T_est = T_w_ln @ invert(route.poses[n]) @ res.T_route_radar
                 T_true = T_gt @ (T_bl if mode == "lidar" else T_br)
@@ -269,7 +271,7 @@ def run_closed_loop(cfg: ClosedLoopConfig, out: Path, progress: bool = True) -> 
                     T_w_lr = T_w_ln  # the registration's node, unless the target switched after it
                     if res.registration_node != n:
                         t_reg = float(np.clip(route.stamps[res.registration_node], gt_t[0], gt_t[-1]))
-                        T_w_lr = bagio.interpolate_pose(gt_t, gt_T, t_reg) @ T_bl
+                        T_w_lr = gt_pose(t_reg) @ T_bl
                     for key, T_rel in (("prior", res.T_node_radar_prior), ("reg", res.T_node_radar_registered)):
                         if T_rel is not None:
                             parts = _localization_error_parts(T_w_lr @ T_rel, T_true)

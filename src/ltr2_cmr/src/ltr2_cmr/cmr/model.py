@@ -622,6 +622,11 @@ def _mha(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, mask: torch.Tensor, 
     axis is many times slower on CPU)."""
     lead, nq, d = q.shape[:-2], q.shape[-2], q.shape[-1]
     n, dh = k.shape[-2], d // heads
+    if nq == 1:  # one query per set: products and sums, 2x faster than a bmm of 1-row matrices (measured)
+        logits = (q.reshape(-1, 1, heads, dh) * k.reshape(-1, n, heads, dh)).sum(-1) * dh ** -0.5  # (L, n, heads)
+        m = mask.expand(lead + (nq, n)).reshape(-1, n, 1)
+        a = softmax(logits.masked_fill(~m, NEG_INF), 1)
+        return (a[..., None] * v.reshape(-1, n, heads, dh)).sum(1).reshape(lead + (1, d))
     qh = q.reshape(-1, nq, heads, dh).transpose(1, 2)  # (L, heads, nq, dh)
     kh = k.reshape(-1, n, heads, dh).transpose(1, 2)
     vh = v.reshape(-1, n, heads, dh).transpose(1, 2)
