@@ -393,11 +393,21 @@ def test_bench_nodes_with_closed_loop_rows(tiny_bag, tmp_path):
 def test_repeat_closed_loop_stops_at_its_wall_clock_budget(fixed_route, tmp_path):
     """``ClosedLoopConfig.max_wall_s``: a run that would take too long in wall time (lockstep
     waits for the pipeline) ends with a failure that says so, and still writes its results."""
+    import torch
+
     from ltr2_ros.closed_loop import ClosedLoopConfig, run_closed_loop
 
     route, _ = fixed_route
     out = tmp_path / "budget"
-    r = run_closed_loop(ClosedLoopConfig(route=str(route), max_wall_s=1.0), out, progress=False)
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        r = run_closed_loop(ClosedLoopConfig(route=str(route), max_wall_s=1.0), out, progress=False)
+        # the frames run on one torch thread, as the repeat node's (~torch_threads 1)
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(before)
     assert not r["success"] and r["failure"].startswith("wall-clock budget of 1 s spent at ")
     assert r["max_run_distance_m"] < 0.9 * r["route_length_m"]
-    assert json.loads((out / "results.json").read_text())["failure"] == r["failure"]
+    saved = json.loads((out / "results.json").read_text())
+    assert saved["failure"] == r["failure"] and saved["closed_loop"]["torch_threads"] == 1

@@ -30,6 +30,8 @@ def add_repeat_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--method", default="cmr")
     p.add_argument("--checkpoint", default=None)
     p.add_argument("--no-wheel", action="store_true", help="do not fuse the wheel odometry (/odom)")
+    p.add_argument("--torch-threads", type=int, default=1, metavar="N",
+                   help="torch CPU threads for the frames (default 1, as the repeat node; 0: all cores)")
     p.add_argument("--max-wall", type=float, default=None, metavar="S",
                    help="give up after S seconds of wall-clock time (a slow baseline in lockstep can take hours)")
     p.add_argument("--lidar-voxel", type=float, default=None, metavar="M",
@@ -48,7 +50,8 @@ def cmd_repeat(args: argparse.Namespace) -> int:
 
     cfg = ClosedLoopConfig(route=str(args.route), scenario=args.scenario, seed=args.seed, length_m=args.length,
                            method=args.method, checkpoint=args.checkpoint, overrides=dict(args.overrides),
-                           use_wheel_odometry=not args.no_wheel, max_wall_s=args.max_wall)
+                           use_wheel_odometry=not args.no_wheel, max_wall_s=args.max_wall,
+                           torch_threads=args.torch_threads)
     if args.lidar_voxel is not None:
         cfg.lidar_source_voxel_m = args.lidar_voxel
     try:

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -66,6 +67,10 @@ class ClosedLoopConfig:
     #: time inside the simulated timeout (the LiDAR baseline through smoke on 2 cores).
     max_wall_s: float | None = None
     use_wheel_odometry: bool = True  #: fuse /odom as a between factor (the Scout publishes it)
+    #: torch CPU threads for the frames (0: torch's default, all cores), as the repeat node's
+    #: ``~torch_threads``. Two threads on the 2-core machine fought the prefetch process: the frame
+    #: after a switch took 65 ms in the median against 46-54 ms with one (README, stop 22)
+    torch_threads: int = 1
     overrides: dict[str, Any] = field(default_factory=dict)  #: repeat.* config overrides
 
 
@@ -184,6 +189,9 @@ def run_closed_loop(cfg: ClosedLoopConfig, out: Path, progress: bool = True) -> 
     mode = "lidar" if cfg.method in LIDAR_METHODS else "radar-teach" if cfg.method in RADAR_TEACH_METHODS else "radar"
     reg_name = LIDAR_METHODS.get(cfg.method) or RADAR_TEACH_METHODS.get(cfg.method) or cfg.method
     method = build_registration(reg_name, load_registration_config(), checkpoint=cfg.checkpoint or rcfg.checkpoint)
+    torch = sys.modules.get("torch")  # loaded by the learned methods only
+    if torch is not None and cfg.torch_threads > 0:
+        torch.set_num_threads(cfg.torch_threads)
     lidar_voxel_m = method.cfg.voxel_m if cfg.lidar_source_voxel_m is None else cfg.lidar_source_voxel_m
 
     sim = Simulator(scenario, int(seed), length, "repeat", driver="external", render_lidar=(mode == "lidar"))

@@ -31,7 +31,8 @@ Architecture (shapes for the small config, 32 x 675, patch 2 x 4, channels 16/32
    after every block, in both paths), this is *exactly* the dense masked Swin at every
    valid pixel (tested), at a cost that scales with the radar points. The mask-only
    bookkeeping (``sparse_plan``) is computed once per frame for both radar branches, in
-   numpy (hundreds of tiny integer operations: torch's per-op cost made it 3.7 ms, 1.7 ms now).
+   numpy (hundreds of tiny integer operations: torch's per-op cost made it 3.7 ms, 1.7 ms now),
+   and the two radar branches run as one grouped pass over stacked weights (``grouped.py``).
    Each radar point (``radar_points``) is projected once, at the prior, into these maps and
    takes the feature of its pixel at every stage.
 4. **Doppler-guided association** (level 0, coarsest stage): the radar points, already at
