@@ -366,10 +366,10 @@ def pair_by_time(lidar_stamps: Sequence[float] | np.ndarray, radar_stamps: Seque
 class PoseInterpolator:
     """Poses at any time(s) from samples ``(stamps, T)``: slerp rotation, lerp translation.
 
-    Built once per trajectory: scipy's ``Slerp`` over thousands of samples costs ~40 ms to set
-    up, which the closed loop's evaluation paid every frame while it called
-    :func:`interpolate_pose` on the whole teach trajectory (measured). Duplicate stamps keep
-    their first sample."""
+    Built once per trajectory: the closed loop's evaluation called :func:`interpolate_pose` on
+    the whole teach truth every frame, and setting up scipy's ``Slerp`` over its thousands of
+    samples took 45 ms a call (a profiled 60 s repeat, the other core busy). Duplicate stamps
+    keep their first sample."""
 
     def __init__(self, stamps: Sequence[float] | np.ndarray, T: np.ndarray):
         st = np.asarray(stamps, dtype=np.float64).reshape(-1)
