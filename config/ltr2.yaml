@@ -147,6 +147,7 @@ repeat:                # Sec. III-D; read by ltr2_ros.repeat.RepeatConfig
   switch_delta_m: 0.12          # delta: keep the target node while the base offset >= delta
   switch_when_behind: true      # beyond the paper: switch once the node is behind the robot
   max_switch_per_frame: 2       # a heading error must not make the target skip down the route
+  stand_in_nodes: 2             # a target the method cannot use (no LiDAR in the radar's view): the next usable node ahead
   radar_rate_hz: 14.0
   min_radar_points: 20
   blind_dead_reckoning_m: 2.0   # fewer (all finite) points: on the wheels at degraded speed this far (a ramp crest)

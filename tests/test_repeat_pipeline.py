@@ -753,3 +753,40 @@ def test_wheels_hold_the_heading_against_a_drifting_registration(tmp_path):
     fixed, motion = final_heading_error("fixed", 0.1), final_heading_error("motion", 0.01)
     assert fixed > 4.5, fixed
     assert motion < 0.6 * fixed, (motion, fixed)
+
+
+class _NodeWithoutTarget(TruthRegistration):
+    """Node ``bad``'s scan gives no target (a ramp's crest: no LiDAR point in the radar's view);
+    registering against it fails, as ``Registration.register`` does for a target that is not ok."""
+
+    bad = 5
+
+    def prepare_target(self, frame):
+        tgt = super().prepare_target(frame)
+        return SimpleNamespace(node=tgt.node, ok=tgt.node != self.bad)
+
+    def register(self, target, radar, prior):
+        if not target.ok:
+            return RegistrationResult(T_l_r=prior, score=0.0, success=False, time_ms=1.0, method=self.name,
+                                      message="no LiDAR points inside the radar's widened field of view")
+        return super().register(target, radar, prior)
+
+
+@pytest.mark.parametrize("stand_in", [2, 0])
+def test_a_node_without_a_usable_target_is_stood_in_for_by_the_next(tmp_path, stand_in):
+    T_route_l = _route_poses()
+    path = tmp_path / "route.db"
+    _write_route(path, T_route_l)
+    world = SimpleNamespace(T_route_base=T_route_l[0] @ invert(T_BL) @ from_xyz_yaw(-0.5, 0.3, 0.0, 0.1))
+    method = _NodeWithoutTarget(T_route_l, world)
+    pipe = RepeatPipeline(Route.open(path, require_complete=True), RepeatConfig(stand_in_nodes=stand_in), method,
+                          T_BL, T_BR)
+    results = _drive(pipe, world, np.random.default_rng(1), steps=1400)
+    on_bad = [r for r in results if r.registration_node == method.bad]
+    if stand_in:
+        assert pipe.finished
+        assert not on_bad, "no frame registered against the node without a target"
+        assert any(r.registration_node == method.bad + 1 for r in results)
+        assert all(r.status.state != HealthState.LOST for r in results)
+    else:  # the old behaviour: every frame against that node fails
+        assert on_bad and not any(r.registration_ok for r in on_bad)

@@ -169,6 +169,10 @@ class RepeatConfig(BaseModel):
     switch_delta_m: float = 0.12  #: δ (paper Tab. param), between base poses
     switch_when_behind: bool = True  #: also switch once the node lies behind the robot
     max_switch_per_frame: int = 2  #: nodes the target may advance per radar frame
+    #: a target node whose scan gives the method no target (no LiDAR point in the radar's field of
+    #: view: a ramp's crest) is stood in for by the first usable node up to this many ahead, then
+    #: the one behind; 0: register against the target only
+    stand_in_nodes: int = 2
     radar_rate_hz: float = 14.0  #: nominal; the motion uses the measured frame interval
     min_radar_points: int = 20  #: fewer finite points: no registration, no Doppler
     #: a frame with fewer points, all of them finite (a sparse scene: a ramp's crest pitches the
@@ -917,7 +921,9 @@ class RepeatPipeline:
                         registration_score=res.score, doppler_status=ego.status, speed_mps=ego.speed)
 
         # prior (eq. 12 / eq. 9 through the graph's last estimate) and registration
-        n = self.target
+        t0 = time.perf_counter()
+        n = self._registration_node(self.target)
+        times["prepare"] = (time.perf_counter() - t0) * 1e3
         if D is not None:
             motion = D
         elif wheel is not None:  # no Doppler motion (a gap, a failed fit): the wheels say how far
@@ -929,9 +935,6 @@ class RepeatPipeline:
             motion = np.eye(4)
         T_route_pred = self._on_terrain(self.last_T_route_s @ motion)
         prior = invert(self.targets.T_route_l[n]) @ T_route_pred
-        t0 = time.perf_counter()
-        self.targets.target(n)
-        times["prepare"] = (time.perf_counter() - t0) * 1e3
         res = self._register(n, frame, prior)
         times["registration"] = res.time_ms
         corr_m, corr_deg = pose_delta(prior, res.T_l_r)
@@ -1042,6 +1045,23 @@ class RepeatPipeline:
     def _path_hint(self, n: int) -> int:
         s = self.path.node_s[min(n, len(self.path.node_s) - 1)] if self.path.node_s is not None else 0.0
         return int(np.searchsorted(self.path.s, s))
+
+    def _registration_node(self, n: int) -> int:
+        """The node this frame registers against: the target, or, when the method could make no
+        target of its scan, the first usable node among the ``stand_in_nodes`` ahead, then the one
+        behind (the target itself when none is usable: the frame fails as before).
+
+        On `slopes` a node on a ramp's crest kept no LiDAR point in the radar's field of view;
+        with it as the target every registration failed and the robot stood lost for 28 s of
+        simulated time before a relocalization got it past (README, stop 22)."""
+        if getattr(self.targets.target(n), "ok", True):
+            return n
+        K = len(self.targets)
+        k = self.cfg.stand_in_nodes
+        for c in [n + i for i in range(1, k + 1)] + ([n - 1] if k else []):
+            if 0 <= c < K and getattr(self.targets.target(c), "ok", True):
+                return c
+        return n
 
     def _switch(self) -> bool:
         """Advance the target node by the δ rule and the behind rule; prefetch ahead."""
