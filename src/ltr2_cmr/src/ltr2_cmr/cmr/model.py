@@ -764,8 +764,9 @@ class AssociationLevel(nn.Module):
             l_tok = _gather_rows(self.lidar_in(lidar_flat), nbr)  # (B, M, k, d), projected before the gather
         else:  # full resolution: each pixel's own xyz with the features of the stage pixel under it.
             # The linear layer splits over [xyz / scale, feats]: the feature columns are applied
-            # at the stage's resolution (Hs*Ws rows, fewer than the M*k gathered pixels), then
-            # gathered d wide instead of C wide (the same sum; ~0.3 ms a level less, measured)
+            # at the stage's resolution (172, 680 and 2704 rows for stages 2, 1, 0 of the small
+            # config, against M*k = 2400 gathered pixels), and the result is gathered d wide
+            # instead of C wide (the same sum; part of the stop-22 gain, not timed alone)
             lin, norm = self.lidar_in
             proj = F.linear(lidar_flat, lin.weight[:, 3:], lin.bias)  # (B, Hs*Ws, d)
             l_tok = norm(_gather_rows(proj, stage_index[nbr]) + F.linear(l_xyz / cfg.xyz_scale, lin.weight[:, :3]))
@@ -785,7 +786,7 @@ class AssociationLevel(nn.Module):
             # the softmax, A_v l_j comes out of the sum, so nothing is (B, M, k, kr, d) sized.
             # Both terms are linear, so they are computed on the M points and then gathered:
             # W_kv r_m + A (x_m - x_i) = [W_kv r + A x]_m - A x_i (the same numbers as projecting
-            # the (B, M, kr, .) gathers, 8x fewer rows; ~1 ms a frame less, measured)
+            # the (B, M, kr, .) gathers, 8x fewer rows; 0.7-0.9 ms a frame less by per-module timing)
             pos = self.pos_r(pts)  # (B, M, 2d)
             kv = _gather_rows(self.l2r_kv(r_tok) + pos, radar_nbr) - pos[:, :, None]  # (B, M, kr, 2d)
             rn_ok = torch.gather(rvalid, 1, radar_nbr.reshape(B, -1)).view(radar_nbr.shape)  # (B, M, kr)
