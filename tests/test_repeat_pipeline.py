@@ -790,3 +790,8 @@ def test_a_node_without_a_usable_target_is_stood_in_for_by_the_next(tmp_path, st
         assert all(r.status.state != HealthState.LOST for r in results)
     else:  # the old behaviour: every frame against that node fails
         assert on_bad and not any(r.registration_ok for r in on_bad)
+
+
+def test_a_negative_stand_in_count_is_refused():
+    with pytest.raises(ValueError, match="stand_in_nodes"):
+        RepeatConfig(stand_in_nodes=-1)

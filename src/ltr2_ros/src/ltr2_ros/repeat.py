@@ -172,7 +172,7 @@ class RepeatConfig(BaseModel):
     #: a target node whose scan gives the method no target (no LiDAR point in the radar's field of
     #: view: a ramp's crest) is stood in for by the first usable node up to this many ahead, then
     #: the one behind; 0: register against the target only
-    stand_in_nodes: int = 2
+    stand_in_nodes: int = Field(2, ge=0)
     radar_rate_hz: float = 14.0  #: nominal; the motion uses the measured frame interval
     min_radar_points: int = 20  #: fewer finite points: no registration, no Doppler
     #: a frame with fewer points, all of them finite (a sparse scene: a ramp's crest pitches the
