@@ -136,6 +136,10 @@ teach:                 # Sec. III-C, Alg. 1; read by ltr2_ros.teach.TeachConfig
   radar_topic: null
   base_frame: base_link
   stage1_confirm: 3             # (L_i, R_j) fails when it and the next 2 tested frames fail (CMR error tail)
+  # a node the repeat's registration cannot use as a target (slopes seed 101: a ramp's crest with
+  # no LiDAR point in the radar's field of view) moves to the nearest usable frame this many
+  # frames away at most, or is dropped; 0: nodes as selected (beyond the paper)
+  node_target_search_frames: 10
   stage1_prior:                 # the prior stage 1 registers from: truth moved by N(0, sigma), seeded
     sigma_t_m: 0.1
     sigma_yaw_deg: 1.0

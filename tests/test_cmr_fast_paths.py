@@ -84,6 +84,14 @@ def test_grouped_weight_cache_follows_parameter_updates():
         want = inten.forward_sparse(xi, mask, plan)[0].feats
     assert not torch.allclose(before, after)
     assert torch.allclose(after, want, atol=1e-5)
+    # a parameter assigned anew (not updated in place) is seen too
+    blk = inten.stages[0][0].mlp[0]
+    blk.weight = torch.nn.Parameter(blk.weight.detach() * 0.5)
+    with torch.no_grad():
+        again = grouped.forward_sparse([xg, xi], plan)[1][0].feats
+        want = inten.forward_sparse(xi, mask, plan)[0].feats
+    assert not torch.allclose(again, after)
+    assert torch.allclose(again, want, atol=1e-5)
 
 
 def test_grouped_branches_refuse_encoders_of_another_shape():

@@ -121,3 +121,23 @@ def test_cmr_gicp_refines_a_nearby_network_pose_and_gates_a_large_move(checkpoin
     assert np.array_equal(T, T_net)
     res = method.register(target, radar, T_nom)  # end to end through the untrained network
     assert np.all(np.isfinite(res.T_l_r))
+
+
+def test_teach_moves_a_node_whose_scan_has_nothing_in_the_radars_view(checkpoint, frames):
+    """The route build's node check with the CMR itself: a scan with LiDAR points only behind
+    the robot gives no CMR target (the radar looks forward), so its node moves to the
+    nearest frame that does."""
+    from ltr2_ros.teach import check_node_targets
+
+    lidar, _, _ = frames
+    behind = lidar.points[:, 0] < -2.0
+    assert behind.sum() > 500 and (~behind).sum() > 500
+    only_behind = LidarFrame(lidar.stamp, lidar.points[behind], lidar.intensity[behind],
+                             ring=lidar.ring[behind], num_rings=lidar.num_rings)
+    method = build_registration("cmr", checkpoint=checkpoint)
+    assert not method.prepare_target(only_behind).ok
+    scans = {i: (only_behind if i in (5, 6) else lidar) for i in range(12)}
+    nodes, records = check_node_targets([0, 5, 11], scans.__getitem__, method, 3, 12)
+    assert nodes == [0, 4, 11]
+    assert records == [{"frame": 5, "reason": "no LiDAR points inside the radar's widened field of view",
+                        "moved_to": 4, "action": "moved"}]

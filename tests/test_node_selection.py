@@ -18,6 +18,7 @@ from ltr2_gtsam.node_selection import (
     hermite_position_spline,
     interpolation_errors,
     refine_nodes,
+    replace_unusable_nodes,
     select_fixed,
     select_stage1,
     select_two_stage,
@@ -375,3 +376,39 @@ def test_stage1_gap_cap_places_nodes_where_registration_would_still_pass():
 def test_stage1_gap_cap_checks_the_poses():
     with pytest.raises(ValueError):
         select_stage1(10, _radar_at, lambda i, j: True, NodeSelectionConfig(), poses=np.zeros((9, 4, 4)))
+
+
+def test_an_unusable_node_moves_to_the_nearest_usable_frame_between_its_neighbours():
+    bad = {40, 41, 39, 42}  # frames the registration cannot use as a target
+    asked: list[int] = []
+
+    def why(i: int) -> str | None:
+        asked.append(i)
+        return "no LiDAR points inside the radar's field of view" if i in bad else None
+
+    nodes, records = replace_unusable_nodes([0, 20, 40, 60, 99], why, search_frames=5, n_frames=100)
+    assert nodes == [0, 20, 38, 60, 99]  # 38 and 43 are both 2 frames from 40 away: the earlier wins
+    assert records == [{"frame": 40, "reason": "no LiDAR points inside the radar's field of view",
+                        "moved_to": 38, "action": "moved"}]
+    assert all(0 <= i < 100 for i in asked)
+
+
+def test_an_unusable_node_with_no_usable_frame_in_reach_is_dropped_but_the_ends_stay():
+    def why(i: int) -> str | None:
+        return "too few points" if i in range(15, 28) or i in (0, 1, 2) or i >= 97 else None
+
+    nodes, records = replace_unusable_nodes([0, 20, 22, 40, 99], why, search_frames=5, n_frames=100)
+    # 0 moves inwards to 3; 20 and 22 have nothing usable in reach (frames 15-27) and are dropped;
+    # 99 has nothing usable within 5 frames below it (97, 98 bad; 94-96 are 3-5 away and usable)
+    assert nodes == [3, 40, 96]
+    assert [r["action"] for r in records] == ["moved", "dropped", "dropped", "moved"]
+    # frame 10 is a node already: node 12 moves up to 14, not down onto or past it
+    nodes, records = replace_unusable_nodes([0, 10, 12, 30], lambda i: "x" if i in (11, 12, 13) else None,
+                                            search_frames=4, n_frames=31)
+    assert nodes == [0, 10, 14, 30] and records[0]["moved_to"] == 14
+    # an end node with nothing in reach stays, and says so
+    nodes, records = replace_unusable_nodes([0, 10], lambda i: "x" if i == 10 else None,
+                                            search_frames=0, n_frames=11)
+    assert nodes == [0, 10] and records[0]["action"] == "kept"
+    with pytest.raises(ValueError, match="search_frames"):
+        replace_unusable_nodes([0, 10], lambda i: None, search_frames=-1, n_frames=11)

@@ -13,6 +13,7 @@ from ltr2_gtsam.repeat_graph import (
     RepeatGraphConfig,
     batch_smooth,
     doppler_motion_covariance,
+    repeat_key,
 )
 from ltr2_gtsam.se3 import from_xyz_yaw, invert
 from ltr2_gtsam.teach_graph import chain
@@ -281,6 +282,22 @@ def test_smoother_stays_bounded(repeat, online_batch, smoother):
     np.linalg.cholesky(C)
     sig = np.sqrt(np.diag(C))
     assert np.all(sig[3:] < 0.1) and np.all(sig[:3] < np.radians(1.0))
+
+
+def test_batch_covariance_reads_the_smoothers_graph_with_its_empty_slots(online_batch):
+    """covariance() hands the batch smoother's factor graph to Marginals as it is, with the
+    empty slots marginalisation leaves; it must equal Marginals over the non-empty factors."""
+    g = online_batch[0]
+    factors = g._smoother.getFactors()
+    assert any(factors.at(i) is None for i in range(factors.size()))  # the case under test
+    dense = gtsam.NonlinearFactorGraph()
+    for i in range(factors.size()):
+        if factors.at(i) is not None:
+            dense.add(factors.at(i))
+    est = g._smoother.calculateEstimate()
+    for m in g.window_frames()[::7]:
+        want = gtsam.Marginals(dense, est).marginalCovariance(repeat_key(m))
+        np.testing.assert_allclose(g.covariance(m), want, rtol=1e-9, atol=1e-15)
 
 
 def test_marginals_agree_between_smoothers(repeat, online_batch):

@@ -124,7 +124,8 @@ def test_route_info_json(tiny_bag, fixed_route):
     assert info["odometry_samples"] == _lidar_frames(summary)
     assert info["selection"] == FIXED
     assert info["odometry_source"] == GT_ODOM
-    assert info["selection_report"] == {"selection": FIXED, "nodes": nodes}
+    # the node target check ran (the shipped CMR) and found every node usable
+    assert info["selection_report"] == {"selection": FIXED, "nodes": nodes, "unusable_nodes": []}
     assert info["storage_mb"] > 0 and info["length_m"] > 0
     assert {"schema_version", "created_utc", "metadata_keys", "mb_per_km"} <= set(info)
 

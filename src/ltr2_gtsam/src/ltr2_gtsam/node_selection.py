@@ -340,6 +340,56 @@ def select_two_stage(
     return nodes, report
 
 
+def replace_unusable_nodes(
+    nodes: Sequence[int], why_unusable: Callable[[int], str | None], search_frames: int, n_frames: int
+) -> tuple[list[int], list[dict[str, Any]]]:
+    """Nodes whose scan the repeat's registration cannot use, moved to a usable frame nearby.
+
+    Beyond the paper. Stage 2 inserts nodes where the path bends, without registering them, and
+    a bend can be a ramp's crest whose scan has nothing inside the radar's field of view: every
+    repeat frame that targets such a node fails (``slopes`` seed 101, README). ``why_unusable(i)``
+    is ``None`` for a usable frame i and the reason otherwise. Each unusable node moves to the
+    nearest usable frame at most ``search_frames`` away (the earlier one on a tie) strictly
+    between its neighbouring nodes and inside ``[0, n_frames)``; with none, an inner node is
+    dropped and the first and last nodes stay (the route must keep its ends; the repeat
+    stands in for them).
+    Returns the nodes and one record per unusable node: ``frame``, ``reason``, ``moved_to``
+    (``None`` when dropped or kept) and ``action`` ("moved", "dropped" or "kept").
+    """
+    nodes = [int(i) for i in nodes]
+    if search_frames < 0:
+        raise ValueError(f"search_frames must be >= 0, got {search_frames}")
+    out: list[int] = []
+    records: list[dict[str, Any]] = []
+    for k, i in enumerate(nodes):
+        reason = why_unusable(i)
+        if reason is None:
+            out.append(i)
+            continue
+        lo = out[-1] if out else -1  # the previous node as kept, the next one as selected
+        hi = nodes[k + 1] if k + 1 < len(nodes) else None
+        first_or_last = k == 0 or k == len(nodes) - 1
+        found = None
+        for step in range(1, search_frames + 1):
+            for j in (i - step, i + step):
+                if j <= lo or j >= (n_frames if hi is None else hi):
+                    continue
+                if why_unusable(j) is None:
+                    found = j
+                    break
+            if found is not None:
+                break
+        if found is not None:
+            out.append(found)
+            records.append({"frame": i, "reason": reason, "moved_to": found, "action": "moved"})
+        elif first_or_last:
+            out.append(i)
+            records.append({"frame": i, "reason": reason, "moved_to": None, "action": "kept"})
+        else:
+            records.append({"frame": i, "reason": reason, "moved_to": None, "action": "dropped"})
+    return out, records
+
+
 # --------------------------------------------------------------------------- baselines and metric
 
 

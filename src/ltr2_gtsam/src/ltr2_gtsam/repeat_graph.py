@@ -365,13 +365,10 @@ class RepeatGraph:
             raise KeyError(f"frame {m} is not in the smoother's window {self.window_frames()[:1]}...")
         if self.cfg.smoother == "incremental":
             return np.asarray(self._smoother.marginalCovariance(key), dtype=float)
-        factors = gtsam.NonlinearFactorGraph()
-        all_factors = self._smoother.getFactors()
-        for i in range(all_factors.size()):
-            f = all_factors.at(i)
-            if f is not None:
-                factors.add(f)
-        marginals = gtsam.Marginals(factors, self._smoother.calculateEstimate())
+        # The smoother's own graph, with the empty slots its marginalisation leaves: linearising
+        # skips them (tested against a copy without them). Copying the factors into a new graph
+        # first cost 0.3 ms of Python a frame (measured).
+        marginals = gtsam.Marginals(self._smoother.getFactors(), self._smoother.calculateEstimate())
         return np.asarray(marginals.marginalCovariance(key), dtype=float)
 
     def registration_chi2(self, m: int | None = None) -> float | None:

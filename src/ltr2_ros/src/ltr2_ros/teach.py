@@ -65,6 +65,11 @@ class TeachConfig(BaseModel):
     node_selection: NodeSelectionConfig = Field(default_factory=NodeSelectionConfig)
     stage1_prior: Stage1PriorConfig = Field(default_factory=Stage1PriorConfig)
     stage1_confirm: int = 3  #: consecutive failed tests before stage 1 declares (L_i, R_j) failed
+    #: Beyond the paper: prepare every selected node's scan as the repeat's registration target
+    #: and move a node it cannot use (e.g. no LiDAR point inside the radar's field of view on a
+    #: ramp's crest) to the nearest usable frame within this many frames, or drop it
+    #: (ltr2_gtsam.node_selection.replace_unusable_nodes). 0 leaves the nodes as selected.
+    node_target_search_frames: int = Field(10, ge=0)
     radar_topic_form: str = "pcl"
     lidar_topic: str | None = None  #: default: config/sensors LiDAR topic
     radar_topic: str | None = None
@@ -453,6 +458,19 @@ def build_route(bag_path: str | Path, out: str | Path, cfg: TeachConfig | None =
 
         nodes, report = select_nodes(cfg, track, stage1, step)
         bar.close()
+        frame_of = stage1.lidar_frame if stage1 else (lambda i: _deskewed(bag, sensors, lidar_topic, track, i))
+        if cfg.node_target_search_frames > 0:
+            checker = method or build_registration(cfg.registration_method, load_registration_config(),
+                                                   checkpoint=cfg.checkpoint)
+            nodes, unusable = check_node_targets(nodes, frame_of, checker, cfg.node_target_search_frames,
+                                                 len(track))
+            report["unusable_nodes"] = unusable
+            if any(r["action"] == "dropped" for r in unusable):
+                report["nodes_after_target_check"] = len(nodes)
+            for rec in unusable:
+                say(f"node at LiDAR frame {rec['frame']} {rec['action']}"
+                    + (f" to frame {rec['moved_to']}" if rec["moved_to"] is not None else "")
+                    + f": {rec['reason']}")
 
         graph = TeachGraph.from_odometry(track.T_route_lidar[nodes], None)
         opt = graph.optimize()
@@ -483,7 +501,7 @@ def build_route(bag_path: str | Path, out: str | Path, cfg: TeachConfig | None =
             writer.set_odometry(track.stamps, track.T_route_lidar)
             kinds = _node_kinds(nodes, report)
             for k, i in enumerate(nodes):
-                frame = stage1.lidar_frame(i) if stage1 else _deskewed(bag, sensors, lidar_topic, track, i)
+                frame = frame_of(i)
                 if len(frame) == 0:
                     raise TeachError(f"LiDAR frame {i} (node {k}) has no points")
                 writer.add_node(k, int(i), float(track.stamps[i]), opt.poses[k], compact_scan(frame, projector),
@@ -502,6 +520,27 @@ def build_route(bag_path: str | Path, out: str | Path, cfg: TeachConfig | None =
     info["selection_report"] = report
     info["build_s"] = round(time.perf_counter() - t_start, 2)
     return info
+
+
+def check_node_targets(nodes: list[int], frame_of: Callable[[int], LidarFrame], method: Any, search_frames: int,
+                       n_frames: int) -> tuple[list[int], list[dict]]:
+    """The nodes with each one ``method`` cannot prepare as a target moved or dropped
+    (:func:`ltr2_gtsam.node_selection.replace_unusable_nodes`), and the records of those."""
+    from ltr2_gtsam.node_selection import replace_unusable_nodes
+
+    verdicts: dict[int, str | None] = {}
+
+    def why_unusable(i: int) -> str | None:
+        if i not in verdicts:
+            frame = frame_of(i)
+            if len(frame) == 0:
+                verdicts[i] = "the scan has no points"
+            else:
+                target = method.prepare_target(frame)
+                verdicts[i] = None if target.ok else (target.error or "not usable as a target")
+        return verdicts[i]
+
+    return replace_unusable_nodes(nodes, why_unusable, search_frames, n_frames)
 
 
 def _node_kinds(nodes: list[int], report: dict) -> dict[int, str]:
