@@ -46,6 +46,7 @@ registration:          # classical baselines; every method shares the interface
   voxel_m: 0.3                  # LiDAR target downsampling (the radar source never is)
   min_radar_points: 8
   min_target_points: 20         # LiDAR points left after downsampling
+  min_target_pixels_in_view: 500  # CMR: target pixels inside the radar's widened view (a node has 3400-6000)
   min_fitness: 0.3              # success needs this fraction of radar points matched
   max_correction_m: 2.0         # larger jumps from the prior count as failures
   max_correction_deg: 20.0

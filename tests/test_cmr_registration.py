@@ -136,6 +136,17 @@ def test_teach_moves_a_node_whose_scan_has_nothing_in_the_radars_view(checkpoint
                              ring=lidar.ring[behind], num_rings=lidar.num_rings)
     method = build_registration("cmr", checkpoint=checkpoint)
     assert not method.prepare_target(only_behind).ok
+    assert method.prepare_target(lidar).ok
+    # a few dozen points in view where a scan has thousands is no target either
+    from ltr2_cmr.preprocess import fov_mask
+
+    in_view = fov_mask(lidar.points, method.T_crop, method.pre)
+    assert in_view.sum() > 1000
+    few = behind | in_view & (np.cumsum(in_view) <= 40)
+    sparse = LidarFrame(lidar.stamp, lidar.points[few], lidar.intensity[few], ring=lidar.ring[few],
+                        num_rings=lidar.num_rings)
+    target = method.prepare_target(sparse)
+    assert not target.ok and "(< min_target_pixels_in_view 500)" in target.error
     scans = {i: (only_behind if i in (5, 6) else lidar) for i in range(12)}
     nodes, records = check_node_targets([0, 5, 11], scans.__getitem__, method, 3, 12)
     assert nodes == [0, 4, 11]

@@ -462,7 +462,18 @@ def build_route(bag_path: str | Path, out: str | Path, cfg: TeachConfig | None =
         if cfg.node_target_search_frames > 0:
             checker = method or build_registration(cfg.registration_method, load_registration_config(),
                                                    checkpoint=cfg.checkpoint)
-            nodes, unusable = check_node_targets(nodes, frame_of, checker, cfg.node_target_search_frames,
+
+            def as_stored(i: int) -> LidarFrame:
+                """Frame i as the repeat will read it back from the route. The compact image
+                keeps the nearest point per pixel of the whole sweep, so it can differ from the
+                raw frame in the radar's view: slopes seed 101's frame 426 has points there
+                raw and none stored (measured)."""
+                frame = frame_of(i)
+                if len(frame) == 0:
+                    return frame
+                return scan_to_frame(compact_scan(frame, projector), float(track.stamps[i]), projector=projector)
+
+            nodes, unusable = check_node_targets(nodes, as_stored, checker, cfg.node_target_search_frames,
                                                  len(track))
             report["unusable_nodes"] = unusable
             if any(r["action"] == "dropped" for r in unusable):

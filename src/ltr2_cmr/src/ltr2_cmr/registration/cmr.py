@@ -87,8 +87,13 @@ class CMRRegistration(Registration):
         img = np.zeros(H * W, np.float32)
         mask = np.zeros(H * W, bool)
         geom[pix], img[pix], mask[pix] = xyz, inten, True
-        if not mask.any():
+        in_view, need = int(mask.sum()), self.cfg.min_target_pixels_in_view
+        if in_view == 0:
             target.error = "no LiDAR points inside the radar's widened field of view"
+            return target
+        if in_view < need:  # a few dozen pixels where a scan has thousands: nothing to register to
+            target.error = (f"only {in_view} LiDAR pixels inside the radar's widened field of view "
+                            f"(< min_target_pixels_in_view {need})")
             return target
         batch = {
             "lidar_geometry": torch.from_numpy(geom.reshape(H, W, 3).transpose(2, 0, 1)[None].copy()),
