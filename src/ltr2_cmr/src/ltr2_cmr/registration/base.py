@@ -123,8 +123,8 @@ class RegistrationConfig(_Model):
     min_radar_points: int = Field(8, ge=3)
     min_target_points: int = Field(20, ge=3)
     #: CMR: LiDAR pixels of a target inside the radar's widened field of view. A route node's
-    #: scan has 3400-6000 there (seven routes, measured); on a ramp's crest or beside a car's
-    #: glass the sweep can leave that sector empty but for a few dozen (README, Repeat)
+    #: scan has 3400-6000 there (seven routes, measured); on a ramp's crest or beside parked
+    #: cars a sweep can leave that sector empty but for a few dozen (README, Teach)
     min_target_pixels_in_view: int = Field(500, ge=1)
     min_fitness: float = Field(0.3, ge=0.0, le=1.0)
     max_correction_m: float = Field(2.0, gt=0.0)
