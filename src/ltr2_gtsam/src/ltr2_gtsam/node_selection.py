@@ -345,9 +345,10 @@ def replace_unusable_nodes(
 ) -> tuple[list[int], list[dict[str, Any]]]:
     """Nodes whose scan the repeat's registration cannot use, moved to a usable frame nearby.
 
-    Beyond the paper. Stage 2 inserts nodes where the path bends, without registering them, and
-    a bend can be a ramp's crest whose scan has nothing inside the radar's field of view: every
-    repeat frame that targets such a node fails (``slopes`` seed 101, README). ``why_unusable(i)``
+    Beyond the paper. Stage 1's confirmation and reach cap and stage 2's insertions can all
+    place a node on a frame never registered as a target itself, and a sweep can leave the
+    radar's sector nearly empty (a ramp's crest: ``slopes`` seed 101, README): every repeat
+    frame that targets such a node fails. ``why_unusable(i)``
     is ``None`` for a usable frame i and the reason otherwise. Each unusable node moves to the
     nearest usable frame at most ``search_frames`` away (the earlier one on a tie) strictly
     between its neighbouring nodes and inside ``[0, n_frames)``; with none, an inner node is
