@@ -512,6 +512,8 @@ def build_route(bag_path: str | Path, out: str | Path, cfg: TeachConfig | None =
             writer.set_odometry(track.stamps, track.T_route_lidar)
             kinds = _node_kinds(nodes, report)
             for k, i in enumerate(nodes):
+                # read and compacted again after the node check: keeping every node's scan from
+                # the check would hold ~46 KB a node in memory (180 MB for a 10 km route)
                 frame = frame_of(i)
                 if len(frame) == 0:
                     raise TeachError(f"LiDAR frame {i} (node {k}) has no points")
