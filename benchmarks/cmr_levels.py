@@ -11,8 +11,14 @@ fine; the loss's per-level statistics) next to the prior's:
 - ``nominal``: 0.25 m and 5 deg, the small configs' training and validation sigmas (fixed
   here, so that checkpoints trained otherwise are compared on the same priors).
 
+For the priors that are off it also gives each level's correction gains in x, y and yaw: the
+slope of the correction the level's pose made on the one the prior needed (1: the prior's
+error removed, 0: kept). ``--extra-refinements N`` builds each network with N extra
+refinement levels, copies of its finest level where the checkpoint has none (untrained).
+
   scripts/env.sh python3 benchmarks/cmr_levels.py --checkpoint models/cmr_small.pt [--checkpoint B.pt ...] \\
-      --data runs/val_bags --cache runs/train/cache [--pairs 120] --out runs/bench/cmr_levels.json
+      --data runs/val_bags --cache runs/train/cache [--pairs 120] [--extra-refinements N] \\
+      --out runs/bench/cmr_levels.json
 
 Writes the JSON (config included) and, beside it, a PNG of the per-level translation errors.
 """
@@ -34,41 +40,79 @@ REGIMES = {  # name: (sigma_t_m per horizontal axis, sigma_yaw_deg, sigma_z_m, s
 }
 
 
-def level_errors(checkpoint: str, data: list[str], cache: str, pairs: int, seed: int = 0) -> dict:
-    """Per regime: the prior's and every level's mean errors over ``pairs`` evenly spaced pairs."""
+def load_network(checkpoint: str, extra_refinements: int | None = None):
+    """The checkpoint's network; with ``extra_refinements``, built with that many extra levels,
+    those it lacks filled with copies of its finest level (``extra_level_init``), untrained."""
+    from ltr2_cmr.cmr.config import CMRModelConfig
+    from ltr2_cmr.cmr.model import build_model, extra_level_init
+    from ltr2_cmr.cmr.train import load_checkpoint, load_model
+
+    if extra_refinements is None:
+        return load_model(checkpoint)
+    ck = load_checkpoint(checkpoint)
+    cfg = CMRModelConfig(**(ck["config"]["model"] | {"extra_refinements": extra_refinements}))
+    model = build_model(cfg)
+    model.load_state_dict(extra_level_init(ck["model"], cfg))
+    return model.eval(), ck
+
+
+def correction_gains(needed: np.ndarray, done: np.ndarray) -> list[float]:
+    """Per axis (x, y, yaw): the slope of the correction a level made on the one the prior
+    needed (1: all of the prior's error removed, 0: the prior kept)."""
+    return [round(float(np.polyfit(needed[:, a], done[:, a], 1)[0]), 3) for a in range(needed.shape[1])]
+
+
+def _xy_yaw(T: np.ndarray) -> np.ndarray:
+    """(B, 4, 4) -> (B, 3): x, y (m) and yaw (deg) of each transform."""
+    return np.column_stack([T[:, 0, 3], T[:, 1, 3], np.degrees(np.arctan2(T[:, 1, 0], T[:, 0, 0]))])
+
+
+def level_errors(checkpoint: str, data: list[str], cache: str, pairs: int, seed: int = 0,
+                 extra_refinements: int | None = None) -> dict:
+    """Per regime: the prior's and every level's mean errors over ``pairs`` evenly spaced pairs,
+    and (priors that are off) every level's correction gains in x, y and yaw."""
     from ltr2_cmr.cmr.data import AugmentConfig, CMRDataset, DataConfig, build_cache, collate, discover_sources
+    from ltr2_cmr.cmr.geometry import pose_to_matrix
     from ltr2_cmr.cmr.loss import CMRLoss
-    from ltr2_cmr.cmr.train import load_model
     from ltr2_gtsam.metrics import relative_pose_error
 
-    model, ck = load_model(checkpoint)
+    model, ck = load_network(checkpoint, extra_refinements)
     dcfg = DataConfig(**ck["config"]["train"]["data"])
     caches = [build_cache(s, dcfg, cache) for s in discover_sources(data)]
-    loss = CMRLoss()
-    out: dict = {"checkpoint": checkpoint, "config_hash": ck["config_hash"], "regimes": {}}
+    levels = len(model.levels)
+    loss = CMRLoss(level_weights=(1.0,) * levels)  # the statistics only; the weights do not enter them
+    out: dict = {"checkpoint": checkpoint, "config_hash": ck["config_hash"], "extra_refinements_added":
+                 extra_refinements, "regimes": {}}
     for name, (s_t, s_yaw, s_z, s_rp) in REGIMES.items():
         aug = AugmentConfig(sigma_t_m=s_t, sigma_yaw_deg=s_yaw, sigma_z_m=s_z, sigma_roll_pitch_deg=s_rp)
         ds = CMRDataset(caches, aug, train=False, seed=seed)
         idx = np.unique(np.linspace(0, len(ds) - 1, min(pairs, len(ds))).round().astype(int))
         stats: dict[str, list[float]] = {}
         prior_t, prior_r = [], []
+        needed, done = [], [[] for _ in range(levels)]
         for j in range(0, len(idx), 8):
             batch = collate([ds[int(i)] for i in idx[j:j + 8]])
             with torch.no_grad():
-                _, st = loss(model(batch), batch["T_delta"])
+                result = model(batch)
+                _, st = loss(result, batch["T_delta"])
             for k, v in st.items():
                 stats.setdefault(k, []).append(v * len(batch["T_delta"]))
+            needed.append(_xy_yaw(batch["T_delta"].double().numpy()))  # the correction onto the truth
+            for lvl, (q, t) in enumerate(result.poses):
+                done[lvl].append(_xy_yaw(pose_to_matrix(q, t).double().numpy()))
             for T_t, T_p in zip(batch["T_true"].double().numpy(), batch["T_prior"].double().numpy(), strict=True):
                 e_t, e_r = relative_pose_error(T_t, T_p)
                 prior_t.append(e_t)
                 prior_r.append(e_r)
         n = len(idx)
-        levels = len(model.levels)
+        need = np.concatenate(needed)
+        gains = ([correction_gains(need, np.concatenate(d)) for d in done] if s_t > 0 and s_yaw > 0 else None)
         out["regimes"][name] = {
             "sigmas": {"t_m": s_t, "yaw_deg": s_yaw, "z_m": s_z, "roll_pitch_deg": s_rp}, "pairs": int(n),
             "prior_trans_m": round(float(np.mean(prior_t)), 4), "prior_yaw_deg": round(float(np.mean(prior_r)), 3),
             "level_trans_m": [round(sum(stats[f"trans_err_m/l{i}"]) / n, 4) for i in range(levels)],
             "level_rot_deg": [round(sum(stats[f"rot_err_deg/l{i}"]) / n, 3) for i in range(levels)],
+            "level_gain_x_y_yaw": gains,
         }
     return out
 
@@ -102,11 +146,15 @@ def main() -> None:
     ap.add_argument("--data", nargs="+", required=True, help="teach/repeat bags or directories (held out)")
     ap.add_argument("--cache", default="runs/train/cache")
     ap.add_argument("--pairs", type=int, default=120)
+    ap.add_argument("--extra-refinements", type=int, default=None,
+                    help="build each network with this many extra refinement levels; those its checkpoint "
+                         "lacks are copies of its finest level (untrained)")
     ap.add_argument("--out", type=Path, default=Path("runs/bench/cmr_levels.json"))
     args = ap.parse_args()
     torch.set_num_threads(1)
     t0 = time.perf_counter()
-    results = [level_errors(c, args.data, args.cache, args.pairs) for c in args.checkpoint]
+    results = [level_errors(c, args.data, args.cache, args.pairs, extra_refinements=args.extra_refinements)
+               for c in args.checkpoint]
     args.out.parent.mkdir(parents=True, exist_ok=True)
     doc = {"benchmark": "cmr_levels", "data": args.data, "pairs": args.pairs, "regimes": REGIMES,
            "results": results, "seconds": round(time.perf_counter() - t0, 1)}
@@ -117,6 +165,9 @@ def main() -> None:
             print(f"{Path(r['checkpoint']).name:28s} {name:9s} prior {reg['prior_trans_m']:.3f} m "
                   f"{reg['prior_yaw_deg']:.2f} deg | levels " + " ".join(f"{x:.3f}" for x in reg["level_trans_m"])
                   + " m | " + " ".join(f"{x:.2f}" for x in reg["level_rot_deg"]) + " deg")
+            if reg["level_gain_x_y_yaw"]:
+                print(f"{'':28s} {'':9s} gains x / y / yaw per level: "
+                      + "  ".join("/".join(f"{g:.2f}" for g in lv) for lv in reg["level_gain_x_y_yaw"]))
     print(f"wrote {args.out} and {args.out.with_suffix('.png')}")
 
 

@@ -265,6 +265,40 @@ def test_full_resolution_levels_share_the_pooled_models_weights_and_cache():
         tiny_cfg(full_resolution_levels=[0])
 
 
+@pytest.mark.parametrize("full_resolution", [False, True])
+def test_extra_refinements_start_as_the_finest_level_applied_again(full_resolution):
+    """``extra_refinements``: levels after the finest, on its stage (and at full resolution when
+    it is). Filled by ``extra_level_init`` from a network without them, the first levels give
+    that network's poses exactly, and each extra level is the finest level applied again: the
+    same weights on the pose the level before it left."""
+    from ltr2_cmr.cmr.model import extra_level_init
+
+    kw = dict(full_resolution_levels=[1, 2], full_resolution_search_window=(3, 5)) if full_resolution else {}
+    torch.manual_seed(0)
+    base = build_model(tiny_cfg(**kw)).eval()
+    cfg = tiny_cfg(extra_refinements=2, **kw)
+    assert cfg.n_levels == 5 and [cfg.level_stage(lvl) for lvl in range(5)] == [2, 1, 0, 0, 0]
+    assert cfg.level_dims()[3:] == cfg.level_dims()[2:3] * 2
+    assert [cfg.level_is_full_resolution(lvl) for lvl in range(5)] == [False] + [full_resolution] * 4
+    more = build_model(cfg).eval()
+    state = extra_level_init(base.state_dict(), cfg)
+    more.load_state_dict(state)  # strict: every extra tensor was filled
+    assert torch.equal(state["levels.3.point_score.weight"], state["levels.2.point_score.weight"])
+    assert extra_level_init(state, cfg)["levels.4.fc_t.bias"] is state["levels.4.fc_t.bias"]  # kept, not refilled
+    batch = synthetic_batch()
+    with torch.no_grad():
+        out_base, out = base(batch), more(batch)
+    assert len(out.poses) == 5
+    for (qa, ta), (qb, tb) in zip(out_base.poses, out.poses[:3], strict=True):
+        assert torch.allclose(qa, qb, atol=1e-6) and torch.allclose(ta, tb, atol=1e-6)
+    assert not torch.allclose(out.poses[3][1], out.poses[2][1])  # the extra level moved the pose
+    assert torch.isfinite(out.T).all()
+    with pytest.raises(ValueError, match="level weights"):  # the loss needs a weight per level
+        CMRLoss()(out, batch["T_delta"])
+    loss, _ = CMRLoss(level_weights=(1.6, 0.8, 0.8, 0.4, 0.2))(out, batch["T_delta"])
+    assert torch.isfinite(loss)
+
+
 def test_cached_lidar_xyz_is_laid_out_row_per_pixel():
     """The levels gather pixel rows of the cached xyz every radar frame; a channel-strided
     layout gives the same numbers at ~20x the cost of that gather (README, latency)."""

@@ -283,6 +283,21 @@ def test_init_from_starts_from_a_checkpoints_weights_and_refuses_other_shapes(sh
     assert "\n" not in str(exc.value)
 
 
+def test_init_from_fills_extra_refinement_levels_with_the_finest_level(short_run, bags, cache_dir, tmp_path):
+    """A network with ``extra_refinements`` fine-tuned from one without: the shared tensors are
+    the checkpoint's, and each extra level starts as a copy of its finest level."""
+    out, _ = short_run
+    init = load_checkpoint(out / "best.pt")
+    cfg = _write_config(tmp_path / "extra.yaml", {**MODEL, "extra_refinements": 1},
+                        {**TRAIN, "loss": {"level_weights": [1.6, 0.8, 0.2]}})
+    res = train(cfg, [bags], tmp_path / "ft", cache_dir=cache_dir, progress=False,
+                overrides={"train.init_from": str(out / "best.pt"), "train.lr": 1e-12, "train.lr_min": 1e-13})
+    state = res["model"].state_dict()
+    finest = {k[len("levels.1."):]: v for k, v in init["model"].items() if k.startswith("levels.1.")}
+    assert finest and all(torch.allclose(state["levels.2." + k], v, atol=1e-6) for k, v in finest.items())
+    assert all(torch.allclose(state[k], v, atol=1e-6) for k, v in init["model"].items())
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

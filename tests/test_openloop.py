@@ -73,6 +73,27 @@ def test_short_openloop_run_measures_what_it_says(short_run):
     dop = data["doppler"]
     assert dop["valid_fraction"] > 0.9 and dop["speed_error_median_mps"] < 0.05
     assert data["config"]["openloop"]["stride"] == 3 and data["git_revision"]
+    # every pair's numbers beside the summary; the per-axis errors are those of the same pairs
+    pairs = np.load(out / "pairs.npz")
+    assert pairs["T_true"].shape == (40, 4, 4)
+    err = pairs["icp/0/err_xyz"]
+    assert err.shape == (40, 3)
+    np.testing.assert_allclose(np.linalg.norm(err, axis=1), pairs["icp/0/trans"], atol=1e-9)
+    np.testing.assert_allclose(nominal["err_mean_xyz_m"], err.mean(0), atol=1e-4)
+    np.testing.assert_allclose(nominal["err_rms_xyz_m"], np.sqrt((err ** 2).mean(0)), atol=1e-4)
+    assert np.sqrt(np.sum(np.square(nominal["err_rms_xyz_m"]))) >= nominal["rte_m"] - 1e-4  # RMS >= mean
+
+
+def test_exact_prior_is_the_true_pose():
+    rng = np.random.default_rng(0)
+    T = from_xyz_yaw(2.0, 0.5, 0.1, 0.4)
+    np.testing.assert_allclose(perturb_prior(T, rng, 0.0, 0.0, 0.0), T, atol=1e-12)
+
+
+def test_bench_cli_rejects_negative_prior_sigmas(tmp_path):
+    out = subprocess.run([sys.executable, "-m", "ltr2_ros.cli", "bench", "openloop", "--scenario", "smoke",
+                          "--prior-sigma-t", "-0.1", "--out", str(tmp_path)], capture_output=True, text=True)
+    assert out.returncode == 2 and "prior sigmas must be >= 0" in out.stderr
 
 
 def test_bench_cli_rejects_unknown_methods(tmp_path):

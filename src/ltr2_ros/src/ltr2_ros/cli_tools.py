@@ -58,6 +58,10 @@ def add_bench_parser(sub: argparse._SubParsersAction) -> None:
                     help="checkpoint of cmr-no-intensity (default: models/cmr_small_v4_no_intensity.pt)")
     ol.add_argument("--yaw-noise-deg", type=_floats, default=[0.0, 5.0, 15.0, 30.0],
                     help="extra prior yaw noise levels, degrees (default 0,5,15,30)")
+    ol.add_argument("--prior-sigma-t", type=float, default=0.25,
+                    help="prior noise per horizontal axis, metres (default 0.25; 0 with --prior-sigma-yaw 0 and "
+                         "--yaw-noise-deg 0 gives every method the exact pose)")
+    ol.add_argument("--prior-sigma-yaw", type=float, default=2.0, help="nominal prior yaw noise, degrees (default 2)")
     ol.add_argument("--stride", type=int, default=5, help="evaluate every N-th repeat radar frame (default 5)")
     ol.add_argument("--max-pairs", type=int, default=None, help="stop after this many pairs")
     ol.add_argument("--bag-dir", type=Path, default=None, help="where bags are recorded or reused (DIR/bags)")
@@ -121,9 +125,12 @@ def cmd_bench_openloop(args: argparse.Namespace) -> int:
         raise ToolError(f"unknown method(s) {', '.join(unknown)} (known: {', '.join(ALL_METHODS)})")
     if args.stride < 1:
         raise ToolError(f"--stride must be at least 1, got {args.stride}")
+    if args.prior_sigma_t < 0 or args.prior_sigma_yaw < 0:
+        raise ToolError(f"prior sigmas must be >= 0, got {args.prior_sigma_t} m and {args.prior_sigma_yaw} deg")
     checkpoints = {k: str(v) for k, v in (("cmr", args.checkpoint), ("cmr-no-intensity", args.checkpoint_no_intensity))
                    if v is not None}
-    cfg = OpenLoopConfig(args.scenario, args.seed, args.length, methods, args.yaw_noise_deg, stride=args.stride,
+    cfg = OpenLoopConfig(args.scenario, args.seed, args.length, methods, args.yaw_noise_deg,
+                         sigma_t_m=args.prior_sigma_t, sigma_yaw_deg=args.prior_sigma_yaw, stride=args.stride,
                          max_pairs=args.max_pairs, bag_dir=str(args.bag_dir) if args.bag_dir else None,
                          checkpoints=checkpoints)
     result = run_openloop(cfg, args.out, progress=not args.quiet)

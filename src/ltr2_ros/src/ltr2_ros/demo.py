@@ -161,7 +161,7 @@ def run_demo(out: Path, scenario: str = "smoke", seed: int = 0, length: float | 
     report = out / "report.md"
     report.write_text("\n".join(lines))
     (out / "demo.json").write_text(json.dumps({"scenario": scenario, "seed": seed, "recordings": results,
-                                               "openloop": {k: v for k, v in ol.items() if k != "_raw"},
+                                               "openloop": {k: v for k, v in ol.items() if not k.startswith("_")},
                                                "route": route_info, "repeat": repeats,
                                                "sim_config": cfg.model_dump(mode="json")}, indent=1))
     print(f"report: {report}")

@@ -93,7 +93,8 @@ def write_outputs(out: Path, result: dict) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    (out / "results.json").write_text(json.dumps({k: v for k, v in result.items() if k != "_raw"}, indent=1))
+    (out / "results.json").write_text(json.dumps({k: v for k, v in result.items() if not k.startswith("_")},
+                                                 indent=1))
     methods = result["methods"]
     levels = [f"{x:g}" for x in result["config"]["openloop"]["yaw_noise_deg"]]
     lines = [f"# Open-loop registration: {result['scenario']} (seed {result['seed']}, "
@@ -121,6 +122,10 @@ def write_outputs(out: Path, result: dict) -> None:
               f"median {dop['speed_error_median_mps']:.3f} m/s, p95 {dop['speed_error_p95_mps']:.3f} m/s over "
               f"{dop['frames']} frames ({dop['valid_fraction']:.1%} valid estimates)", ""]
     (out / "tables.md").write_text("\n".join(lines))
+    # every pair's numbers, for analyses the summary does not hold (errors against the offset)
+    per_pair = {f"{m}/{lv}/{k}": np.asarray(v) for m in methods for lv in levels
+                for k, v in result["_raw"][m][lv].items()}
+    np.savez_compressed(out / "pairs.npz", T_true=result["_T_true"], **per_pair)
 
     raw = result["_raw"]
     fig, axes = plt.subplots(2, len(levels), figsize=(4 * len(levels), 7), squeeze=False)
@@ -150,6 +155,7 @@ def summarize(raw: dict, methods: list[str], levels: list[str]) -> dict:
             ms = percentile_summary(np.asarray(r["ms"]), (50, 95))
             ok = np.asarray(r["success"], dtype=bool)
             ok_s = summarize_errors(np.asarray(r["trans"])[ok], np.asarray(r["yaw"])[ok])
+            exyz = np.asarray(r["err_xyz"], dtype=float).reshape(-1, 3)
             out[m][lv] = {
                 "rte_m": s.rte_m, "rte_std_m": s.rte_std_m, "rye_deg": s.rye_deg, "rye_std_deg": s.rye_std_deg,
                 "rte_median_m": s.rte_median_m, "rye_median_deg": s.rye_median_deg,
@@ -159,6 +165,9 @@ def summarize(raw: dict, methods: list[str], levels: list[str]) -> dict:
                 "ms_per_frame_median": ms["p50"], "ms_per_frame_p95": ms["p95"],
                 "prepare_ms_median": percentile_summary(np.asarray(raw[m]["_prepare_ms"]), (50,))["p50"],
                 "pairs": s.count,
+                # per axis of the true radar frame (x forward, y left, z up): mean (bias) and RMS
+                "err_mean_xyz_m": [round(float(v), 4) for v in exyz.mean(0)] if len(exyz) else [],
+                "err_rms_xyz_m": [round(float(v), 4) for v in np.sqrt((exyz ** 2).mean(0))] if len(exyz) else [],
             }
     return out
 
@@ -166,6 +175,8 @@ def summarize(raw: dict, methods: list[str], levels: list[str]) -> dict:
 def evaluate_pair(method, target, radar, T_true: np.ndarray, prior: np.ndarray, sink: dict) -> None:
     res = method.register(target, radar, prior)
     t_err, y_err = relative_pose_error(T_true, res.T_l_r)
+    # the signed error in the true radar frame (x forward, y left, z up): a bias shows here
+    sink["err_xyz"].append((np.linalg.inv(T_true) @ res.T_l_r)[:3, 3].tolist())
     pt, py = relative_pose_error(T_true, prior)
     sink["trans"].append(t_err)
     sink["yaw"].append(y_err)
@@ -272,7 +283,7 @@ def run_openloop(cfg: OpenLoopConfig, out: Path, progress: bool = True) -> dict:
         rng = np.random.default_rng(cfg.prior_seed)
         priors = {lv: [perturb_prior(p.T_true, rng, cfg.sigma_t_m, cfg.sigma_yaw_deg, float(lv)) for p in pairs]
                   for lv in levels}
-        raw = {m: {lv: {k: [] for k in ("trans", "yaw", "success", "ms", "prior_trans", "prior_yaw")}
+        raw = {m: {lv: {k: [] for k in ("trans", "yaw", "success", "ms", "prior_trans", "prior_yaw", "err_xyz")}
                    for lv in levels} | {"_prepare_ms": []} for m in methods}
 
         by_lidar: dict[int, list[int]] = {}
@@ -318,6 +329,7 @@ def run_openloop(cfg: OpenLoopConfig, out: Path, progress: bool = True) -> dict:
         "config": {"openloop": asdict(cfg), "registration": reg_cfg.model_dump(mode="json"),
                    "doppler": dop_cfg.model_dump(mode="json")},
         "_raw": raw,
+        "_T_true": np.stack([p.T_true for p in pairs]),
     }
     write_outputs(out, result)
     return result

@@ -58,6 +58,13 @@ class CMRModelConfig(BaseModel):
     #: network's estimate 0.12 -> 0.18 m off (benchmarks/cmr_levels.py).
     full_resolution_levels: list[int] = Field(default_factory=list)
     full_resolution_search_window: tuple[int, int] = (5, 15)  #: (rows, cols) full-resolution pixels
+    #: beyond the paper: refinement levels after the finest one, each on the finest stage (and
+    #: at full resolution when the finest level is) with the finest level's width and its own
+    #: weights. One level removes only part of a large prior's error (from a 0.25 m prior, v4's
+    #: last level keeps 66 % of the forward and 41 % of the sideways error), so further levels
+    #: go on from where it stopped. ``train.init_from`` a checkpoint without them copies the
+    #: finest level's weights into each (``extra_level_init``).
+    extra_refinements: int = Field(0, ge=0)
 
     @model_validator(mode="after")
     def _check(self) -> CMRModelConfig:
@@ -87,16 +94,29 @@ class CMRModelConfig(BaseModel):
             raise ValueError("shift must be smaller than window")
         return self
 
+    @property
+    def n_levels(self) -> int:
+        """Pose levels: the association, the refinements, and the extra refinements."""
+        return self.n_scales + self.extra_refinements
+
     def level_dims(self) -> list[int]:
-        """Association width of each pose level, coarse -> fine."""
+        """Association width of each pose level, coarse -> fine (extra levels: the finest's)."""
         if self.assoc_dim is not None:
-            return list(self.assoc_dim)
-        n = len(self.channels)
-        return [self.channels[n - 1 - lvl] for lvl in range(self.n_scales)]
+            dims = list(self.assoc_dim)
+        else:
+            n = len(self.channels)
+            dims = [self.channels[n - 1 - lvl] for lvl in range(self.n_scales)]
+        return dims + dims[-1:] * self.extra_refinements
 
     def level_stage(self, level: int) -> int:
-        """Swin stage index used by pose level ``level`` (0 = coarsest = last stage)."""
-        return len(self.channels) - 1 - level
+        """Swin stage index used by pose level ``level`` (0 = coarsest = last stage; the extra
+        refinements use the finest level's stage)."""
+        return len(self.channels) - 1 - min(level, self.n_scales - 1)
+
+    def level_is_full_resolution(self, level: int) -> bool:
+        """Whether pose ``level`` registers to the full-resolution LiDAR pixels (an extra
+        refinement does when the finest level does)."""
+        return min(level, self.n_scales - 1) in self.full_resolution_levels
 
 
 def default_cmr_config_path(size: str = "small") -> Path:

@@ -101,6 +101,20 @@ def build_model(cfg: CMRModelConfig) -> CMRNet:
     return CMRNet(cfg)
 
 
+def extra_level_init(state: dict[str, torch.Tensor], cfg: CMRModelConfig) -> dict[str, torch.Tensor]:
+    """``state`` (a network's weights) with each extra refinement level of ``cfg`` that it lacks
+    filled with a copy of the finest regular level's weights (``levels.{n_scales - 1}.*``):
+    the network with its last level applied again, the start of a fine-tune."""
+    out = dict(state)
+    src = f"levels.{cfg.n_scales - 1}."
+    finest = {k[len(src):]: v for k, v in state.items() if k.startswith(src)}
+    for lvl in range(cfg.n_scales, cfg.n_levels):
+        dst = f"levels.{lvl}."
+        if not any(k.startswith(dst) for k in state):
+            out.update({dst + k: v.clone() for k, v in finest.items()})
+    return out
+
+
 def softmax(x: torch.Tensor, dim: int = -1) -> torch.Tensor:
     """Softmax written out: torch's CPU kernel is ~6x slower on the short rows used here (8-16
     entries: k neighbours, window pixels), and ``exp`` of a hugely negative number (a masked
@@ -893,7 +907,7 @@ class CMRNet(nn.Module):
         ph, pw = cfg.patch_size
         self.stage_factor = [(ph * 2 ** s, pw * 2 ** s) for s in range(len(cfg.channels))]
         self.levels = nn.ModuleList()
-        for lvl in range(cfg.n_scales):
+        for lvl in range(cfg.n_levels):
             s = cfg.level_stage(lvl)
             c = cfg.channels[s]
             window = grid = None
@@ -909,7 +923,7 @@ class CMRNet(nn.Module):
 
     def _full_resolution(self, level: int) -> bool:
         """Whether pose ``level`` registers to the full-resolution LiDAR pixels."""
-        return level in self.cfg.full_resolution_levels
+        return self.cfg.level_is_full_resolution(level)
 
     def _check(self, batch: dict[str, torch.Tensor], key: str) -> None:
         H, W = batch[key].shape[-2:]

@@ -115,6 +115,8 @@ class Backend:
     load_config: Callable[[Any], tuple[str, Any, dict[str, Any]]]
     build_model: Callable[[Any], torch.nn.Module]
     build_loss: Callable[[Any, dict[str, Any]], torch.nn.Module]  #: (model config, train.loss as a dict)
+    #: ``train.init_from``'s weights made to fit the model config (state, model config) -> state
+    adapt_init: Callable[[dict[str, Any], Any], dict[str, Any]] | None = None
 
 
 def _real_loss(model_cfg: Any, loss_cfg: dict[str, Any]) -> torch.nn.Module:
@@ -125,9 +127,9 @@ def _real_loss(model_cfg: Any, loss_cfg: dict[str, Any]) -> torch.nn.Module:
 
 def default_backend() -> Backend:
     from ltr2_cmr.cmr.config import load_cmr_config
-    from ltr2_cmr.cmr.model import build_model
+    from ltr2_cmr.cmr.model import build_model, extra_level_init
 
-    return Backend(load_cmr_config, build_model, _real_loss)
+    return Backend(load_cmr_config, build_model, _real_loss, extra_level_init)
 
 
 def model_config_dict(model_cfg: Any) -> dict[str, Any]:
@@ -479,8 +481,9 @@ def _train(cfg: TrainConfig, name: str, model_cfg: Any, m_dict: dict[str, Any], 
     loss_fn = backend.build_loss(model_cfg, cfg.loss.model_dump())
     if cfg.init_from and ck is None:
         init = load_checkpoint(cfg.init_from)
+        state = init["model"] if backend.adapt_init is None else backend.adapt_init(init["model"], model_cfg)
         try:
-            model.load_state_dict(init["model"])
+            model.load_state_dict(state)
             if "loss" in init:
                 loss_fn.load_state_dict(init["loss"])
         except RuntimeError as exc:
