@@ -142,7 +142,7 @@ def model_config_dict(model_cfg: Any) -> dict[str, Any]:
 
 #: model options added after checkpoints were shipped: left out of the hash while at their
 #: defaults, so a config that does not use them keeps its older hash
-_HASH_OMITTED_AT_DEFAULT = ("full_resolution_levels", "full_resolution_search_window")
+_HASH_OMITTED_AT_DEFAULT = ("full_resolution_levels", "full_resolution_search_window", "extra_refinements")
 
 
 def config_hash(model_cfg: Any) -> str:
