@@ -312,6 +312,51 @@ def test_init_from_fills_extra_refinement_levels_with_the_finest_level(short_run
     assert all(torch.allclose(state[k], v, atol=1e-6) for k, v in init["model"].items())
 
 
+def test_trainable_fits_only_the_named_levels_and_refuses_a_prefix_that_names_nothing(short_run, bags,
+                                                                                    cache_dir, tmp_path):
+    """``train.trainable``: an extra level fitted onto a trained network moves only its own
+    weights; a prefix that names no parameter is refused in one line."""
+    out, _ = short_run
+    init = load_checkpoint(out / "best.pt")
+    cfg = _write_config(tmp_path / "extra.yaml", {**MODEL, "extra_refinements": 1},
+                        {**TRAIN, "loss": {"level_weights": [1.6, 0.8, 0.2]}})
+    res = train(cfg, [bags], tmp_path / "ft", cache_dir=cache_dir, progress=False,
+                overrides={"train.init_from": str(out / "best.pt"), "train.lr": 1e-2,
+                           "train.trainable": ["levels.2."]})
+    state = res["model"].state_dict()
+    assert all(torch.equal(state[k], v) for k, v in init["model"].items())  # frozen: bit for bit
+    copied_from = {k: init["model"]["levels.1." + k[len("levels.2."):]] for k in state if k.startswith("levels.2.")}
+    moved = [k for k, v in copied_from.items() if not torch.equal(state[k], v)]
+    assert moved  # the new level trained
+    assert "training" in (tmp_path / "ft" / "train.log").read_text()
+    with pytest.raises(TrainError, match="names no parameter") as exc:
+        train(cfg, [bags], tmp_path / "bad", cache_dir=cache_dir, progress=False,
+              overrides={"train.init_from": str(out / "best.pt"), "train.trainable": ["level.2."]})
+    assert "\n" not in str(exc.value)
+
+
+def test_extend_checkpoint_applies_the_finest_level_again_with_its_own_hash(short_run, cache, tmp_path):
+    """``extend_checkpoint``: a loadable checkpoint (strict, weights_only) whose first levels
+    give the source network's poses, with its own config hash and what it came from."""
+    from ltr2_cmr.cmr.export import extend_checkpoint
+    from ltr2_cmr.cmr.train import load_model
+
+    out, _ = short_run
+    dst = extend_checkpoint(out / "best.pt", tmp_path / "x2.pt", 2)
+    base, base_ck = load_model(out / "best.pt")
+    more, ck = load_model(dst)
+    assert len(more.levels) == len(base.levels) + 2 and ck["config"]["model"]["extra_refinements"] == 2
+    assert ck["config_hash"] != base_ck["config_hash"]
+    assert ck["derived_from"]["config_hash"] == base_ck["config_hash"]
+    batch = collate([CMRDataset([cache], AugmentConfig())[i] for i in range(2)])
+    with torch.no_grad():
+        a, b = base(batch).poses, more(batch).poses
+    for (qa, ta), (qb, tb) in zip(a, b[:len(a)], strict=True):
+        assert torch.allclose(qa, qb, atol=1e-5) and torch.allclose(ta, tb, atol=1e-5)
+    with pytest.raises(ValueError, match="already has 2"):
+        extend_checkpoint(dst, tmp_path / "again.pt", 2)
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

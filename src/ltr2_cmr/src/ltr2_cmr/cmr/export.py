@@ -8,9 +8,9 @@ from pathlib import Path
 
 import torch
 
-from ltr2_cmr.cmr.train import load_checkpoint
+from ltr2_cmr.cmr.train import config_hash, load_checkpoint
 
-KEEP = ("model", "loss", "config", "config_hash", "history", "best", "epoch")
+KEEP = ("model", "loss", "config", "config_hash", "history", "best", "epoch", "derived_from")
 
 
 def slim_checkpoint(src: str | os.PathLike[str], dst: str | os.PathLike[str]) -> Path:
@@ -18,9 +18,39 @@ def slim_checkpoint(src: str | os.PathLike[str], dst: str | os.PathLike[str]) ->
     ck = load_checkpoint(src)
     slim = {k: ck[k] for k in KEEP if k in ck}
     slim["model"] = {k: v.detach().to(torch.float32).cpu().clone() for k, v in ck["model"].items()}
-    dst = Path(dst)
+    return _save_atomically(slim, Path(dst))
+
+
+def _save_atomically(obj: dict, dst: Path) -> Path:
     dst.parent.mkdir(parents=True, exist_ok=True)
     tmp = dst.with_suffix(dst.suffix + ".tmp")
-    torch.save(slim, tmp)
+    torch.save(obj, tmp)
     os.replace(tmp, dst)  # never a half-written checkpoint
     return dst
+
+
+def extend_checkpoint(src: str | os.PathLike[str], dst: str | os.PathLike[str], extra_refinements: int) -> Path:
+    """Write checkpoint ``src`` with ``extra_refinements`` extra refinement levels to ``dst``:
+    each a copy of its finest level (``extra_level_init``), so the network applies its last
+    refinement that many more times. Untrained: the copies are the trained level's weights.
+    The result has its own config and hash, and records what it was derived from."""
+    from ltr2_cmr.cmr.config import CMRModelConfig
+    from ltr2_cmr.cmr.model import build_model, extra_level_init
+
+    ck = load_checkpoint(src)
+    base = CMRModelConfig(**ck["config"]["model"])
+    if extra_refinements <= base.extra_refinements:
+        raise ValueError(f"{src} already has {base.extra_refinements} extra refinement level(s); "
+                         f"asked for {extra_refinements}")
+    cfg = CMRModelConfig(**(base.model_dump(mode="json") | {"extra_refinements": extra_refinements}))
+    state = extra_level_init(ck["model"], cfg)
+    build_model(cfg).load_state_dict(state)  # strict: every level of the new network is filled
+    out = {k: ck[k] for k in KEEP if k in ck}
+    out["model"] = {k: v.detach().to(torch.float32).cpu().clone() for k, v in state.items()}
+    out["config"] = {**ck["config"], "name": f"{ck['config'].get('name', 'cmr')}_x{extra_refinements}",
+                     "model": cfg.model_dump(mode="json")}
+    out["config_hash"] = config_hash(cfg)
+    out["derived_from"] = {"checkpoint": Path(src).name, "config_hash": ck["config_hash"],
+                           "extra_refinements": extra_refinements,
+                           "how": "extra refinement levels copied from the finest level, untrained"}
+    return _save_atomically(out, Path(dst))

@@ -102,6 +102,10 @@ class TrainConfig(BaseModel):
     #: start from this checkpoint's weights (and loss scales) instead of a random init: a variant
     #: of a trained network (another model config is allowed where every tensor's shape matches)
     init_from: str | None = None
+    #: train only the network's parameters whose names start with one of these prefixes
+    #: (``levels.4.``: pose level 4), the rest frozen; the loss scales always train. None: all.
+    #: How new levels are fitted onto a trained network without moving what it had learnt.
+    trainable: list[str] | None = None
 
 
 # ----------------------------------------------------------------------------- model backend
@@ -224,6 +228,22 @@ def load_model(path: str | os.PathLike[str], device: str = "cpu", backend: Backe
 
 
 # ----------------------------------------------------------------------------- helpers
+
+
+def _freeze_all_but(model: torch.nn.Module, prefixes: list[str], log: Callable[[str], None]) -> None:
+    """``train.trainable``: freeze every parameter of ``model`` whose name starts with none of
+    ``prefixes``; a prefix that names no parameter is refused (a typo would freeze everything)."""
+    names = [n for n, _ in model.named_parameters()]
+    unused = [p for p in prefixes if not any(n.startswith(p) for n in names)]
+    if unused:
+        raise TrainError(f"train.trainable: {', '.join(unused)} names no parameter of this network "
+                         f"(its top-level modules: {', '.join(sorted({n.split('.')[0] for n in names}))})")
+    kept = 0
+    for n, p in model.named_parameters():
+        p.requires_grad_(any(n.startswith(pre) for pre in prefixes))
+        kept += p.numel() if p.requires_grad else 0
+    log(f"train.trainable: training {kept} of {sum(p.numel() for p in model.parameters())} parameters "
+        f"({', '.join(prefixes)}), the rest frozen")
 
 
 class _Net(torch.nn.Module):
@@ -491,13 +511,16 @@ def _train(cfg: TrainConfig, name: str, model_cfg: Any, m_dict: dict[str, Any], 
                              f"({str(exc).splitlines()[0]})") from None
         log(f"initialised from {cfg.init_from} (config '{init.get('config', {}).get('name', '?')}', "
             f"epoch {init.get('epoch', '?')})")
+    if cfg.trainable is not None:
+        _freeze_all_but(model, cfg.trainable, log)
     net = _Net(model, loss_fn).to(dev)
     ddp = net
     if dist.world > 1:
         ddp = torch.nn.parallel.DistributedDataParallel(
             net, device_ids=[dev.index] if dev.type == "cuda" else None,
             find_unused_parameters=cfg.find_unused_parameters)
-    opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, betas=cfg.betas, weight_decay=cfg.weight_decay)
+    opt = torch.optim.Adam([p for p in net.parameters() if p.requires_grad], lr=cfg.lr, betas=cfg.betas,
+                           weight_decay=cfg.weight_decay)
 
     per_rank = max(1, cfg.batch_size // dist.world)
     g = torch.Generator()
