@@ -7,8 +7,9 @@
 # two fine-tunes that lead to the default, each from the one before (train.init_from):
 # models/cmr_small_fullres.pt (6 epochs, ~30 min) and models/cmr_small_v4.pt (3 epochs, ~10 min),
 # and beside them the same chain without intensity (models/cmr_small_v4_no_intensity.pt).
-# Last, v4 and its ablation with three extra refinement levels, copies of their finest level
-# (extend_checkpoint, no training): models/cmr_small_v4_x3.pt, models/cmr_small_v4_no_intensity_x3.pt.
+# Last, v5 and its ablation side by side: v4 and v4 without intensity with three extra
+# refinement levels, copies of their finest level, only those trained (3 epochs, ~5 min each):
+# models/cmr_small_v5.pt, models/cmr_small_v5_no_intensity.pt.
 #   scripts/train_shipped.sh [EPOCHS [STOP_AFTER]]        (default 30 16)
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -61,6 +62,7 @@ export_last() {
 chain=$!
 finetune small_fullres_no_intensity && finetune small_v4_no_intensity && export_last small_v4_no_intensity
 wait "$chain"
-for name in small_v4 small_v4_no_intensity; do
-    $ENV python3 -c "from ltr2_cmr.cmr.export import extend_checkpoint as e; print(e('models/cmr_$name.pt', 'models/cmr_${name}_x3.pt', 3))"
-done
+(finetune small_v5 && export_last small_v5) &
+chain=$!
+finetune small_v5_no_intensity && export_last small_v5_no_intensity
+wait "$chain"
