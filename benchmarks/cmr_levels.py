@@ -15,6 +15,8 @@ For the priors that are off it also gives each level's correction gains in x, y 
 slope of the correction the level's pose made on the one the prior needed (1: the prior's
 error removed, 0: kept). ``--extra-refinements N`` builds each network with N extra
 refinement levels, copies of its finest level where the checkpoint has none (untrained).
+Per regime, the output's forward and sideways bias in bins of the pair's offset (how far
+ahead of the radar frame its LiDAR frame is).
 
   scripts/env.sh python3 benchmarks/cmr_levels.py --checkpoint models/cmr_small.pt [--checkpoint B.pt ...] \\
       --data runs/val_bags --cache runs/train/cache [--pairs 120] [--extra-refinements N] \\
@@ -62,6 +64,22 @@ def correction_gains(needed: np.ndarray, done: np.ndarray) -> list[float]:
     return [round(float(np.polyfit(needed[:, a], done[:, a], 1)[0]), 3) for a in range(needed.shape[1])]
 
 
+OFFSET_BINS_M = (-1.0, 0.5, 1.5, 2.5, 3.5, 6.0)
+
+
+def bias_by_offset(offsets: np.ndarray, err: np.ndarray) -> list[dict]:
+    """The output's signed error (true radar frame: x forward, y left) per bin of the pair's
+    offset (how far ahead of the radar its LiDAR frame is): mean (bias) and RMS forward."""
+    rows = []
+    for lo, hi in zip(OFFSET_BINS_M[:-1], OFFSET_BINS_M[1:], strict=True):
+        m = (offsets >= lo) & (offsets < hi)
+        if m.any():
+            rows.append({"offset_m": [lo, hi], "pairs": int(m.sum()), "bias_x_m": round(float(err[m, 0].mean()), 4),
+                         "bias_y_m": round(float(err[m, 1].mean()), 4),
+                         "rms_x_m": round(float(np.sqrt((err[m, 0] ** 2).mean())), 4)})
+    return rows
+
+
 def _xy_yaw(T: np.ndarray) -> np.ndarray:
     """(B, 4, 4) -> (B, 3): x, y (m) and yaw (deg) of each transform."""
     return np.column_stack([T[:, 0, 3], T[:, 1, 3], np.degrees(np.arctan2(T[:, 1, 0], T[:, 0, 0]))])
@@ -90,6 +108,7 @@ def level_errors(checkpoint: str, data: list[str], cache: str, pairs: int, seed:
         stats: dict[str, list[float]] = {}
         prior_t, prior_r = [], []
         needed, done = [], [[] for _ in range(levels)]
+        offsets, out_err = [], []  # per pair: how far ahead the LiDAR frame is; the output's error
         for j in range(0, len(idx), 8):
             batch = collate([ds[int(i)] for i in idx[j:j + 8]])
             with torch.no_grad():
@@ -98,6 +117,10 @@ def level_errors(checkpoint: str, data: list[str], cache: str, pairs: int, seed:
             for k, v in st.items():
                 stats.setdefault(k, []).append(v * len(batch["T_delta"]))
             needed.append(_xy_yaw(batch["T_delta"].double().numpy()))  # the correction onto the truth
+            T_out = result.T.double().numpy() @ batch["T_prior"].double().numpy()
+            for T_t, T_o in zip(batch["T_true"].double().numpy(), T_out, strict=True):
+                offsets.append(-T_t[0, 3])  # the teach LiDAR frame is ahead: the radar at -x in it
+                out_err.append((np.linalg.inv(T_t) @ T_o)[:3, 3])  # in the true radar frame
             for lvl, (q, t) in enumerate(result.poses):
                 done[lvl].append(_xy_yaw(pose_to_matrix(q, t).double().numpy()))
             for T_t, T_p in zip(batch["T_true"].double().numpy(), batch["T_prior"].double().numpy(), strict=True):
@@ -113,6 +136,7 @@ def level_errors(checkpoint: str, data: list[str], cache: str, pairs: int, seed:
             "level_trans_m": [round(sum(stats[f"trans_err_m/l{i}"]) / n, 4) for i in range(levels)],
             "level_rot_deg": [round(sum(stats[f"rot_err_deg/l{i}"]) / n, 3) for i in range(levels)],
             "level_gain_x_y_yaw": gains,
+            "output_bias_by_offset": bias_by_offset(np.asarray(offsets), np.asarray(out_err)),
         }
     return out
 
@@ -165,6 +189,9 @@ def main() -> None:
             print(f"{Path(r['checkpoint']).name:28s} {name:9s} prior {reg['prior_trans_m']:.3f} m "
                   f"{reg['prior_yaw_deg']:.2f} deg | levels " + " ".join(f"{x:.3f}" for x in reg["level_trans_m"])
                   + " m | " + " ".join(f"{x:.2f}" for x in reg["level_rot_deg"]) + " deg")
+            print(f"{'':28s} {'':9s} output bias x / y by offset: " + "  ".join(
+                f"{b['offset_m'][0]:g}-{b['offset_m'][1]:g} m ({b['pairs']}): {b['bias_x_m']:+.3f}/{b['bias_y_m']:+.3f}"
+                for b in reg["output_bias_by_offset"]))
             if reg["level_gain_x_y_yaw"]:
                 print(f"{'':28s} {'':9s} gains x / y / yaw per level: "
                       + "  ".join("/".join(f"{g:.2f}" for g in lv) for lv in reg["level_gain_x_y_yaw"]))
