@@ -45,16 +45,16 @@ REGIMES = {  # name: (sigma_t_m per horizontal axis, sigma_yaw_deg, sigma_z_m, s
 def load_network(checkpoint: str, extra_refinements: int | None = None):
     """The checkpoint's network; with ``extra_refinements``, built with that many extra levels,
     those it lacks filled with copies of its finest level (``extra_level_init``), untrained."""
-    from ltr2_cmr.cmr.config import CMRModelConfig
-    from ltr2_cmr.cmr.model import build_model, extra_level_init
+    from ltr2_cmr.cmr.export import extended_network
+    from ltr2_cmr.cmr.model import build_model
     from ltr2_cmr.cmr.train import load_checkpoint, load_model
 
     if extra_refinements is None:
         return load_model(checkpoint)
     ck = load_checkpoint(checkpoint)
-    cfg = CMRModelConfig(**(ck["config"]["model"] | {"extra_refinements": extra_refinements}))
+    cfg, state = extended_network(ck, extra_refinements)
     model = build_model(cfg)
-    model.load_state_dict(extra_level_init(ck["model"], cfg))
+    model.load_state_dict(state)
     return model.eval(), ck
 
 
@@ -92,7 +92,7 @@ def level_errors(checkpoint: str, data: list[str], cache: str, pairs: int, seed:
     from ltr2_cmr.cmr.data import AugmentConfig, CMRDataset, DataConfig, build_cache, collate, discover_sources
     from ltr2_cmr.cmr.geometry import pose_to_matrix
     from ltr2_cmr.cmr.loss import CMRLoss
-    from ltr2_gtsam.metrics import relative_pose_error
+    from ltr2_gtsam.metrics import relative_pose_error, signed_translation_error
 
     model, ck = load_network(checkpoint, extra_refinements)
     dcfg = DataConfig(**ck["config"]["train"]["data"])
@@ -120,7 +120,7 @@ def level_errors(checkpoint: str, data: list[str], cache: str, pairs: int, seed:
             T_out = result.T.double().numpy() @ batch["T_prior"].double().numpy()
             for T_t, T_o in zip(batch["T_true"].double().numpy(), T_out, strict=True):
                 offsets.append(-T_t[0, 3])  # the teach LiDAR frame is ahead: the radar at -x in it
-                out_err.append((np.linalg.inv(T_t) @ T_o)[:3, 3])  # in the true radar frame
+                out_err.append(signed_translation_error(T_t, T_o))  # in the true radar frame
             for lvl, (q, t) in enumerate(result.poses):
                 done[lvl].append(_xy_yaw(pose_to_matrix(q, t).double().numpy()))
             for T_t, T_p in zip(batch["T_true"].double().numpy(), batch["T_prior"].double().numpy(), strict=True):

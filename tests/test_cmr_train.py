@@ -11,7 +11,6 @@ import argparse
 import json
 import os
 import socket
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -31,8 +30,6 @@ from ltr2_cmr.cmr.data import (
 )
 from ltr2_cmr.cmr.train import TrainError, config_hash, load_checkpoint, train
 from ltr2_gtsam.metrics import relative_pose_error
-
-ROOT = Path(__file__).resolve().parents[1]
 
 COLS = 90
 DATA = {"radar_stride": 3, "max_pairs_per_source": 16, "preprocess_overrides": {"image_cols": COLS}}
@@ -265,17 +262,6 @@ def test_checkpoint_round_trips_with_weights_only_and_refuses_another_config(sho
     other_cfg = _write_config(tmp_path / "other.yaml", {**MODEL, "channels": [8, 16]})
     with pytest.raises(TrainError, match="another model config"):
         train(other_cfg, [bags], out, resume=True, cache_dir=cache_dir, progress=False)
-
-
-@pytest.mark.parametrize("shipped", sorted(p.name for p in (ROOT / "models").glob("*.pt")))
-def test_shipped_checkpoints_keep_their_hash_under_todays_model_config(shipped):
-    """A model option added after a checkpoint shipped must not change that checkpoint's
-    hash while at its default, or resuming and verifying it would refuse it."""
-    from ltr2_cmr.cmr.config import CMRModelConfig
-
-    ck = load_checkpoint(ROOT / "models" / shipped)
-    assert config_hash(CMRModelConfig(**ck["config"]["model"])) == ck["config_hash"]
-    assert load_checkpoint(ROOT / "models" / shipped, CMRModelConfig(**ck["config"]["model"]))["epoch"] == ck["epoch"]
 
 
 def test_init_from_starts_from_a_checkpoints_weights_and_refuses_other_shapes(short_run, bags, cache_dir,

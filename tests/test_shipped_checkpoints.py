@@ -5,8 +5,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from ltr2_cmr.cmr.config import load_cmr_config
-from ltr2_cmr.cmr.train import TrainError, load_checkpoint
+from ltr2_cmr.cmr.config import CMRModelConfig, load_cmr_config
+from ltr2_cmr.cmr.train import TrainError, config_hash, load_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
 SHIPPED = [("cmr_small.pt", "small.yaml"), ("cmr_small_no_intensity.pt", "small_no_intensity.yaml"),
@@ -47,3 +47,12 @@ def test_v5_is_v4_with_its_own_levels_unchanged():
         assert set(new) - set(old) == {k for k in new if k.split(".")[:2] in (["levels", "4"], ["levels", "5"],
                                                                              ["levels", "6"])}
         assert all(torch.equal(new[k], v) for k, v in old.items()), v5
+
+
+@pytest.mark.parametrize("shipped", sorted(p.name for p in (ROOT / "models").glob("*.pt")))
+def test_shipped_checkpoints_keep_their_hash_under_todays_model_config(shipped):
+    """A model option added after a checkpoint shipped must not change that checkpoint's
+    hash while at its default, or resuming and verifying it would refuse it."""
+    ck = load_checkpoint(ROOT / "models" / shipped)
+    assert config_hash(CMRModelConfig(**ck["config"]["model"])) == ck["config_hash"]
+    assert load_checkpoint(ROOT / "models" / shipped, CMRModelConfig(**ck["config"]["model"]))["epoch"] == ck["epoch"]

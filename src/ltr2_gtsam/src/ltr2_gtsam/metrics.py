@@ -22,6 +22,13 @@ def relative_pose_error(T_true: np.ndarray, T_est: np.ndarray) -> tuple[float, f
     return trans, yaw
 
 
+def signed_translation_error(T_true: np.ndarray, T_est: np.ndarray) -> np.ndarray:
+    """The translation of ``inv(T_true) @ T_est``: the error along the true frame's own axes
+    (x forward, y left, z up for a radar frame), signed, so a bias shows; its norm is
+    :func:`relative_pose_error`'s translation error."""
+    return (invert(T_true) @ T_est)[:3, 3]
+
+
 @dataclass
 class ErrorSummary:
     count: int

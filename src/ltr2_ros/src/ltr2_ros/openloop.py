@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ltr2_gtsam.metrics import percentile_summary, relative_pose_error, summarize_errors
+from ltr2_gtsam.metrics import percentile_summary, relative_pose_error, signed_translation_error, summarize_errors
 from ltr2_gtsam.se3 import from_xyz_yaw
 
 DEFAULT_METHODS = ("icp", "gicp", "ndt", "vgicp", "adpgicp")  #: classical; add cmr, cmr-no-intensity
@@ -176,7 +176,7 @@ def evaluate_pair(method, target, radar, T_true: np.ndarray, prior: np.ndarray, 
     res = method.register(target, radar, prior)
     t_err, y_err = relative_pose_error(T_true, res.T_l_r)
     # the signed error in the true radar frame (x forward, y left, z up): a bias shows here
-    sink["err_xyz"].append((np.linalg.inv(T_true) @ res.T_l_r)[:3, 3].tolist())
+    sink["err_xyz"].append(signed_translation_error(T_true, res.T_l_r).tolist())
     pt, py = relative_pose_error(T_true, prior)
     sink["trans"].append(t_err)
     sink["yaw"].append(y_err)

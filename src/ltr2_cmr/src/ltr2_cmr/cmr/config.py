@@ -60,10 +60,11 @@ class CMRModelConfig(BaseModel):
     full_resolution_search_window: tuple[int, int] = (5, 15)  #: (rows, cols) full-resolution pixels
     #: beyond the paper: refinement levels after the finest one, each on the finest stage (and
     #: at full resolution when the finest level is) with the finest level's width and its own
-    #: weights. One level removes only part of a large prior's error (from a 0.25 m prior, v4's
-    #: last level keeps 66 % of the forward and 41 % of the sideways error), so further levels
-    #: go on from where it stopped. ``train.init_from`` a checkpoint without them copies the
-    #: finest level's weights into each (``extra_level_init``).
+    #: weights. One level removes only part of a large prior's error (from the 0.25 m / 5 deg
+    #: validation prior v4's output level corrects 22 % of the forward and 76 % of the sideways
+    #: error, benchmarks/cmr_levels.py), so further levels go on from where it stopped.
+    #: ``train.init_from`` a checkpoint without them copies the finest level's weights into
+    #: each (``extra_level_init``).
     extra_refinements: int = Field(0, ge=0)
 
     @model_validator(mode="after")
