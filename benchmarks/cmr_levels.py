@@ -16,11 +16,14 @@ slope of the correction the level's pose made on the one the prior needed (1: th
 error removed, 0: kept). ``--extra-refinements N`` builds each network with N extra
 refinement levels, copies of its finest level where the checkpoint has none (untrained).
 Per regime, the output's forward and sideways bias in bins of the pair's offset (how far
-ahead of the radar frame its LiDAR frame is).
+ahead of the radar frame its LiDAR frame is). ``--pair-offsets LO HI`` pairs every
+checkpoint's data at offsets drawn from LO..HI m ahead (negative: the LiDAR frame behind)
+instead of its own ``train.data.pair_ahead_m``, binned per metre: how the bias depends on an
+offset the network was or was not trained on.
 
   scripts/env.sh python3 benchmarks/cmr_levels.py --checkpoint models/cmr_small.pt [--checkpoint B.pt ...] \\
       --data runs/val_bags --cache runs/train/cache [--pairs 120] [--extra-refinements N] \\
-      --out runs/bench/cmr_levels.json
+      [--pair-offsets -3 5] --out runs/bench/cmr_levels.json
 
 Writes the JSON (config included) and, beside it, a PNG of the per-level translation errors.
 """
@@ -64,14 +67,23 @@ def correction_gains(needed: np.ndarray, done: np.ndarray) -> list[float]:
     return [round(float(np.polyfit(needed[:, a], done[:, a], 1)[0]), 3) for a in range(needed.shape[1])]
 
 
-OFFSET_BINS_M = (-1.0, 0.5, 1.5, 2.5, 3.5, 6.0)
+OFFSET_BINS_M = (-1.0, 0.5, 1.5, 2.5, 3.5, 6.0)  #: bins for the 0-5 m pairs the small configs train on
 
 
-def bias_by_offset(offsets: np.ndarray, err: np.ndarray) -> list[dict]:
+def offset_bins(pair_offsets: tuple[float, float] | None) -> tuple[float, ...]:
+    """Bin edges for the bias table: per metre over ``pair_offsets`` (and the pairing's 0.3 m
+    tolerance), else :data:`OFFSET_BINS_M`."""
+    if pair_offsets is None:
+        return OFFSET_BINS_M
+    lo, hi = np.floor(pair_offsets[0] - 0.3), np.ceil(pair_offsets[1] + 0.3)
+    return tuple(float(x) for x in np.arange(lo, hi + 0.5, 1.0))
+
+
+def bias_by_offset(offsets: np.ndarray, err: np.ndarray, bins: tuple[float, ...] = OFFSET_BINS_M) -> list[dict]:
     """The output's signed error (true radar frame: x forward, y left) per bin of the pair's
     offset (how far ahead of the radar its LiDAR frame is): mean (bias) and RMS forward."""
     rows = []
-    for lo, hi in zip(OFFSET_BINS_M[:-1], OFFSET_BINS_M[1:], strict=True):
+    for lo, hi in zip(bins[:-1], bins[1:], strict=True):
         m = (offsets >= lo) & (offsets < hi)
         if m.any():
             rows.append({"offset_m": [lo, hi], "pairs": int(m.sum()), "bias_x_m": round(float(err[m, 0].mean()), 4),
@@ -86,21 +98,25 @@ def _xy_yaw(T: np.ndarray) -> np.ndarray:
 
 
 def level_errors(checkpoint: str, data: list[str], cache: str, pairs: int, seed: int = 0,
-                 extra_refinements: int | None = None) -> dict:
+                 extra_refinements: int | None = None, pair_offsets: tuple[float, float] | None = None) -> dict:
     """Per regime: the prior's and every level's mean errors over ``pairs`` evenly spaced pairs,
-    and (priors that are off) every level's correction gains in x, y and yaw."""
+    and (priors that are off) every level's correction gains in x, y and yaw. ``pair_offsets``
+    replaces the checkpoint's ``train.data.pair_ahead_m`` (the pairs, not the network)."""
     from ltr2_cmr.cmr.data import AugmentConfig, CMRDataset, DataConfig, build_cache, collate, discover_sources
     from ltr2_cmr.cmr.geometry import pose_to_matrix
     from ltr2_cmr.cmr.loss import CMRLoss
     from ltr2_gtsam.metrics import relative_pose_error, signed_translation_error
 
     model, ck = load_network(checkpoint, extra_refinements)
-    dcfg = DataConfig(**ck["config"]["train"]["data"])
+    data_cfg = dict(ck["config"]["train"]["data"])
+    if pair_offsets is not None:
+        data_cfg["pair_ahead_m"] = tuple(pair_offsets)
+    dcfg = DataConfig(**data_cfg)
     caches = [build_cache(s, dcfg, cache) for s in discover_sources(data)]
     levels = len(model.levels)
     loss = CMRLoss(level_weights=(1.0,) * levels)  # the statistics only; the weights do not enter them
     out: dict = {"checkpoint": checkpoint, "config_hash": ck["config_hash"], "extra_refinements_added":
-                 extra_refinements, "regimes": {}}
+                 extra_refinements, "pair_ahead_m": dcfg.pair_ahead_m, "regimes": {}}
     for name, (s_t, s_yaw, s_z, s_rp) in REGIMES.items():
         aug = AugmentConfig(sigma_t_m=s_t, sigma_yaw_deg=s_yaw, sigma_z_m=s_z, sigma_roll_pitch_deg=s_rp)
         ds = CMRDataset(caches, aug, train=False, seed=seed)
@@ -136,7 +152,8 @@ def level_errors(checkpoint: str, data: list[str], cache: str, pairs: int, seed:
             "level_trans_m": [round(sum(stats[f"trans_err_m/l{i}"]) / n, 4) for i in range(levels)],
             "level_rot_deg": [round(sum(stats[f"rot_err_deg/l{i}"]) / n, 3) for i in range(levels)],
             "level_gain_x_y_yaw": gains,
-            "output_bias_by_offset": bias_by_offset(np.asarray(offsets), np.asarray(out_err)),
+            "output_bias_by_offset": bias_by_offset(np.asarray(offsets), np.asarray(out_err),
+                                                   offset_bins(pair_offsets)),
         }
     return out
 
@@ -173,14 +190,20 @@ def main() -> None:
     ap.add_argument("--extra-refinements", type=int, default=None,
                     help="build each network with this many extra refinement levels; those its checkpoint "
                          "lacks are copies of its finest level (untrained)")
+    ap.add_argument("--pair-offsets", type=float, nargs=2, default=None, metavar=("LO", "HI"),
+                    help="pair every checkpoint's data with the LiDAR frame LO..HI m ahead of the radar "
+                         "(negative: behind) instead of its own train.data.pair_ahead_m")
     ap.add_argument("--out", type=Path, default=Path("runs/bench/cmr_levels.json"))
     args = ap.parse_args()
+    if args.pair_offsets is not None and args.pair_offsets[0] >= args.pair_offsets[1]:
+        ap.error(f"--pair-offsets: LO ({args.pair_offsets[0]}) must be below HI ({args.pair_offsets[1]})")
     torch.set_num_threads(1)
     t0 = time.perf_counter()
-    results = [level_errors(c, args.data, args.cache, args.pairs, extra_refinements=args.extra_refinements)
-               for c in args.checkpoint]
+    results = [level_errors(c, args.data, args.cache, args.pairs, extra_refinements=args.extra_refinements,
+                            pair_offsets=args.pair_offsets) for c in args.checkpoint]
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    doc = {"benchmark": "cmr_levels", "data": args.data, "pairs": args.pairs, "regimes": REGIMES,
+    doc = {"benchmark": "cmr_levels", "data": args.data, "pairs": args.pairs, "pair_offsets_m": args.pair_offsets,
+           "regimes": REGIMES,
            "results": results, "seconds": round(time.perf_counter() - t0, 1)}
     args.out.write_text(json.dumps(doc, indent=1))
     plot(results, args.out.with_suffix(".png"))

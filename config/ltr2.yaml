@@ -72,6 +72,19 @@ registration:          # classical baselines; every method shares the interface
     max_iterations: 30
     max_correction_m: 0.5       # GICP moving the pose farther is not trusted: the network's pose stands
     max_correction_deg: 3.0
+  cmr_plane:                    # methods cmr, cmr-no-intensity (beyond the paper): point-to-plane Gauss-Newton
+    # steps on the network's pose in x, y, yaw, weighted by its own point weights (ltr2_cmr/cmr/plane.py).
+    # Stop 25, v4 from the nominal prior on the held-out routes: RTE 0.214 -> 0.111 m (campus-long);
+    # closed loop on smoke: localization error 0.084 -> 0.021 m (README, "The CMR network"). 0: off.
+    iterations: 3
+    huber_m: 0.05               # point-to-plane residuals beyond are down-weighted (IRLS)
+    sigma_residual_m: 0.05      # one point's residual noise, weighed against the prior below
+    prior_sigma_t_m: 0.1        # how far the steps may take the pose from the network's, per axis
+    prior_sigma_yaw_deg: 1.5
+    window: [5, 15]             # full-resolution LiDAR pixels searched around each radar point
+    k: 8                        # nearest pixels per radar point for its plane
+    min_neighbours: 5
+    max_planarity: 0.1          # smallest / middle eigenvalue above this: not a plane
 
 teach:                 # Sec. III-C, Alg. 1; read by ltr2_ros.teach.TeachConfig
   odometry:                     # ltr2_cmr.odometry.TeachOdometryConfig

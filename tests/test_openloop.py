@@ -11,7 +11,7 @@ import pytest
 
 from ltr2_gtsam.metrics import relative_pose_error, summarize_errors
 from ltr2_gtsam.se3 import from_xyz_yaw
-from ltr2_ros.openloop import OpenLoopConfig, pair_ahead, perturb_prior, run_openloop
+from ltr2_ros.openloop import OpenLoopConfig, pair_ahead, pair_at_offsets, perturb_prior, run_openloop
 
 
 def test_relative_pose_error_of_a_known_offset():
@@ -29,6 +29,30 @@ def test_pair_ahead_takes_the_nearest_frame_ahead_facing_the_same_way():
     radar = np.stack([from_xyz_yaw(4.6, 0.1, 0.0, 0.0), from_xyz_yaw(30.0, 0.0, 0.0, 0.0)])
     pairs = pair_ahead(radar, lidar, 3.0)
     assert pairs == [(0, 5)]  # x = 5 is ahead and nearest; x = 4 is behind; 5.5 faces back
+
+
+def _poses_along_x(xs: np.ndarray) -> np.ndarray:
+    T = np.tile(np.eye(4), (len(xs), 1, 1))
+    T[:, 0, 3] = xs
+    return T
+
+
+@pytest.mark.parametrize("offsets", [(0.0, 5.0), (-2.0, 5.0), (-3.0, -1.0)])
+def test_pair_at_offsets_puts_the_lidar_frame_at_the_drawn_offset_ahead_or_behind(offsets):
+    """Radar frames every 0.5 m and LiDAR frames every 0.1 m on one straight line: each pair's
+    LiDAR frame lies within the 0.3 m tolerance of LO..HI ahead (negative: behind), and the
+    drawn offsets cover the range, not only one end of it."""
+    radar = _poses_along_x(np.arange(10.0, 40.0, 0.5))
+    lidar = _poses_along_x(np.arange(0.0, 50.0, 0.1))
+    pairs = pair_at_offsets(radar, lidar, offsets, seed=3)
+    assert len(pairs) == len(radar)  # every radar frame has LiDAR frames all around it
+    ahead = np.array([lidar[j, 0, 3] - radar[i, 0, 3] for i, j in pairs])
+    lo, hi = offsets
+    assert ahead.min() >= lo - 0.3 and ahead.max() <= hi + 0.3
+    assert ahead.min() < lo + 0.25 * (hi - lo) and ahead.max() > hi - 0.25 * (hi - lo)
+    facing_away = radar.copy()
+    facing_away[:, :2, :2] = -np.eye(2)  # driving the other way: no frame faces the same way
+    assert pair_at_offsets(facing_away, lidar, offsets, seed=3) == []
 
 
 def test_priors_have_the_configured_spread():
@@ -84,6 +108,23 @@ def test_short_openloop_run_measures_what_it_says(short_run):
     assert np.sqrt(np.sum(np.square(nominal["err_rms_xyz_m"]))) >= nominal["rte_m"] - 1e-4  # RMS >= mean
 
 
+def test_pair_ahead_option_pairs_at_the_drawn_offsets_on_the_same_bags(short_run, tmp_path):
+    """``pair_ahead_m`` (the CMR's training pairing) instead of the nearest frame ahead: the
+    pairs' LiDAR frames lie from behind to ahead of the radar; the option and a registration
+    override are saved with the results."""
+    out, _ = short_run
+    cfg = OpenLoopConfig("smoke", seed=7, length_m=30.0, methods=["icp"], yaw_noise_deg=[0.0], stride=3,
+                         max_pairs=12, pair_ahead_m=(-2.0, 3.0), bag_dir=str(out / "bags"),
+                         registration_overrides={"max_iterations": 7})
+    run_openloop(cfg, tmp_path, progress=False)
+    ahead = -np.load(tmp_path / "pairs.npz")["T_true"][:, 0, 3]  # the radar at -x in the LiDAR frame
+    assert len(ahead) == 12 and ahead.min() < -0.5 and ahead.max() > 0.5
+    assert ahead.min() >= -2.0 - 0.35 and ahead.max() <= 3.0 + 0.35  # the pairing's 0.3 m, and the heading
+    saved = json.loads((tmp_path / "results.json").read_text())["config"]
+    assert saved["openloop"]["pair_ahead_m"] == [-2.0, 3.0]
+    assert saved["registration"]["max_iterations"] == 7  # the overridden registration config is the one saved
+
+
 def test_exact_prior_is_the_true_pose():
     rng = np.random.default_rng(0)
     T = from_xyz_yaw(2.0, 0.5, 0.1, 0.4)
@@ -94,6 +135,20 @@ def test_bench_cli_rejects_negative_prior_sigmas(tmp_path):
     out = subprocess.run([sys.executable, "-m", "ltr2_ros.cli", "bench", "openloop", "--scenario", "smoke",
                           "--prior-sigma-t", "-0.1", "--out", str(tmp_path)], capture_output=True, text=True)
     assert out.returncode == 2 and "prior sigmas must be >= 0" in out.stderr
+
+
+def test_bench_cli_rejects_an_empty_pair_offset_range(tmp_path):
+    out = subprocess.run([sys.executable, "-m", "ltr2_ros.cli", "bench", "openloop", "--scenario", "smoke",
+                          "--pair-ahead", "2", "1", "--out", str(tmp_path)], capture_output=True, text=True)
+    assert out.returncode == 2 and "--pair-ahead: LO (2) must be below HI (1)" in out.stderr
+
+
+def test_bench_cli_rejects_a_registration_override_it_does_not_know(tmp_path):
+    for setting, why in (("cmr_plane.nope=1", "unknown config key 'registration.cmr_plane.nope'"),
+                         ("cmr_plane.window=[4,15]", "window must be two odd sizes")):
+        out = subprocess.run([sys.executable, "-m", "ltr2_ros.cli", "bench", "openloop", "--scenario", "smoke",
+                              "--set", setting, "--out", str(tmp_path)], capture_output=True, text=True)
+        assert out.returncode == 2 and why in out.stderr and len(out.stderr.strip().splitlines()) == 1
 
 
 def test_bench_cli_rejects_unknown_methods(tmp_path):
@@ -114,3 +169,31 @@ def test_viz_frame_cli_draws_both_figures(short_run, tmp_path):
     bad = subprocess.run([sys.executable, "-m", "ltr2_ros.cli", "viz", "frame", "--bag", bag, "--index", "100000",
                           "--out", str(tmp_path / "g.png")], capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "out of range" in bad.stderr
+
+
+def test_openloop_bias_recovers_a_known_slope_and_shift(tmp_path):
+    """benchmarks/openloop_bias.py on a synthetic run: a forward error of 0.03 m + 0.02 per
+    metre of offset (plus noise) is fitted back, and the bins hold the pairs they should."""
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location(
+        "openloop_bias", Path(__file__).resolve().parents[1] / "benchmarks" / "openloop_bias.py")
+    bias = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bias)
+    rng = np.random.default_rng(1)
+    ahead = rng.uniform(-3.0, 5.0, 400)
+    T_true = np.stack([from_xyz_yaw(-a, 0.0, 0.0, 0.0) for a in ahead])
+    err = np.column_stack([0.03 + 0.02 * ahead + rng.normal(0, 0.01, 400), np.full(400, -0.01), np.zeros(400)])
+    np.savez(tmp_path / "pairs.npz", T_true=T_true, **{"cmr/0/err_xyz": err})
+    (tmp_path / "results.json").write_text(json.dumps({"config": {"openloop": {
+        "scenario": "smoke", "seed": 1, "pair_ahead_m": [-3.0, 5.0], "checkpoints": {}, "sigma_t_m": 0.0,
+        "sigma_yaw_deg": 0.0}}}))
+    tab = bias.analyse(tmp_path)["methods"]["cmr"]["0"]
+    fit = tab["forward_fit"]
+    assert fit["bias_at_0_m"] == pytest.approx(0.03, abs=0.003)
+    assert fit["slope_m_per_m"] == pytest.approx(0.02, abs=0.001) and fit["slope_stderr"] < 0.001
+    assert sum(b["pairs"] for b in tab["bins"]) == 400 and len(tab["bins"]) == 8
+    first = tab["bins"][0]  # -3..-2 m: 0.03 + 0.02 * -2.5
+    assert first["offset_m"] == [-3.0, -2.0] and first["bias_x_m"] == pytest.approx(-0.02, abs=0.004)
+    assert all(b["bias_y_m"] == pytest.approx(-0.01) for b in tab["bins"])

@@ -38,7 +38,8 @@ def add_repeat_parser(sub: argparse._SubParsersAction) -> None:
                    help="lidar-gicp: voxel (m) the sweep is thinned to (default: registration.voxel_m; 0: none)")
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--set", dest="overrides", type=parse_set, action="append", default=[], metavar="repeat.KEY=VALUE",
-                   help="override a repeat setting, e.g. --set tracking.speed_mps=1.0")
+                   help="override a repeat setting, e.g. --set tracking.speed_mps=1.0, or a registration one "
+                        "with its prefix, e.g. --set registration.cmr_plane.iterations=0")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_repeat)
 

@@ -62,6 +62,12 @@ def add_bench_parser(sub: argparse._SubParsersAction) -> None:
                     help="prior noise per horizontal axis, metres (default 0.25; 0 with --prior-sigma-yaw 0 and "
                          "--yaw-noise-deg 0 gives every method the exact pose)")
     ol.add_argument("--prior-sigma-yaw", type=float, default=2.0, help="nominal prior yaw noise, degrees (default 2)")
+    ol.add_argument("--pair-ahead", type=float, nargs=2, default=None, metavar=("LO", "HI"),
+                    help="pair each radar frame with the teach LiDAR frame nearest to a distance drawn from LO..HI m "
+                         "ahead (negative: behind), as the CMR trains, instead of the nearest one ahead")
+    ol.add_argument("--set", dest="overrides", type=parse_set, action="append", default=[],
+                    metavar="registration.KEY=VALUE",
+                    help="override a registration setting for every method, e.g. --set cmr_plane.iterations=0")
     ol.add_argument("--stride", type=int, default=5, help="evaluate every N-th repeat radar frame (default 5)")
     ol.add_argument("--max-pairs", type=int, default=None, help="stop after this many pairs")
     ol.add_argument("--bag-dir", type=Path, default=None, help="where bags are recorded or reused (DIR/bags)")
@@ -116,7 +122,7 @@ def cmd_bench_nodes(args: argparse.Namespace) -> int:
 
 
 def cmd_bench_openloop(args: argparse.Namespace) -> int:
-    from ltr2_cmr.registration import ALL_METHODS
+    from ltr2_cmr.registration import ALL_METHODS, load_registration_config
     from ltr2_ros.openloop import OpenLoopConfig, run_openloop
 
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
@@ -127,12 +133,24 @@ def cmd_bench_openloop(args: argparse.Namespace) -> int:
         raise ToolError(f"--stride must be at least 1, got {args.stride}")
     if args.prior_sigma_t < 0 or args.prior_sigma_yaw < 0:
         raise ToolError(f"prior sigmas must be >= 0, got {args.prior_sigma_t} m and {args.prior_sigma_yaw} deg")
+    from pydantic import ValidationError
+
+    try:  # an override naming no setting, or a value it refuses, before any bag is recorded
+        load_registration_config(overrides=dict(args.overrides))
+    except KeyError as exc:
+        raise ToolError(f"--set: {exc.args[0] if exc.args else exc}") from exc
+    except ValidationError as exc:
+        raise ToolError("--set: " + "; ".join(f"registration.{'.'.join(map(str, e['loc']))}: {e['msg']}"
+                                             for e in exc.errors())) from exc
+    if args.pair_ahead is not None and args.pair_ahead[0] >= args.pair_ahead[1]:
+        raise ToolError(f"--pair-ahead: LO ({args.pair_ahead[0]:g}) must be below HI ({args.pair_ahead[1]:g})")
     checkpoints = {k: str(v) for k, v in (("cmr", args.checkpoint), ("cmr-no-intensity", args.checkpoint_no_intensity))
                    if v is not None}
     cfg = OpenLoopConfig(args.scenario, args.seed, args.length, methods, args.yaw_noise_deg,
-                         sigma_t_m=args.prior_sigma_t, sigma_yaw_deg=args.prior_sigma_yaw, stride=args.stride,
+                         sigma_t_m=args.prior_sigma_t, sigma_yaw_deg=args.prior_sigma_yaw,
+                         pair_ahead_m=tuple(args.pair_ahead) if args.pair_ahead else None, stride=args.stride,
                          max_pairs=args.max_pairs, bag_dir=str(args.bag_dir) if args.bag_dir else None,
-                         checkpoints=checkpoints)
+                         checkpoints=checkpoints, registration_overrides=dict(args.overrides))
     result = run_openloop(cfg, args.out, progress=not args.quiet)
     print((args.out / "tables.md").read_text())
     print(f"wrote {args.out / 'results.json'} ({result['pairs']} pairs, {result['wall_seconds']} s)")

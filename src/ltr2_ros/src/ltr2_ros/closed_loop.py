@@ -71,7 +71,7 @@ class ClosedLoopConfig:
     #: ``~torch_threads``. Two threads on the 2-core machine fought the prefetch process: the frame
     #: after a switch took 65 ms in the median against 46-54 ms with one (README, stop 22)
     torch_threads: int = 1
-    overrides: dict[str, Any] = field(default_factory=dict)  #: repeat.* config overrides
+    overrides: dict[str, Any] = field(default_factory=dict)  #: repeat.* (and registration.*) config overrides
 
 
 def _meta_of_bag(bag: Path) -> dict:
@@ -185,10 +185,12 @@ def run_closed_loop(cfg: ClosedLoopConfig, out: Path, progress: bool = True) -> 
     if meta and (meta.get("scenario"), meta.get("seed")) != (scenario, seed):
         raise ClosedLoopError(f"route was taught on {meta.get('scenario')} seed {meta.get('seed')}, "
                               f"not {scenario} seed {seed}")
-    rcfg = load_repeat_config(None, dict(cfg.overrides))
+    reg_overrides = {k: v for k, v in cfg.overrides.items() if k.startswith("registration.")}
+    rcfg = load_repeat_config(None, {k: v for k, v in cfg.overrides.items() if k not in reg_overrides})
     mode = "lidar" if cfg.method in LIDAR_METHODS else "radar-teach" if cfg.method in RADAR_TEACH_METHODS else "radar"
     reg_name = LIDAR_METHODS.get(cfg.method) or RADAR_TEACH_METHODS.get(cfg.method) or cfg.method
-    method = build_registration(reg_name, load_registration_config(), checkpoint=cfg.checkpoint or rcfg.checkpoint)
+    method = build_registration(reg_name, load_registration_config(overrides=reg_overrides),
+                                checkpoint=cfg.checkpoint or rcfg.checkpoint)
     torch = sys.modules.get("torch")  # loaded by the learned methods only
     if torch is not None and cfg.torch_threads > 0:
         torch.set_num_threads(cfg.torch_threads)
@@ -346,7 +348,8 @@ def run_closed_loop(cfg: ClosedLoopConfig, out: Path, progress: bool = True) -> 
         "latency_ms_max": _stat(lat_tracking, np.max),
         "frames": frames, "sim_seconds": round(sim.time, 2), "wall_seconds": round(wall, 1),
         "states": {s: sum(1 for r in rows if r["state"] == s) for s in sorted({r["state"] for r in rows})},
-        "config": json.loads(rcfg.model_dump_json()), "closed_loop": cfg.__dict__, "git_revision": revision,
+        "config": json.loads(rcfg.model_dump_json()), "registration": method.cfg.model_dump(mode="json"),
+        "closed_loop": cfg.__dict__, "git_revision": revision,
     }
     (out / "results.json").write_text(json.dumps(result, indent=2, default=str))
     with open(out / "frames.jsonl", "w") as f:

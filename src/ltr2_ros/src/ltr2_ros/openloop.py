@@ -17,6 +17,7 @@ import json
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -36,11 +37,15 @@ class OpenLoopConfig:
     sigma_t_m: float = 0.25  #: prior noise per horizontal axis
     sigma_yaw_deg: float = 2.0  #: nominal prior yaw noise
     max_pair_distance_m: float = 3.0
+    #: instead of the nearest LiDAR frame ahead, the one nearest to a distance drawn from this
+    #: range ahead of the radar (negative: behind), as the CMR's training pairs are drawn
+    pair_ahead_m: tuple[float, float] | None = None
     stride: int = 5  #: evaluate every stride-th repeat radar frame
     max_pairs: int | None = None
     prior_seed: int = 0
     bag_dir: str | None = None  #: where bags are recorded or reused (default OUT/bags)
     checkpoints: dict[str, str] = field(default_factory=dict)  #: learned method -> checkpoint (default shipped)
+    registration_overrides: dict[str, Any] = field(default_factory=dict)  #: e.g. {"cmr_plane.iterations": 0}
 
 
 @dataclass
@@ -83,6 +88,37 @@ def pair_ahead(radar_poses: np.ndarray, lidar_poses: np.ndarray, max_distance: f
             continue
         c, dd = cand[ahead], np.linalg.norm(d[ahead], axis=1)
         out.append((i, int(c[np.argmin(dd)])))
+    return out
+
+
+def pair_at_offsets(radar_poses: np.ndarray, lidar_poses: np.ndarray, ahead_m: tuple[float, float], seed: int = 0,
+                    max_lateral_m: float = 1.5, tolerance_m: float = 0.3) -> list[tuple[int, int]]:
+    """(radar i, lidar j) with LiDAR j about d ahead of radar i along its heading, d ~ U(ahead_m).
+
+    Facing the same way (cos > 0.7), within ``max_lateral_m`` of the radar's line of travel
+    and within ``tolerance_m`` of the drawn distance; radar frames without such a frame are
+    skipped."""
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(seed)
+    lo, hi = float(ahead_m[0]), float(ahead_m[1])
+    tree = cKDTree(lidar_poses[:, :2, 3])
+    out = []
+    for i, T in enumerate(radar_poses):
+        d = rng.uniform(lo, hi)
+        heading = T[:2, 0] / max(np.linalg.norm(T[:2, 0]), 1e-9)
+        cand = tree.query_ball_point(T[:2, 3] + d * heading, max_lateral_m + tolerance_m)
+        if not cand:
+            continue
+        cand = np.asarray(cand)
+        rel = lidar_poses[cand, :2, 3] - T[:2, 3]
+        fwd = rel @ heading
+        lat = np.abs(rel @ np.array([-heading[1], heading[0]]))
+        same = lidar_poses[cand, :2, 0] @ heading > 0.7
+        ok = same & (lat <= max_lateral_m) & (np.abs(fwd - d) <= tolerance_m)
+        if ok.any():
+            k = np.flatnonzero(ok)[np.argmin(np.abs(fwd[ok] - d))]
+            out.append((i, int(cand[k])))
     return out
 
 
@@ -231,7 +267,7 @@ def run_openloop(cfg: OpenLoopConfig, out: Path, progress: bool = True) -> dict:
     bag_dir.mkdir(parents=True, exist_ok=True)
     bags = ensure_bags(cfg, bag_dir, length, progress)
     sensors = load_sim_config()
-    reg_cfg = load_registration_config()
+    reg_cfg = load_registration_config(overrides=dict(cfg.registration_overrides))
     dop_cfg = load_doppler_config()
     methods = {name: build_registration(name, reg_cfg, checkpoint=cfg.checkpoints.get(name)) for name in cfg.methods}
     levels = [f"{x:g}" for x in cfg.yaw_noise_deg]
@@ -250,13 +286,17 @@ def run_openloop(cfg: OpenLoopConfig, out: Path, progress: bool = True) -> dict:
         r_idx = np.flatnonzero(keep_r)[:: max(cfg.stride, 1)]
         T_wr = bagio.interpolate_pose(gt_t_rep, gt_T_rep, radar_stamps[r_idx]) @ T_br
         valid_l = np.flatnonzero(keep_l)
-        pairs_local = pair_ahead(T_wr, T_wl[valid_l], cfg.max_pair_distance_m)
+        if cfg.pair_ahead_m is None:
+            pairs_local = pair_ahead(T_wr, T_wl[valid_l], cfg.max_pair_distance_m)
+        else:
+            pairs_local = pair_at_offsets(T_wr, T_wl[valid_l], cfg.pair_ahead_m, seed=cfg.prior_seed)
         pairs = [Pair(i, int(valid_l[j]), np.linalg.inv(T_wl[valid_l[j]]) @ T_wr[i]) for i, j in pairs_local]
         if cfg.max_pairs:
             pairs = pairs[: cfg.max_pairs]
         if not pairs:
-            raise RuntimeError(f"no radar frame of {bags['repeat']} has a teach LiDAR frame within "
-                               f"{cfg.max_pair_distance_m} m ahead")
+            where = (f"within {cfg.max_pair_distance_m} m ahead" if cfg.pair_ahead_m is None else
+                     f"{cfg.pair_ahead_m[0]:g}..{cfg.pair_ahead_m[1]:g} m ahead")
+            raise RuntimeError(f"no radar frame of {bags['repeat']} has a teach LiDAR frame {where}")
 
         # Radar frames of the evaluated pairs (small: ~300 points each), read in one pass.
         wanted = {int(r_idx[p.radar_index]) for p in pairs}

@@ -332,7 +332,7 @@ def _thin(n: int, cap: int | None) -> np.ndarray:
 
 def _plan_teach_repeat(source: Source, cfg: DataConfig, names: dict[str, str]) -> dict[str, Any]:
     from ltr2_cmr import bagio
-    from ltr2_ros.openloop import pair_ahead
+    from ltr2_ros.openloop import pair_ahead, pair_at_offsets
 
     teach_path, repeat_path = source.bags
     teach, repeat = bagio.Bag(teach_path), bagio.Bag(repeat_path)
@@ -369,37 +369,6 @@ def _plan_teach_repeat(source: Source, cfg: DataConfig, names: dict[str, str]) -
     triples = [(int(keep_l[j]), int(keep_r[i]), np.linalg.inv(T_wl[j]) @ T_wr[i]) for i, j in pairs]
     return {"triples": triples, "lidar_bag": teach_path, "radar_bag": repeat_path, "lidar_stamps": l_st,
             "radar_stamps": r_st, "pose": (gt_t, gt_T, T_bl), "T_crop": np.linalg.inv(T_bl_rep) @ T_br}
-
-
-def pair_at_offsets(radar_poses: np.ndarray, lidar_poses: np.ndarray, ahead_m: tuple[float, float], seed: int = 0,
-                    max_lateral_m: float = 1.5, tolerance_m: float = 0.3) -> list[tuple[int, int]]:
-    """(radar i, lidar j) with LiDAR j about d ahead of radar i along its heading, d ~ U(ahead_m).
-
-    Facing the same way (cos > 0.7), within ``max_lateral_m`` of the radar's line of travel
-    and within ``tolerance_m`` of the drawn distance; radar frames without such a frame are
-    skipped."""
-    from scipy.spatial import cKDTree
-
-    rng = np.random.default_rng(seed)
-    lo, hi = float(ahead_m[0]), float(ahead_m[1])
-    tree = cKDTree(lidar_poses[:, :2, 3])
-    out = []
-    for i, T in enumerate(radar_poses):
-        d = rng.uniform(lo, hi)
-        heading = T[:2, 0] / max(np.linalg.norm(T[:2, 0]), 1e-9)
-        cand = tree.query_ball_point(T[:2, 3] + d * heading, max_lateral_m + tolerance_m)
-        if not cand:
-            continue
-        cand = np.asarray(cand)
-        rel = lidar_poses[cand, :2, 3] - T[:2, 3]
-        fwd = rel @ heading
-        lat = np.abs(rel @ np.array([-heading[1], heading[0]]))
-        same = lidar_poses[cand, :2, 0] @ heading > 0.7
-        ok = same & (lat <= max_lateral_m) & (np.abs(fwd - d) <= tolerance_m)
-        if ok.any():
-            k = np.flatnonzero(ok)[np.argmin(np.abs(fwd[ok] - d))]
-            out.append((i, int(cand[k])))
-    return out
 
 
 def _plan_single(source: Source, cfg: DataConfig, names: dict[str, str]) -> dict[str, Any]:

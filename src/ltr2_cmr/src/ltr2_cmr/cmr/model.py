@@ -68,6 +68,7 @@ per level the gathered neighbourhoods are (1, 300, k=8, d) with d = assoc_dim.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
@@ -80,15 +81,16 @@ from .config import CMRModelConfig
 from .geometry import (
     compose_pose,
     matrix_to_quat,
-    pose_to_matrix,
     quat_identity,
     quat_normalize,
+    quat_to_matrix,
     transform_points,
     weighted_procrustes,
     window_partition,
     window_reverse,
 )
 from .grouped import GroupedSparseSwin
+from .plane import PlaneRefineSettings, plane_refine
 
 __all__ = ["CMRNet", "CMROutput", "LidarFeatures", "build_model", "NEG_INF", "masked_softmax", "softmax"]
 
@@ -526,7 +528,7 @@ class LidarFeatures:
     valid: list[torch.Tensor]
     row_elevation: torch.Tensor
     image_size: tuple[int, int] = field(default=(0, 0))
-    full_xyz: torch.Tensor | None = None  #: (B, H, W, 3) own xyz per pixel (``full_resolution_levels``)
+    full_xyz: torch.Tensor | None = None  #: (B, H, W, 3) own xyz per pixel (full-resolution levels, plane steps)
     full_valid: torch.Tensor | None = None  #: (B, H, W) bool
 
     @property
@@ -624,6 +626,7 @@ class CMROutput:
     residual: torch.Tensor
     valid_points: torch.Tensor
     weights: torch.Tensor | None = None  #: (B, M) finest-level point weights (sum 1 over valid)
+    plane_points: torch.Tensor | None = None  #: (B,) planar points of the last plane step (None: no plane step)
 
 
 # -- association / refinement level ---------------------------------------------------------
@@ -687,6 +690,36 @@ def _gather_rows(flat: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     B, P, C = flat.shape
     off = (torch.arange(B, device=idx.device) * P).view((B,) + (1,) * (idx.dim() - 1))
     return flat.reshape(B * P, C).index_select(0, (idx + off).reshape(-1)).view(idx.shape + (C,))
+
+
+def window_knn(pts: torch.Tensor, pix: torch.Tensor, lidar_xyz: torch.Tensor, lidar_valid: torch.Tensor,
+               grid: tuple[int, int], window: tuple[int, int], k: int, lidar_xyz_t: torch.Tensor | None = None
+               ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Projection-aware kNN (RegFormer's): for each point (B, M, 3) at its pixel ``pix``
+    (B, M, 2) long of a ``grid`` (Hs, Ws) image, the ``k`` valid LiDAR pixels nearest in 3-D
+    inside a ``window`` (rows, cols) around it (columns wrap). lidar_xyz (B, Hs*Ws, 3),
+    lidar_valid (B, Hs*Ws) bool; lidar_xyz_t (3, B*Hs*Ws) optional coordinate-major copy.
+    Returns pixel indices (B, M, k) long and which of them exist (B, M, k) bool."""
+    B, M, _ = pts.shape
+    Hs, Ws = grid
+    sh, sw = window
+    dr = torch.arange(sh, device=pts.device) - sh // 2
+    dc = torch.arange(sw, device=pts.device) - sw // 2
+    rows = pix[..., 0, None, None] + dr[:, None]  # (B, M, sh, 1)
+    cols = (pix[..., 1, None, None] + dc[None, :]) % Ws  # (B, M, 1, sw)
+    in_rows = (rows >= 0) & (rows < Hs)
+    cand = (rows.clamp(0, Hs - 1) * Ws + cols).reshape(B, M, sh * sw)
+    cand_ok = in_rows.expand(B, M, sh, sw).reshape(B, M, sh * sw)
+    cand_ok = cand_ok & torch.gather(lidar_valid, 1, cand.view(B, -1)).view(B, M, -1)
+    # squared 3-D distances, coordinate by coordinate: (x, y, z) as the last axis of 3 made
+    # the subtraction and the norm ~3x slower on the CPU (measured, ~0.25 ms a level)
+    P = lidar_xyz.shape[1]
+    lxyz_t = lidar_xyz.permute(2, 0, 1).reshape(3, B * P) if lidar_xyz_t is None else lidar_xyz_t
+    off_b = (torch.arange(B, device=pts.device) * P).view(B, 1, 1)
+    d = lxyz_t.index_select(1, (cand + off_b).reshape(-1)).view(3, B, M, -1) - pts.permute(2, 0, 1)[..., None]
+    dist = (d * d).sum(0).masked_fill(~cand_ok, float("inf"))  # (B, M, S)
+    dist_k, sel = torch.topk(dist, k, dim=-1, largest=False)  # (B, M, k)
+    return torch.gather(cand, 2, sel), torch.isfinite(dist_k)
 
 
 class AssociationLevel(nn.Module):
@@ -753,26 +786,8 @@ class AssociationLevel(nn.Module):
         """
         cfg = self.cfg
         B, M, _ = pts.shape
-        Hs, Ws = grid
-        sh, sw = self.search_window
-        dr = torch.arange(sh, device=pts.device) - sh // 2
-        dc = torch.arange(sw, device=pts.device) - sw // 2
-        rows = pix[..., 0, None, None] + dr[:, None]  # (B, M, sh, 1)
-        cols = (pix[..., 1, None, None] + dc[None, :]) % Ws  # (B, M, 1, sw)
-        in_rows = (rows >= 0) & (rows < Hs)
-        cand = (rows.clamp(0, Hs - 1) * Ws + cols).reshape(B, M, sh * sw)
-        cand_ok = in_rows.expand(B, M, sh, sw).reshape(B, M, sh * sw)
-        cand_ok = cand_ok & torch.gather(lidar_valid, 1, cand.view(B, -1)).view(B, M, -1)
-        # squared 3-D distances, coordinate by coordinate: (x, y, z) as the last axis of 3 made
-        # the subtraction and the norm ~3x slower on the CPU (measured, ~0.25 ms a level)
-        P = lidar_xyz.shape[1]
-        lxyz_t = lidar_xyz.permute(2, 0, 1).reshape(3, B * P) if lidar_xyz_t is None else lidar_xyz_t
-        off_b = (torch.arange(B, device=pts.device) * P).view(B, 1, 1)
-        d = lxyz_t.index_select(1, (cand + off_b).reshape(-1)).view(3, B, M, -1) - pts.permute(2, 0, 1)[..., None]
-        dist = (d * d).sum(0).masked_fill(~cand_ok, float("inf"))  # (B, M, S)
-        dist_k, sel = torch.topk(dist, self.k, dim=-1, largest=False)  # (B, M, k)
-        nbr_ok = torch.isfinite(dist_k) & rvalid[..., None]
-        nbr = torch.gather(cand, 2, sel)
+        nbr, nbr_ok = window_knn(pts, pix, lidar_xyz, lidar_valid, grid, self.search_window, self.k, lidar_xyz_t)
+        nbr_ok = nbr_ok & rvalid[..., None]
         l_xyz = _gather_rows(lidar_xyz, nbr)  # (B, M, k, 3)
         if stage_index is None:
             l_tok = _gather_rows(self.lidar_in(lidar_flat), nbr)  # (B, M, k, d), projected before the gather
@@ -998,19 +1013,41 @@ class CMRNet(nn.Module):
             i_feats, _ = self.lidar_int(batch["lidar_intensity"].float(), mask)
         shapes = [tuple(v.shape[1:3]) for v in masks]
         xyz = self._masked_xyz_pyramid(geo, mask, shapes)
-        full_xyz = full_valid = None
-        if self.cfg.full_resolution_levels:
-            full_valid = mask[:, 0] & torch.isfinite(geo).all(1)
-            full_xyz = torch.where(full_valid[:, None], geo, torch.zeros_like(geo)).permute(0, 2, 3, 1).contiguous()
+        # the pixels' own xyz: the full-resolution levels' and the plane steps' targets
+        full_valid = mask[:, 0] & torch.isfinite(geo).all(1)
+        full_xyz = torch.where(full_valid[:, None], geo, torch.zeros_like(geo)).permute(0, 2, 3, 1).contiguous()
         return LidarFeatures(geometry=g_feats, intensity=i_feats, xyz=xyz, valid=masks,
                              row_elevation=self._row_elevation(geo, mask), image_size=tuple(geo.shape[-2:]),
                              full_xyz=full_xyz, full_valid=full_valid)
 
-    def forward(self, batch: dict[str, torch.Tensor]) -> CMROutput:
-        return self.forward_radar(self.encode_lidar(batch), batch)
+    def plane_neighbours(self, lidar: LidarFeatures, valid: torch.Tensor, plane: PlaneRefineSettings,
+                         full_xyz_t: torch.Tensor | None = None
+                         ) -> Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]]:
+        """For the plane steps: points (B, M, 3) -> their ``plane.k`` nearest full-resolution
+        LiDAR pixels in a ``plane.window`` around their projection (B, M, k, 3) and which exist
+        (B, M, k; none for an invalid point). ``full_xyz_t``: the levels' coordinate-major copy."""
+        if lidar.full_xyz is None:
+            raise ValueError("LiDAR features without full-resolution xyz (made before the plane steps existed)")
+        B, Hf, Wf = lidar.full_valid.shape
+        f_xyz, f_val = lidar.full_xyz.reshape(B, Hf * Wf, 3), lidar.full_valid.reshape(B, Hf * Wf)
 
-    def forward_radar(self, lidar: LidarFeatures, batch: dict[str, torch.Tensor]) -> CMROutput:
-        """Radar branch + association + progressive refinement against cached LiDAR features."""
+        def neighbours(p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+            nbr, nbr_ok = window_knn(p, self._project(p, lidar.row_elevation), f_xyz, f_val, (Hf, Wf),
+                                     plane.window, plane.k, full_xyz_t)
+            return _gather_rows(f_xyz, nbr), nbr_ok & valid[..., None]
+
+        return neighbours
+
+    def forward(self, batch: dict[str, torch.Tensor], plane: PlaneRefineSettings | None = None) -> CMROutput:
+        return self.forward_radar(self.encode_lidar(batch), batch, plane)
+
+    def forward_radar(self, lidar: LidarFeatures, batch: dict[str, torch.Tensor],
+                      plane: PlaneRefineSettings | None = None) -> CMROutput:
+        """Radar branch + association + progressive refinement against cached LiDAR features.
+
+        ``plane``: point-to-plane Gauss-Newton steps on the final pose (``cmr/plane.py``, beyond
+        the paper; weight-free, so any checkpoint takes them). The
+        levels' ``poses`` stay the network's; ``T`` is the refined pose."""
         cfg = self.cfg
         self._check(batch, "radar_geometry")
         rmask = batch["radar_mask"].bool()
@@ -1099,11 +1136,18 @@ class CMRNet(nn.Module):
 
         ok = info.get("ok", rvalid)
         w = info.get("weights", torch.zeros_like(pts0[..., 0]))
-        final = transform_points(q, t, pts0)
+        R = quat_to_matrix(q)
+        plane_points = None
+        if plane is not None and plane.iterations > 0:
+            neighbours = self.plane_neighbours(lidar, rvalid, plane, full_xyz_t)
+            R, t, plane_points = plane_refine(pts0, rvalid, w, R, t, neighbours, plane)
+        final = pts0 @ R.transpose(1, 2) + t[:, None]
         if "corr" in info:
             res_pt = (final - info["corr"]).norm(dim=-1)
             residual = (w * res_pt * ok).sum(-1) / (w * ok).sum(-1).clamp_min(1e-12)
         else:
             residual = pts0.new_zeros(B)
-        return CMROutput(poses=poses, T=pose_to_matrix(q, t), residual=residual,
-                         valid_points=ok.sum(-1), weights=w)
+        T = torch.zeros(B, 4, 4, dtype=R.dtype, device=R.device)
+        T[:, :3, :3], T[:, :3, 3], T[:, 3, 3] = R, t, 1.0
+        return CMROutput(poses=poses, T=T, residual=residual, valid_points=ok.sum(-1), weights=w,
+                         plane_points=plane_points)

@@ -36,7 +36,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, PositiveFloat
+from pydantic import BaseModel, ConfigDict, Field, PositiveFloat, field_validator
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
@@ -114,6 +114,31 @@ class CmrRefineConfig(_Model):
     max_correction_deg: float = Field(3.0, gt=0.0)
 
 
+class CmrPlaneConfig(_Model):
+    """Point-to-plane Gauss-Newton steps on the CMR network's pose, in x, y and yaw, weighted
+    by the network's own point weights (``ltr2_cmr.cmr.plane``; beyond the paper). The
+    network's levels correct a forward error only in part where the surfaces run along the
+    road; a least-squares step weighs each direction by the surfaces that constrain it.
+    ``iterations: 0`` gives the network's pose unchanged. Weight-free: any checkpoint takes it."""
+
+    iterations: int = Field(0, ge=0)
+    huber_m: float = Field(0.05, gt=0.0)  #: point-to-plane residuals beyond are down-weighted
+    sigma_residual_m: float = Field(0.05, gt=0.0)  #: one point's residual noise, against the prior below
+    prior_sigma_t_m: float = Field(0.1, gt=0.0)  #: per horizontal axis: how far the steps may leave the network
+    prior_sigma_yaw_deg: float = Field(1.5, gt=0.0)
+    window: tuple[int, int] = (5, 15)  #: full-resolution LiDAR pixels searched (rows, cols), odd
+    k: int = Field(8, ge=3)  #: nearest LiDAR pixels per radar point, for its plane
+    min_neighbours: int = Field(5, ge=3)
+    max_planarity: float = Field(0.1, gt=0.0, le=1.0)  #: smallest / middle eigenvalue above: not a plane
+
+    @field_validator("window")
+    @classmethod
+    def _odd_window(cls, v: tuple[int, int]) -> tuple[int, int]:
+        if any(x < 1 or x % 2 == 0 for x in v):
+            raise ValueError(f"window must be two odd sizes >= 1, got {v}")
+        return v
+
+
 class RegistrationConfig(_Model):
     """``registration:`` section of ``config/ltr2.yaml`` (shared keys + one sub-model per method)."""
 
@@ -139,6 +164,7 @@ class RegistrationConfig(_Model):
     vgicp: VgicpConfig = VgicpConfig()
     adpgicp: AdpgicpConfig = AdpgicpConfig()
     cmr_refine: CmrRefineConfig = CmrRefineConfig()
+    cmr_plane: CmrPlaneConfig = CmrPlaneConfig()
 
 
 def load_registration_config(

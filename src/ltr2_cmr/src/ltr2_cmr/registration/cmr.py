@@ -5,7 +5,8 @@
 ``T_l_r`` of the robot, widened to θ_mask), projects it and runs the LiDAR side of the
 network once (``CMRNet.encode_lidar``): a teach node's features are computed once and
 reused for every radar frame and every prior. ``register`` maps the radar by the prior,
-projects it and runs ``forward_radar``; the estimate is ``T = ΔT @ T_prior``. The same
+projects it and runs ``forward_radar`` (with ``registration.cmr_plane``'s point-to-plane steps
+on the network's pose when they are on); the estimate is ``T = ΔT @ T_prior``. The same
 geometric score as the classical methods (kernel-weighted inlier fraction against the
 LiDAR points) makes the methods comparable.
 """
@@ -63,6 +64,13 @@ class CMRRegistration(Registration):
         self.projector = CylindricalProjector.from_config(self.pre)
         self.T_crop = nominal_T_l_r() if T_l_r_nominal is None else np.asarray(T_l_r_nominal, float)
         self.device = torch.device(device)
+        #: point-to-plane steps on the network's pose (``registration.cmr_plane``), None when off
+        self.plane = None
+        pc = self.cfg.cmr_plane
+        if pc.iterations > 0:
+            from ltr2_cmr.cmr.plane import PlaneRefineSettings
+
+            self.plane = PlaneRefineSettings(**pc.model_dump())
         #: method ``cmr-gicp``: open3d GICP from the network's pose (see CmrRefineConfig)
         self._refiner = None
         if refine:
@@ -140,7 +148,7 @@ class CMRRegistration(Registration):
         }
         batch = {k: v.to(self.device) for k, v in radar_batch.items()}
         with torch.inference_mode():  # ~10 % faster than no_grad on the 2-core CPU (measured)
-            out = self.model.forward_radar(target.payload["features"], batch)
+            out = self.model.forward_radar(target.payload["features"], batch, self.plane)
         delta = out.T[0].detach().cpu().double().numpy()
         T = delta @ T_init
         # Re-orthonormalise (float32 network output) so the pose is rigid to machine precision.
