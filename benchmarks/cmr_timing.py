@@ -1,10 +1,12 @@
 """Per-radar-frame CPU time of the CMR network with cached LiDAR features.
 
-    scripts/env.sh python benchmarks/cmr_timing.py [--config small] [--threads 2] [--points 300]
+    scripts/env.sh python benchmarks/cmr_timing.py [--config small] [--threads 2] [--points 300] [--plane N]
 
 Builds a synthetic 32 x 675 pair (LiDAR in a 135 deg FOV, M radar points), caches
 ``encode_lidar`` once and times ``forward_radar`` (batch 1, no grad). Prints parameter
 counts and the median / p90 time per frame (and the LiDAR encoding time, once per node).
+``--plane N`` adds N point-to-plane steps (``registration.cmr_plane``'s other settings; the
+deployed default is 3), as the ``cmr`` method runs them.
 """
 
 from __future__ import annotations
@@ -49,7 +51,14 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--points", type=int, default=300)
     ap.add_argument("--iters", type=int, default=30)
+    ap.add_argument("--plane", type=int, default=0, metavar="N", help="point-to-plane steps after the network")
     args = ap.parse_args()
+    plane = None
+    if args.plane > 0:
+        from ltr2_cmr.cmr.plane import PlaneRefineSettings
+        from ltr2_cmr.registration import load_registration_config
+
+        plane = PlaneRefineSettings(**(load_registration_config().cmr_plane.model_dump() | {"iterations": args.plane}))
     torch.set_num_threads(args.threads)
     name, cfg, _ = load_cmr_config(args.config)
     model = build_model(cfg).eval()
@@ -64,14 +73,15 @@ def main() -> None:
         lf = model.encode_lidar(batch)
         t_lidar = time.perf_counter() - t0
         for _ in range(3):
-            model.forward_radar(lf, batch)
+            model.forward_radar(lf, batch, plane)
         times = []
         for _ in range(args.iters):
             t0 = time.perf_counter()
-            model.forward_radar(lf, batch)
+            model.forward_radar(lf, batch, plane)
             times.append(time.perf_counter() - t0)
     times.sort()
-    print(f"threads {args.threads}, M {args.points}: forward_radar median {1e3 * statistics.median(times):.1f} ms, "
+    print(f"threads {args.threads}, M {args.points}, plane steps {args.plane}: "
+          f"forward_radar median {1e3 * statistics.median(times):.1f} ms, "
           f"p90 {1e3 * times[int(0.9 * len(times))]:.1f} ms; encode_lidar {1e3 * t_lidar:.1f} ms (once per node)")
 
 

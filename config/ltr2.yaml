@@ -85,6 +85,8 @@ registration:          # classical baselines; every method shares the interface
     k: 8                        # nearest pixels per radar point for its plane
     min_neighbours: 5
     max_planarity: 0.1          # smallest / middle eigenvalue above this: not a plane
+    refit_planes: true          # new neighbours and planes each step; false: the first step's (3.5 ms less
+                                # a frame, validation RTE 0.144 against 0.136 m)
 
 teach:                 # Sec. III-C, Alg. 1; read by ltr2_ros.teach.TeachConfig
   odometry:                     # ltr2_cmr.odometry.TeachOdometryConfig

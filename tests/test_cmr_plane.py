@@ -58,15 +58,20 @@ def _xy_yaw(R: torch.Tensor, t: torch.Tensor) -> tuple[float, float, float]:
     return float(t[0, 0]), float(t[0, 1]), math.atan2(float(R[0, 1, 0]), float(R[0, 0, 0]))
 
 
-def test_plane_steps_recover_a_known_planar_transform():
+@pytest.mark.parametrize("refit", [True, False])
+def test_plane_steps_recover_a_known_planar_transform(refit):
+    """With new neighbours every step to 5 mm; with the first step's planes throughout (the
+    faster option) to 3 cm: a point whose first neighbours lay on another surface keeps them."""
     pts0, neighbours = _setup(front_wall=True)
     valid = torch.ones(1, pts0.shape[1], dtype=torch.bool)
     weights = torch.full((1, pts0.shape[1]), 1.0 / pts0.shape[1])
-    weak_prior = PlaneRefineSettings(iterations=6, prior_sigma_t_m=10.0, prior_sigma_yaw_deg=45.0, huber_m=0.5)
+    weak_prior = PlaneRefineSettings(iterations=6, prior_sigma_t_m=10.0, prior_sigma_yaw_deg=45.0, huber_m=0.5,
+                                     refit_planes=refit)
     R, t, used = plane_refine(pts0, valid, weights, torch.eye(3)[None], torch.zeros(1, 3), neighbours, weak_prior)
     tx, ty, yaw = _xy_yaw(R, t)
-    assert tx == pytest.approx(OFF[0], abs=0.005) and ty == pytest.approx(OFF[1], abs=0.005)
-    assert math.degrees(yaw) == pytest.approx(math.degrees(OFF[2]), abs=0.05)
+    tol_m, tol_deg = (0.005, 0.05) if refit else (0.03, 0.2)
+    assert tx == pytest.approx(OFF[0], abs=tol_m) and ty == pytest.approx(OFF[1], abs=tol_m)
+    assert math.degrees(yaw) == pytest.approx(math.degrees(OFF[2]), abs=tol_deg)
     assert int(used[0]) > 250  # walls, ground, pillars: nearly every point lies on a plane
     R2 = R[0].double().numpy()
     np.testing.assert_allclose(R2 @ R2.T, np.eye(3), atol=1e-5)

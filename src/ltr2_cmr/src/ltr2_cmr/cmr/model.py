@@ -59,6 +59,10 @@ Architecture (shapes for the small config, 32 x 675, patch 2 x 4, channels 16/32
    ``procrustes`` (weighted SVD Procrustes from the warped radar points to their soft
    correspondences, learned sigmoid weights). No valid radar point (or none with a LiDAR
    neighbour): the level returns the identity.
+7. **Plane steps** (optional, beyond the paper: ``forward_radar(..., plane=settings)``):
+   point-to-plane Gauss-Newton steps in x, y and yaw on the final pose, weighted by the
+   finest level's point weights, against the full-resolution LiDAR pixels (``plane.py``).
+   Weight-free; the levels' ``poses`` stay the network's and ``T`` is the refined pose.
 
 Shapes (small config, B = 1, M = 300): LiDAR stage features (1, 16, 169, 16), (1, 8, 85, 32),
 (1, 4, 43, 48), (1, 2, 22, 64) per branch; radar tokens ~ (1, 260, 16) ... (1, 18, 64);

@@ -47,6 +47,7 @@ class PlaneRefineSettings:
     k: int = 8  #: neighbours per radar point for its plane
     min_neighbours: int = 5  #: fewer: no plane
     max_planarity: float = 0.1  #: smallest / middle eigenvalue above this: not a plane
+    refit_planes: bool = True  #: new neighbours and planes every step (False: the first step's planes throughout)
 
 
 def _plane_fit(nb: torch.Tensor, ok: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -83,11 +84,12 @@ def plane_refine(pts0: torch.Tensor, valid: torch.Tensor, weights: torch.Tensor,
                                    math.radians(cfg.prior_sigma_yaw_deg) ** -2], dtype=dtype, device=pts0.device))
     total = pts0.new_zeros(B, 3)  # the step so far away from the network's pose (tx, ty, yaw)
     used = torch.zeros(B, dtype=torch.long, device=pts0.device)
-    for _ in range(cfg.iterations):
+    for it in range(cfg.iterations):
         pts = pts0 @ R.transpose(1, 2) + t[:, None]
-        nb, ok = neighbours(pts)
-        c, n, ev = _plane_fit(nb, ok)
-        planar = valid & (ok.sum(-1) >= cfg.min_neighbours) & (ev[..., 0] <= cfg.max_planarity * ev[..., 1])
+        if it == 0 or cfg.refit_planes:
+            nb, ok = neighbours(pts)
+            c, n, ev = _plane_fit(nb, ok)
+            planar = valid & (ok.sum(-1) >= cfg.min_neighbours) & (ev[..., 0] <= cfg.max_planarity * ev[..., 1])
         r = ((pts - c) * n).sum(-1)  # signed point-to-plane distance (B, M)
         huber = torch.where(r.abs() <= cfg.huber_m, torch.ones_like(r), cfg.huber_m / r.abs().clamp_min(1e-12))
         w = weights * huber * planar.to(dtype)

@@ -130,6 +130,7 @@ class CmrPlaneConfig(_Model):
     k: int = Field(8, ge=3)  #: nearest LiDAR pixels per radar point, for its plane
     min_neighbours: int = Field(5, ge=3)
     max_planarity: float = Field(0.1, gt=0.0, le=1.0)  #: smallest / middle eigenvalue above: not a plane
+    refit_planes: bool = True  #: new neighbours and planes every step (false: the first step's planes)
 
     @field_validator("window")
     @classmethod
