@@ -1,4 +1,5 @@
-"""Shared pytest setup: make every package's pure-Python core importable from the tree."""
+"""Shared pytest setup: make every package's pure-Python core importable from the tree, and
+the simulated frames several CMR test modules register."""
 
 from __future__ import annotations
 
@@ -25,3 +26,27 @@ def _unfreeze_the_collector():
     yield
     if gc.get_freeze_count():
         gc.unfreeze()
+
+
+@pytest.fixture(scope="session")
+def campus_sim_frames():
+    """A simulated ``campus-long`` (seed 4) LiDAR sweep after 1 s, the next radar frame, and the
+    nominal radar pose in the LiDAR frame: (LidarFrame, RadarFrame, T_l_r)."""
+    import numpy as np
+
+    from ltr2_cmr.frames import LidarFrame, RadarFrame
+    from ltr2_sim.simulator import Simulator
+    from ltr2_sim.types import LidarScan, RadarScan
+
+    sim = Simulator("campus-long", 4, 30, "teach")
+    lidar = radar = None
+    while lidar is None or radar is None:
+        for e in sim.advance(0.1):
+            if isinstance(e, LidarScan) and sim.time > 1.0:
+                ring = np.broadcast_to(np.arange(e.num_rings), e.points.shape[:2])
+                ok = np.isfinite(e.points[..., 0])
+                lidar = LidarFrame(e.stamp, e.points[ok].astype(float), e.intensity[ok].astype(float),
+                                   ring=ring[ok], num_rings=e.num_rings)
+            elif isinstance(e, RadarScan) and lidar is not None:
+                radar = RadarFrame(e.stamp, e.xyz.astype(float), e.doppler.astype(float), e.power_db.astype(float))
+    return lidar, radar, np.linalg.inv(sim.extrinsics.T_base_lidar) @ sim.extrinsics.T_base_radar

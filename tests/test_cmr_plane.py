@@ -103,7 +103,7 @@ def test_no_planar_points_leave_the_pose_unchanged():
     assert int(used[0]) == 0 and torch.equal(R, R0) and torch.equal(t, t0)
 
 
-def test_plane_steps_through_the_networks_image_neighbours_and_the_registration(tmp_path):
+def test_plane_steps_through_the_networks_image_neighbours_and_the_registration(tmp_path, campus_sim_frames):
     """The image path: a simulated LiDAR sweep through an (untrained) network's
     ``encode_lidar``, radar points that are that sweep's points seen from a known pose, and
     the steps from 0.15 m / 1 deg off it with the image kNN find it again. Through the
@@ -113,22 +113,12 @@ def test_plane_steps_through_the_networks_image_neighbours_and_the_registration(
     from ltr2_cmr.cmr.data import load_data_preprocess_config
     from ltr2_cmr.cmr.model import build_model
     from ltr2_cmr.cmr.train import TrainConfig, config_hash
-    from ltr2_cmr.frames import LidarFrame, RadarFrame
+    from ltr2_cmr.frames import RadarFrame
     from ltr2_cmr.preprocess import CylindricalProjector
     from ltr2_cmr.registration import build_registration, load_registration_config
     from ltr2_gtsam.se3 import from_xyz_yaw
-    from ltr2_sim.simulator import Simulator
-    from ltr2_sim.types import LidarScan
 
-    sim = Simulator("campus-long", 4, 30, "teach")
-    lidar = None
-    while lidar is None:
-        for e in sim.advance(0.1):
-            if isinstance(e, LidarScan) and sim.time > 1.0:
-                ring = np.broadcast_to(np.arange(e.num_rings), e.points.shape[:2])
-                ok = np.isfinite(e.points[..., 0])
-                lidar = LidarFrame(e.stamp, e.points[ok].astype(float), e.intensity[ok].astype(float),
-                                   ring=ring[ok], num_rings=e.num_rings)
+    lidar, _, T_nom = campus_sim_frames
     name, model_cfg, train = load_cmr_config("config/cmr/small_v4.yaml")
     torch.manual_seed(0)
     model = build_model(model_cfg).eval()
@@ -159,7 +149,6 @@ def test_plane_steps_through_the_networks_image_neighbours_and_the_registration(
     torch.save({"model": model.state_dict(), "config": {"name": name, "model": model_cfg.model_dump(mode="json"),
                 "train": train}, "config_hash": config_hash(model_cfg), "epoch": 0, "history": [{}]}, path)
     radar = RadarFrame(lidar.stamp, ahead[:300], np.zeros(300), np.full(300, 20.0))
-    T_nom = np.linalg.inv(sim.extrinsics.T_base_lidar) @ sim.extrinsics.T_base_radar
     prior = T_nom @ from_xyz_yaw(0.1, 0.05, 0.0, math.radians(1.0))
     plain = build_registration("cmr", load_registration_config(overrides={"cmr_plane.iterations": 0}), str(path))
     stepped = build_registration("cmr", load_registration_config(overrides={"cmr_plane.iterations": 3}), str(path))

@@ -15,8 +15,6 @@ from ltr2_cmr.cmr.train import config_hash, load_checkpoint
 from ltr2_cmr.frames import LidarFrame, RadarFrame
 from ltr2_cmr.registration import ALL_METHODS, build_registration
 from ltr2_gtsam.se3 import from_xyz_yaw
-from ltr2_sim.simulator import Simulator
-from ltr2_sim.types import LidarScan, RadarScan
 
 SMALL = Path(__file__).resolve().parents[1] / "config" / "cmr" / "small.yaml"
 
@@ -36,20 +34,8 @@ def checkpoint(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def frames():
-    sim = Simulator("campus-long", 4, 30, "teach")
-    lidar = radar = None
-    while lidar is None or radar is None:
-        for e in sim.advance(0.1):
-            if isinstance(e, LidarScan) and sim.time > 1.0:
-                ring = np.broadcast_to(np.arange(e.num_rings), e.points.shape[:2])
-                ok = np.isfinite(e.points[..., 0])
-                lidar = LidarFrame(e.stamp, e.points[ok].astype(float), e.intensity[ok].astype(float),
-                                   ring=ring[ok], num_rings=e.num_rings)
-            elif isinstance(e, RadarScan) and lidar is not None:
-                radar = RadarFrame(e.stamp, e.xyz.astype(float), e.doppler.astype(float), e.power_db.astype(float))
-    T = np.linalg.inv(sim.extrinsics.T_base_lidar) @ sim.extrinsics.T_base_radar
-    return lidar, radar, T
+def frames(campus_sim_frames):
+    return campus_sim_frames
 
 
 def test_slim_checkpoint_loads_with_weights_only_and_keeps_the_hash(checkpoint):
