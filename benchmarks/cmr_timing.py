@@ -55,10 +55,9 @@ def main() -> None:
     args = ap.parse_args()
     plane = None
     if args.plane > 0:
-        from ltr2_cmr.cmr.plane import PlaneRefineSettings
         from ltr2_cmr.registration import load_registration_config
 
-        plane = PlaneRefineSettings(**(load_registration_config().cmr_plane.model_dump() | {"iterations": args.plane}))
+        plane = load_registration_config(overrides={"cmr_plane.iterations": args.plane}).cmr_plane
     torch.set_num_threads(args.threads)
     name, cfg, _ = load_cmr_config(args.config)
     model = build_model(cfg).eval()

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 import torch
 
-from ltr2_cmr.cmr.plane import PlaneRefineSettings, plane_refine
+from ltr2_cmr.cmr.plane import plane_refine
+from ltr2_cmr.registration.base import CmrPlaneConfig
 
 OFF = (0.12, -0.08, math.radians(1.2))  # the correction to find: tx, ty (m), yaw (rad)
 
@@ -65,7 +66,7 @@ def test_plane_steps_recover_a_known_planar_transform(refit):
     pts0, neighbours = _setup(front_wall=True)
     valid = torch.ones(1, pts0.shape[1], dtype=torch.bool)
     weights = torch.full((1, pts0.shape[1]), 1.0 / pts0.shape[1])
-    weak_prior = PlaneRefineSettings(iterations=6, prior_sigma_t_m=10.0, prior_sigma_yaw_deg=45.0, huber_m=0.5,
+    weak_prior = CmrPlaneConfig(iterations=6, prior_sigma_t_m=10.0, prior_sigma_yaw_deg=45.0, huber_m=0.5,
                                      refit_planes=refit)
     R, t, used = plane_refine(pts0, valid, weights, torch.eye(3)[None], torch.zeros(1, 3), neighbours, weak_prior)
     tx, ty, yaw = _xy_yaw(R, t)
@@ -87,7 +88,7 @@ def test_the_prior_holds_a_direction_no_surface_constrains():
     on_pillar = ((nb[0, :, :, :2] - torch.tensor([8.0, 2.0])).norm(dim=-1).min(-1).values < 0.6) | (
         (nb[0, :, :, :2] - torch.tensor([14.0, -2.5])).norm(dim=-1).min(-1).values < 0.6)
     weights = (~on_pillar).float()[None]
-    cfg = PlaneRefineSettings(iterations=5, huber_m=0.5)
+    cfg = CmrPlaneConfig(iterations=5, huber_m=0.5)
     R, t, _ = plane_refine(pts0, valid, weights, torch.eye(3)[None], torch.zeros(1, 3), neighbours, cfg)
     tx, ty, yaw = _xy_yaw(R, t)
     assert abs(tx) < 0.03  # held near the start (the true forward correction is 0.12 m)
@@ -99,7 +100,8 @@ def test_no_planar_points_leave_the_pose_unchanged():
     pts0, neighbours = _setup(front_wall=True)
     valid = torch.zeros(1, pts0.shape[1], dtype=torch.bool)  # every point invalid
     R0, t0 = torch.eye(3)[None], torch.tensor([[0.3, -0.2, 0.05]])
-    R, t, used = plane_refine(pts0, valid, torch.ones(1, pts0.shape[1]), R0, t0, neighbours, PlaneRefineSettings())
+    R, t, used = plane_refine(pts0, valid, torch.ones(1, pts0.shape[1]), R0, t0, neighbours,
+                             CmrPlaneConfig(iterations=3))
     assert int(used[0]) == 0 and torch.equal(R, R0) and torch.equal(t, t0)
 
 
@@ -136,7 +138,7 @@ def test_plane_steps_through_the_networks_image_neighbours_and_the_registration(
     # the network "lands" 0.15 m / 1 deg off: the points warped by that error
     E = torch.from_numpy(from_xyz_yaw(0.15, -0.1, 0.0, math.radians(1.0))).float()
     valid = torch.ones(1, 300, dtype=torch.bool)
-    cfg = PlaneRefineSettings(iterations=4, prior_sigma_t_m=1.0, prior_sigma_yaw_deg=10.0, huber_m=0.2)
+    cfg = CmrPlaneConfig(iterations=4, prior_sigma_t_m=1.0, prior_sigma_yaw_deg=10.0, huber_m=0.2)
     R, t, used = plane_refine(pick, valid, torch.full((1, 300), 1 / 300), E[None, :3, :3], E[None, :3, 3],
                               model.plane_neighbours(feats, valid, cfg), cfg)
     assert int(used[0]) > 100

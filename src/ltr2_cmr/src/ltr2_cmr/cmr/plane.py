@@ -29,25 +29,25 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from typing import Protocol
 
 import torch
 
 
-@dataclass(frozen=True)
-class PlaneRefineSettings:
-    """The step's parameters (``registration.cmr_plane`` in config/ltr2.yaml holds them)."""
+class PlaneRefineSettings(Protocol):
+    """The steps' parameters: ``registration.cmr_plane`` (``ltr2_cmr.registration.base.
+    CmrPlaneConfig``, defaults and meanings there) is the one implementation."""
 
-    iterations: int = 3
-    huber_m: float = 0.05  #: residuals beyond are down-weighted (IRLS)
-    sigma_residual_m: float = 0.05  #: point-to-plane noise the prior is weighed against
-    prior_sigma_t_m: float = 0.1  #: per horizontal axis: how far a step may leave the network's pose
-    prior_sigma_yaw_deg: float = 1.5
-    window: tuple[int, int] = (5, 15)  #: full-resolution search window (rows, cols)
-    k: int = 8  #: neighbours per radar point for its plane
-    min_neighbours: int = 5  #: fewer: no plane
-    max_planarity: float = 0.1  #: smallest / middle eigenvalue above this: not a plane
-    refit_planes: bool = True  #: new neighbours and planes every step (False: the first step's planes throughout)
+    iterations: int
+    huber_m: float  #: residuals beyond are down-weighted (IRLS)
+    sigma_residual_m: float  #: point-to-plane noise the prior is weighed against
+    prior_sigma_t_m: float  #: per horizontal axis: how far the steps may leave the network's pose
+    prior_sigma_yaw_deg: float
+    window: tuple[int, int]  #: full-resolution search window (rows, cols)
+    k: int  #: neighbours per radar point for its plane
+    min_neighbours: int  #: fewer: no plane
+    max_planarity: float  #: smallest / middle eigenvalue above this: not a plane
+    refit_planes: bool  #: new neighbours and planes every step (False: the first step's throughout)
 
 
 def _plane_fit(nb: torch.Tensor, ok: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

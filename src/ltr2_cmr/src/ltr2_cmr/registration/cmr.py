@@ -65,12 +65,7 @@ class CMRRegistration(Registration):
         self.T_crop = nominal_T_l_r() if T_l_r_nominal is None else np.asarray(T_l_r_nominal, float)
         self.device = torch.device(device)
         #: point-to-plane steps on the network's pose (``registration.cmr_plane``), None when off
-        self.plane = None
-        pc = self.cfg.cmr_plane
-        if pc.iterations > 0:
-            from ltr2_cmr.cmr.plane import PlaneRefineSettings
-
-            self.plane = PlaneRefineSettings(**pc.model_dump())
+        self.plane = self.cfg.cmr_plane if self.cfg.cmr_plane.iterations > 0 else None
         #: method ``cmr-gicp``: open3d GICP from the network's pose (see CmrRefineConfig)
         self._refiner = None
         if refine:
