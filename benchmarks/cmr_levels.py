@@ -81,15 +81,11 @@ def offset_bins(pair_offsets: tuple[float, float] | None) -> tuple[float, ...]:
 
 def bias_by_offset(offsets: np.ndarray, err: np.ndarray, bins: tuple[float, ...] = OFFSET_BINS_M) -> list[dict]:
     """The output's signed error (true radar frame: x forward, y left) per bin of the pair's
-    offset (how far ahead of the radar its LiDAR frame is): mean (bias) and RMS forward."""
-    rows = []
-    for lo, hi in zip(bins[:-1], bins[1:], strict=True):
-        m = (offsets >= lo) & (offsets < hi)
-        if m.any():
-            rows.append({"offset_m": [lo, hi], "pairs": int(m.sum()), "bias_x_m": round(float(err[m, 0].mean()), 4),
-                         "bias_y_m": round(float(err[m, 1].mean()), 4),
-                         "rms_x_m": round(float(np.sqrt((err[m, 0] ** 2).mean())), 4)})
-    return rows
+    offset (how far ahead of the radar its LiDAR frame is): mean (bias) and RMS forward
+    (``openloop_bias.bias_by_bin``, the open-loop benchmark's binning)."""
+    from openloop_bias import bias_by_bin  # beside this script: benchmarks/ is on sys.path when it runs
+
+    return bias_by_bin(offsets, err, bins)
 
 
 def _xy_yaw(T: np.ndarray) -> np.ndarray:

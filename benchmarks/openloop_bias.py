@@ -32,10 +32,10 @@ def offsets_ahead(T_true: np.ndarray) -> np.ndarray:
     return -T_true[:, 0, 3]
 
 
-def bias_table(offsets: np.ndarray, err: np.ndarray, bin_m: float = 1.0) -> dict:
-    """Per ``bin_m`` bin of offset: pairs, forward / sideways bias and forward RMS; and the
-    least-squares line of the forward error on the offset (with its slope's standard error)."""
-    edges = np.arange(np.floor(offsets.min() / bin_m) * bin_m, offsets.max() + bin_m, bin_m)
+def bias_by_bin(offsets: np.ndarray, err: np.ndarray, edges) -> list[dict]:
+    """Signed errors (N, 3) (x forward, y left) per bin ``edges`` of the pair's offset: pairs,
+    forward / sideways bias (mean) and forward RMS; empty bins left out. ``cmr_levels.py``
+    bins its per-level outputs with it too."""
     bins = []
     for lo, hi in zip(edges[:-1], edges[1:], strict=True):
         m = (offsets >= lo) & (offsets < hi)
@@ -43,6 +43,14 @@ def bias_table(offsets: np.ndarray, err: np.ndarray, bin_m: float = 1.0) -> dict
             bins.append({"offset_m": [round(float(lo), 3), round(float(hi), 3)], "pairs": int(m.sum()),
                          "bias_x_m": round(float(err[m, 0].mean()), 4), "bias_y_m": round(float(err[m, 1].mean()), 4),
                          "rms_x_m": round(float(np.sqrt((err[m, 0] ** 2).mean())), 4)})
+    return bins
+
+
+def bias_table(offsets: np.ndarray, err: np.ndarray, bin_m: float = 1.0) -> dict:
+    """Per ``bin_m`` bin of offset (:func:`bias_by_bin`); and the least-squares line of the
+    forward error on the offset (with its slope's standard error)."""
+    edges = np.arange(np.floor(offsets.min() / bin_m) * bin_m, offsets.max() + bin_m, bin_m)
+    bins = bias_by_bin(offsets, err, edges)
     fit = None
     if len(offsets) >= 3 and np.ptp(offsets) > 0:
         A = np.column_stack([np.ones_like(offsets), offsets])
