@@ -87,6 +87,25 @@ registration:          # classical baselines; every method shares the interface
     max_planarity: 0.1          # smallest / middle eigenvalue above this: not a plane
     refit_planes: true          # new neighbours and planes each step; false: the first step's (3.5 ms less
                                 # a frame, validation RTE 0.144 against 0.136 m)
+  yaw_search:                   # every method (beyond the paper): correlative heading search in front of the
+    # registration (ltr2_cmr/registration/yaw_search.py). Headings +-range_deg about the prior, each at its
+    # best offset within +-shift_m, scored in a 2-D likelihood field of the teach scan; the best replaces the
+    # prior's heading when it scores min_gain + gain_per_deg * |turn| more. Stop 26: see
+    # README ("Correlative yaw search"); ~1.5 ms a frame.
+    enabled: true
+    range_deg: 45.0
+    step_deg: 1.0
+    shift_m: 0.4                # offsets only score the headings (apply_shift false): the start keeps the
+    shift_step_m: 0.4           # prior's position (handing the 0.4 m-grid offset on was 0.01 m worse at 0 deg)
+    apply_shift: false
+    cell_m: 0.25
+    sigma_m: 0.4
+    extent_m: 40.0
+    band_m: [0.4, 3.0]          # height band above the ground (median height below the sensor, 2-12 m out)
+    min_points: 10
+    max_points: 100
+    min_gain: 0.05
+    gain_per_deg: 0.005         # an aliased heading at the search's edge must be clearly better (pedestrians)
 
 teach:                 # Sec. III-C, Alg. 1; read by ltr2_ros.teach.TeachConfig
   odometry:                     # ltr2_cmr.odometry.TeachOdometryConfig

@@ -14,7 +14,8 @@ Contract of :meth:`Registration.register`:
   failure... give ``success=False``, ``T_l_r`` = the prior (identity when the prior itself is not
   a finite 4x4) and a ``message`` naming the cause;
 - success also needs ``fitness >= min_fitness`` and a correction from the prior within
-  ``max_correction_m`` / ``max_correction_deg``;
+  ``max_correction_m`` / ``max_correction_deg`` (from the start of the correlative yaw search,
+  ``yaw_search``, when that moved the prior's heading);
 - it times itself with ``perf_counter``: ``time_ms`` is the whole call (validation, source
   preprocessing, the target preparation when a LidarFrame was passed, the alignment and the
   scoring); ``prepare_ms`` the part of it spent preparing the target (0 with a prepared target,
@@ -41,6 +42,7 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from ltr2_cmr.frames import LidarFrame, RadarFrame
+from ltr2_cmr.registration.yaw_search import YawSearchConfig, build_field, yaw_search
 from ltr2_sim.config import apply_overrides, default_config_dir, read_section  # shared config I/O
 
 # --------------------------------------------------------------------------- configuration
@@ -166,6 +168,8 @@ class RegistrationConfig(_Model):
     adpgicp: AdpgicpConfig = AdpgicpConfig()
     cmr_refine: CmrRefineConfig = CmrRefineConfig()
     cmr_plane: CmrPlaneConfig = CmrPlaneConfig()
+    #: correlative heading search in front of every method (``yaw_search.py``); off: the prior as given
+    yaw_search: YawSearchConfig = YawSearchConfig()
 
 
 def load_registration_config(
@@ -204,6 +208,8 @@ class RegistrationResult:
     num_target_points: int = 0
     correction_m: float = float("nan")  #: |t| of inv(prior) @ T_l_r
     correction_deg: float = float("nan")  #: rotation angle of inv(prior) @ T_l_r
+    search_yaw_deg: float = 0.0  #: heading change of the yaw search's start from the prior
+    search_shift_m: float = 0.0  #: its planar offset
     converged: bool | None = None  #: where the library reports it (small_gicp)
 
 
@@ -344,6 +350,8 @@ class Registration(abc.ABC):
                                       error=f"too few LiDAR points: {down.shape[0]} after downsampling "
                                             f"(< min_target_points {self.cfg.min_target_points})")
             payload = self._prepare(down, pts)
+            if self.cfg.yaw_search.enabled:
+                payload["yaw_field"] = build_field(down, self.cfg.yaw_search)
             target = PreparedTarget(self.name, down, cKDTree(down), payload, stamp=stamp)
         except Exception as exc:  # a library failure must not escape: report it
             return PreparedTarget(self.name, np.zeros((0, 3)), None, prepare_ms=_ms(t0), stamp=stamp,
@@ -423,8 +431,17 @@ class Registration(abc.ABC):
             res.message = f"{self.name}: {target.error}"
             return
 
+        start = prior
+        if cfg.yaw_search.enabled:
+            if "yaw_field" not in target.payload:  # prepared with the search off
+                target.payload["yaw_field"] = build_field(target.points, cfg.yaw_search)
+            found = yaw_search(target.payload["yaw_field"], radar_pts, prior, cfg.yaw_search)
+            if found.moved:
+                start = found.T_start
+                res.search_yaw_deg = found.yaw_deg
+                res.search_shift_m = float(np.hypot(*found.shift_m))
         # The frame and the finite rows' indices go along so a method can read per-point extras.
-        T_est, iters, converged = self._align(target, radar_pts, radar, radar_idx, prior)
+        T_est, iters, converged = self._align(target, radar_pts, radar, radar_idx, start)
         res.iterations = iters
         res.converged = converged
         T_est = np.asarray(T_est, dtype=np.float64)
@@ -437,17 +454,23 @@ class Registration(abc.ABC):
         res.T_l_r = T_est
         res.fitness, res.rmse, res.score = self.evaluate(target, radar_pts, T_est)
         res.correction_m, res.correction_deg = pose_delta(prior, T_est)
+        # The limits bound the method's own move: from the yaw search's start when it moved the
+        # prior (the search's move is bounded by its range), else from the prior.
+        moved_m, moved_deg = (res.correction_m, res.correction_deg) if start is prior else pose_delta(start, T_est)
+        since = "" if start is prior else " from the yaw search's start"
 
         problems = []
         if res.fitness < cfg.min_fitness:
             problems.append(f"fitness {res.fitness:.2f} < min_fitness {cfg.min_fitness:.2f}")
-        if res.correction_m > cfg.max_correction_m:
-            problems.append(f"correction {res.correction_m:.2f} m > max_correction_m {cfg.max_correction_m}")
-        if res.correction_deg > cfg.max_correction_deg:
-            problems.append(f"correction {res.correction_deg:.1f} deg > max_correction_deg "
+        if moved_m > cfg.max_correction_m:
+            problems.append(f"correction{since} {moved_m:.2f} m > max_correction_m {cfg.max_correction_m}")
+        if moved_deg > cfg.max_correction_deg:
+            problems.append(f"correction{since} {moved_deg:.1f} deg > max_correction_deg "
                             f"{cfg.max_correction_deg}")
         res.success = not problems
         notes = "" if converged in (None, True) else f" (not converged in {iters} iterations)"
+        if start is not prior:
+            notes += f" (yaw search start {res.search_yaw_deg:+.0f} deg, {res.search_shift_m:.2f} m)"
         if problems:
             res.message = f"{self.name}: rejected: " + "; ".join(problems) + notes
         else:

@@ -106,7 +106,7 @@ class CMRRegistration(Registration):
         batch = {k: v.to(self.device) for k, v in batch.items()}
         with torch.inference_mode():  # ~10 % faster than no_grad on the 2-core CPU (measured)
             features = self.model.encode_lidar(batch)
-        target.payload = {"features": features}  # the LiDAR images themselves are not needed again
+        target.payload["features"] = features  # the LiDAR images themselves are not needed again
         if self._refiner is not None:  # GICP's target: the downsampled cloud with its normals
             target.payload["refine"] = self._refiner._prepare(target.points, target.points)
         target.prepare_ms = (time.perf_counter() - t0) * 1e3
