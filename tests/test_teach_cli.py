@@ -412,3 +412,21 @@ def test_repeat_closed_loop_stops_at_its_wall_clock_budget(fixed_route, tmp_path
     assert r["max_run_distance_m"] < 0.9 * r["route_length_m"]
     saved = json.loads((out / "results.json").read_text())
     assert saved["failure"] == r["failure"] and saved["closed_loop"]["torch_threads"] == 1
+
+
+def test_repeat_set_overrides_split_between_the_repeat_and_the_registration():
+    """``ltr2 repeat --set``: ``registration.*`` keys configure the method, the rest the repeat,
+    and a key neither knows is refused."""
+    from ltr2_cmr.registration import load_registration_config
+    from ltr2_ros.closed_loop import split_overrides
+    from ltr2_ros.repeat import load_repeat_config
+
+    rep, reg = split_overrides({"registration.cmr_plane.iterations": 0, "registration.yaw_search.enabled": False,
+                                "tracking.speed_mps": 0.4})
+    assert rep == {"tracking.speed_mps": 0.4}
+    rcfg, gcfg = load_repeat_config(None, rep), load_registration_config(overrides=reg)
+    assert rcfg.tracking.speed_mps == 0.4
+    assert gcfg.cmr_plane.iterations == 0 and not gcfg.yaw_search.enabled
+    assert load_registration_config().cmr_plane.iterations > 0  # the file's own value otherwise
+    with pytest.raises(KeyError):
+        load_registration_config(overrides=split_overrides({"registration.cmr_plane.nope": 1})[1])

@@ -158,6 +158,14 @@ def _radar_node_frames(route: Any, source_bag: Path, T_lr: np.ndarray) -> dict[i
     return out
 
 
+def split_overrides(overrides: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
+    """``--set`` overrides -> (the repeat config's, the registration config's): keys under
+    ``registration.`` go to the registration (prefix kept: its loader accepts it), the rest to
+    ``repeat``."""
+    reg = {k: v for k, v in overrides.items() if k.startswith("registration.")}
+    return {k: v for k, v in overrides.items() if k not in reg}, reg
+
+
 def run_closed_loop(cfg: ClosedLoopConfig, out: Path, progress: bool = True) -> dict:
     """One closed-loop repeat; writes results.json, frames.jsonl, repeat.png under ``out``."""
     from scipy.spatial import cKDTree
@@ -185,8 +193,8 @@ def run_closed_loop(cfg: ClosedLoopConfig, out: Path, progress: bool = True) -> 
     if meta and (meta.get("scenario"), meta.get("seed")) != (scenario, seed):
         raise ClosedLoopError(f"route was taught on {meta.get('scenario')} seed {meta.get('seed')}, "
                               f"not {scenario} seed {seed}")
-    reg_overrides = {k: v for k, v in cfg.overrides.items() if k.startswith("registration.")}
-    rcfg = load_repeat_config(None, {k: v for k, v in cfg.overrides.items() if k not in reg_overrides})
+    repeat_overrides, reg_overrides = split_overrides(cfg.overrides)
+    rcfg = load_repeat_config(None, repeat_overrides)
     mode = "lidar" if cfg.method in LIDAR_METHODS else "radar-teach" if cfg.method in RADAR_TEACH_METHODS else "radar"
     reg_name = LIDAR_METHODS.get(cfg.method) or RADAR_TEACH_METHODS.get(cfg.method) or cfg.method
     method = build_registration(reg_name, load_registration_config(overrides=reg_overrides),
