@@ -445,3 +445,26 @@ def test_config_files_load():
 
     with pytest.raises(ValidationError):
         CMRModelConfig(bogus=1)
+
+
+def test_training_through_the_plane_steps_scores_their_pose_and_reaches_the_network():
+    """``train.plane_steps``: the steps' pose is one more loss level (the finest), and its
+    gradient reaches the network's parameters, finite."""
+    from ltr2_cmr.cmr.train import _Net
+    from ltr2_cmr.registration.base import CmrPlaneConfig
+
+    torch.manual_seed(0)
+    model = build_model(tiny_cfg())
+    batch = synthetic_batch(B=2, M=24)
+    n = len(model(batch).poses)
+    plane = CmrPlaneConfig(iterations=2, window=(3, 5), k=4, min_neighbours=3, max_planarity=0.5)
+    net = _Net(model, CMRLoss(level_weights=(1.6, 1.6, 0.8, 0.4)[: n + 1]), plane)
+    loss, stats, out = net(batch)
+    assert (out.plane_points > 0).all()  # the steps had planes to work with
+    assert f"trans_err_m/l{n}" in stats and stats["trans_err_m"] == stats[f"trans_err_m/l{n}"]
+    assert stats[f"trans_err_m/l{n}"] != stats[f"trans_err_m/l{n - 1}"]  # the steps moved the pose
+    loss.backward()
+    grads = [p.grad for p in model.parameters() if p.grad is not None]
+    assert grads and all(torch.isfinite(g).all() for g in grads)
+    _, stats_net, _ = _Net(model, CMRLoss(level_weights=(1.6, 0.8, 0.4)[:n]))(batch)
+    assert f"trans_err_m/l{n}" not in stats_net  # without: the network's own levels only

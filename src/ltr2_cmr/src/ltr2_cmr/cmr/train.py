@@ -47,6 +47,7 @@ from ltr2_cmr.cmr.data import (
     split_sources,
 )
 from ltr2_cmr.frames import FrameError
+from ltr2_cmr.registration.base import CmrPlaneConfig
 
 CHECKPOINT_FORMAT = 1
 
@@ -106,6 +107,12 @@ class TrainConfig(BaseModel):
     #: (``levels.4.``: pose level 4), the rest frozen; the loss scales always train. None: all.
     #: How new levels are fitted onto a trained network without moving what it had learnt.
     trainable: list[str] | None = None
+    #: train through the point-to-plane steps the ``cmr`` method runs on the network's pose
+    #: (``registration.cmr_plane``'s schema): their pose is one more loss level, the finest
+    #: (``loss.level_weights`` then needs one weight more), and validation scores it. The
+    #: steps' planes come from the LiDAR alone, so the gradient reaches the network through
+    #: its pose and its point weights. None: the network's own poses only, as the paper.
+    plane_steps: CmrPlaneConfig | None = None
 
 
 # ----------------------------------------------------------------------------- model backend
@@ -249,14 +256,26 @@ def _freeze_all_but(model: torch.nn.Module, prefixes: list[str], log: Callable[[
 class _Net(torch.nn.Module):
     """Network + loss in one module, so DDP synchronises the loss's s_q, s_t too."""
 
-    def __init__(self, model: torch.nn.Module, loss: torch.nn.Module):
+    def __init__(self, model: torch.nn.Module, loss: torch.nn.Module, plane: CmrPlaneConfig | None = None):
         super().__init__()
         self.model = model
         self.loss = loss
+        self.plane = plane if plane is not None and plane.iterations > 0 else None
+
+    def run(self, batch: dict[str, Any]) -> tuple[Any, list[tuple[torch.Tensor, torch.Tensor]]]:
+        """The network's output and the poses the loss scores (coarse -> fine): its levels, and
+        with ``train.plane_steps`` the steps' pose after them."""
+        if self.plane is None:
+            out = self.model(batch)
+            return out, list(out.poses)
+        from ltr2_cmr.cmr.geometry import matrix_to_quat
+
+        out = self.model(batch, self.plane)
+        return out, list(out.poses) + [(matrix_to_quat(out.T[:, :3, :3]), out.T[:, :3, 3])]
 
     def forward(self, batch: dict[str, Any]) -> tuple[torch.Tensor, dict[str, Any], Any]:
-        out = self.model(batch)
-        loss, stats = self.loss(out, batch["T_delta"])
+        out, poses = self.run(batch)
+        loss, stats = self.loss(poses, batch["T_delta"])
         return loss, stats, out
 
 
@@ -513,7 +532,7 @@ def _train(cfg: TrainConfig, name: str, model_cfg: Any, m_dict: dict[str, Any], 
             f"epoch {init.get('epoch', '?')})")
     if cfg.trainable is not None:
         _freeze_all_but(model, cfg.trainable, log)
-    net = _Net(model, loss_fn).to(dev)
+    net = _Net(model, loss_fn, cfg.plane_steps).to(dev)
     ddp = net
     if dist.world > 1:
         ddp = torch.nn.parallel.DistributedDataParallel(
@@ -646,8 +665,8 @@ def _validate(ddp: torch.nn.Module, loader: Any, dev: torch.device) -> torch.Ten
     net = ddp.module if hasattr(ddp, "module") else ddp
     for batch in loader:
         batch = _to(batch, dev)
-        out = net.model(batch)
-        loss, _ = net.loss(out, batch["T_delta"])
+        out, poses = net.run(batch)
+        loss, _ = net.loss(poses, batch["T_delta"])
         B = int(batch["T_prior"].shape[0])
         T_prior = batch["T_prior"].double()
         T_est = (out.T.double() @ T_prior).cpu().numpy()
