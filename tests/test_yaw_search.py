@@ -132,3 +132,14 @@ def test_a_far_heading_must_win_by_a_margin_that_grows_with_the_turn():
         assert found.moved == moves, (per_deg, found)
         if moves:
             assert found.yaw_deg == pytest.approx(40.0, abs=1.0)
+
+
+def test_config_refuses_an_empty_band_and_an_unknown_key():
+    from pydantic import ValidationError
+
+    with pytest.raises(ValidationError, match="low < high"):
+        YawSearchConfig(band_m=(3.0, 0.4))
+    with pytest.raises(ValidationError, match="low < high"):
+        YawSearchConfig(ground_ring_m=(12.0, 12.0))
+    with pytest.raises(KeyError):
+        load_registration_config(overrides={"yaw_search.range": 30})

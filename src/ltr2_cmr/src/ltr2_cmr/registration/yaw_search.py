@@ -31,7 +31,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 
 class YawSearchConfig(BaseModel):
@@ -58,6 +58,13 @@ class YawSearchConfig(BaseModel):
     #: hand the best hypothesis' offset on with its heading (false: the offsets only score the
     #: headings, each at its best offset, and the start keeps the prior's position)
     apply_shift: bool = False
+
+    @field_validator("band_m", "ground_ring_m")
+    @classmethod
+    def _ordered(cls, v: tuple[float, float]) -> tuple[float, float]:
+        if not v[0] < v[1]:
+            raise ValueError(f"needs (low, high) with low < high, got {v}")
+        return v
 
 
 @dataclass
