@@ -468,3 +468,15 @@ def test_training_through_the_plane_steps_scores_their_pose_and_reaches_the_netw
     assert grads and all(torch.isfinite(g).all() for g in grads)
     _, stats_net, _ = _Net(model, CMRLoss(level_weights=(1.6, 0.8, 0.4)[:n]))(batch)
     assert f"trans_err_m/l{n}" not in stats_net  # without: the network's own levels only
+
+
+def test_the_training_module_does_not_load_the_classical_registration_libraries():
+    """``train.plane_steps`` shares ``registration.cmr_plane``'s schema without making every
+    training process (torchrun ranks included) import open3d and small_gicp."""
+    import subprocess
+    import sys
+
+    code = ("import sys, ltr2_cmr.cmr.train; "
+            "print(sorted(m for m in ('open3d', 'small_gicp', 'ltr2_cmr.registration') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]", out.stdout + out.stderr

@@ -35,8 +35,9 @@ import torch
 
 
 class PlaneRefineSettings(Protocol):
-    """The steps' parameters: ``registration.cmr_plane`` (``ltr2_cmr.registration.base.
-    CmrPlaneConfig``, defaults and meanings there) is the one implementation."""
+    """The steps' parameters: ``registration.cmr_plane`` and ``train.plane_steps``
+    (``ltr2_cmr.plane_config.CmrPlaneConfig``, defaults and meanings there) is the one
+    implementation."""
 
     iterations: int
     huber_m: float  #: residuals beyond are down-weighted (IRLS)

@@ -46,8 +46,9 @@ from ltr2_cmr.cmr.data import (
     discover_sources,
     split_sources,
 )
+from ltr2_cmr.cmr.geometry import matrix_to_quat
 from ltr2_cmr.frames import FrameError
-from ltr2_cmr.registration.base import CmrPlaneConfig
+from ltr2_cmr.plane_config import CmrPlaneConfig
 
 CHECKPOINT_FORMAT = 1
 
@@ -268,8 +269,6 @@ class _Net(torch.nn.Module):
         if self.plane is None:
             out = self.model(batch)
             return out, list(out.poses)
-        from ltr2_cmr.cmr.geometry import matrix_to_quat
-
         out = self.model(batch, self.plane)
         return out, list(out.poses) + [(matrix_to_quat(out.T[:, :3, :3]), out.T[:, :3, 3])]
 

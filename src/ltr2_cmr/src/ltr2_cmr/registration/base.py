@@ -37,11 +37,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, PositiveFloat, field_validator
+from pydantic import BaseModel, ConfigDict, Field, PositiveFloat
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from ltr2_cmr.frames import LidarFrame, RadarFrame
+from ltr2_cmr.plane_config import CmrPlaneConfig  # registration.cmr_plane (also train.plane_steps)
 from ltr2_cmr.registration.yaw_search import YawSearchConfig, build_field, yaw_search
 from ltr2_sim.config import apply_overrides, default_config_dir, read_section  # shared config I/O
 
@@ -114,32 +115,6 @@ class CmrRefineConfig(_Model):
     max_iterations: int = Field(30, ge=1)
     max_correction_m: float = Field(0.5, gt=0.0)
     max_correction_deg: float = Field(3.0, gt=0.0)
-
-
-class CmrPlaneConfig(_Model):
-    """Point-to-plane Gauss-Newton steps on the CMR network's pose, in x, y and yaw, weighted
-    by the network's own point weights (``ltr2_cmr.cmr.plane``; beyond the paper). The
-    network's levels correct a forward error only in part where the surfaces run along the
-    road; a least-squares step weighs each direction by the surfaces that constrain it.
-    ``iterations: 0`` gives the network's pose unchanged. Weight-free: any checkpoint takes it."""
-
-    iterations: int = Field(0, ge=0)
-    huber_m: float = Field(0.05, gt=0.0)  #: point-to-plane residuals beyond are down-weighted
-    sigma_residual_m: float = Field(0.05, gt=0.0)  #: one point's residual noise, against the prior below
-    prior_sigma_t_m: float = Field(0.1, gt=0.0)  #: per horizontal axis: how far the steps may leave the network
-    prior_sigma_yaw_deg: float = Field(1.5, gt=0.0)
-    window: tuple[int, int] = (5, 15)  #: full-resolution LiDAR pixels searched (rows, cols), odd
-    k: int = Field(8, ge=3)  #: nearest LiDAR pixels per radar point, for its plane
-    min_neighbours: int = Field(5, ge=3)
-    max_planarity: float = Field(0.1, gt=0.0, le=1.0)  #: smallest / middle eigenvalue above: not a plane
-    refit_planes: bool = True  #: new neighbours and planes every step (false: the first step's planes)
-
-    @field_validator("window")
-    @classmethod
-    def _odd_window(cls, v: tuple[int, int]) -> tuple[int, int]:
-        if any(x < 1 or x % 2 == 0 for x in v):
-            raise ValueError(f"window must be two odd sizes >= 1, got {v}")
-        return v
 
 
 class RegistrationConfig(_Model):
