@@ -106,6 +106,17 @@ registration:          # classical baselines; every method shares the interface
     max_points: 100
     min_gain: 0.05
     gain_per_deg: 0.005         # an aliased heading at the search's edge must be clearly better (pedestrians)
+    # the fine stage (stop 27): the start moves to the posterior mean of offsets +-fine_shift_m and headings
+    # +-fine_yaw_deg about the heading stage's start, in a sharper field; 0: off. Held-out open loop, cmr at the
+    # nominal prior: RTE 0.112 -> 0.099 m (campus-long), 0.140 -> 0.126 m (pedestrians); README.
+    fine_shift_m: 0.8
+    fine_step_m: 0.1
+    fine_yaw_deg: 2.0
+    fine_yaw_step_deg: 0.5
+    fine_sigma_m: 0.2
+    fine_cell_m: 0.1
+    fine_temperature: 0.01      # score difference per e-fold of likelihood (a score is a mean over <= 100 points)
+    fine_prior_sigma_m: 0.25    # the prior's expected position error per axis (the benchmark's nominal prior)
 
 teach:                 # Sec. III-C, Alg. 1; read by ltr2_ros.teach.TeachConfig
   odometry:                     # ltr2_cmr.odometry.TeachOdometryConfig

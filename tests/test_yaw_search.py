@@ -143,3 +143,84 @@ def test_config_refuses_an_empty_band_and_an_unknown_key():
         YawSearchConfig(ground_ring_m=(12.0, 12.0))
     with pytest.raises(KeyError):
         load_registration_config(overrides={"yaw_search.range": 30})
+    with pytest.raises(ValidationError, match="whole number of fine_cell_m"):
+        YawSearchConfig(fine_step_m=0.15, fine_cell_m=0.1)
+    assert YawSearchConfig(fine_step_m=0.2, fine_cell_m=0.1).fine_step_m == 0.2
+
+
+def test_fine_scores_on_cells_equal_the_general_lookup(yard):
+    """The fine stage's integer-shift scoring gives what the general lookup gives for the
+    same whole-cell offsets, points off the grid included."""
+    from ltr2_cmr.registration.yaw_search import _grid, _offsets, _scores, _scores_on_cells
+
+    lidar, radar, T_true = yard
+    field = build_field(lidar, _fine_cfg()).fine
+    pts = np.vstack([radar[:, :2], [[60.0, 0.0], [-39.5, 39.5]]]).astype(np.float32)  # two at or off the edge
+    cells = _offsets(8, 1).astype(np.int64)
+    yaws = _grid(2.0, 0.5)
+    general = _scores(field, pts, T_true @ _pose(0.3, -0.2, 0.7), yaws, (cells * field.cell).astype(np.float32))
+    on_cells = _scores_on_cells(field, pts, T_true @ _pose(0.3, -0.2, 0.7), yaws, cells)
+    assert general.max() > 0.5
+    np.testing.assert_allclose(on_cells, general, atol=2.0 / 255 / len(pts))
+
+
+def _fine_cfg(**kw) -> YawSearchConfig:
+    return YawSearchConfig(enabled=True, fine_shift_m=0.8, **kw)
+
+
+def test_fine_stage_recovers_a_position_error(yard):
+    """The heading is right, the position 0.57 m off: the fine stage's posterior mean brings it
+    within 0.1 m (the field is 0.2 m wide, the radar points 0.05 m noisy)."""
+    lidar, radar, T_true = yard
+    cfg = _fine_cfg()
+    prior = T_true @ _pose(0.45, -0.35, 1.0)
+    field = build_field(lidar, cfg)
+    found = yaw_search(field, radar, prior, cfg)
+    assert found.moved
+    err = np.linalg.inv(T_true) @ found.T_start
+    assert np.hypot(*err[:2, 3]) < 0.1, err[:2, 3]
+    assert abs(np.degrees(np.arctan2(err[1, 0], err[0, 0]))) < 0.5
+    assert found.shift_m == pytest.approx(tuple(found.T_start[:2, 3] - prior[:2, 3]), abs=1e-9)
+    # without the fine stage the start keeps the prior's position
+    coarse_only = yaw_search(field, radar, prior, YawSearchConfig(enabled=True))
+    assert np.allclose(coarse_only.T_start[:2, 3], prior[:2, 3])
+
+
+def test_fine_stage_holds_the_start_along_a_corridor():
+    """Two walls along x: the across-track error is corrected, the along-track one (which no
+    offset can tell) is left where the start had it, not thrown to the grid's edge."""
+    rng = np.random.default_rng(4)
+    walls = [np.c_[rng.uniform(-40, 40, 4000), np.full(4000, y), GROUND_Z + rng.uniform(0.5, 2.5, 4000)]
+             for y in (-4.0, 4.0)]
+    lidar = np.vstack(walls + [_ground(rng)])
+    radar = np.vstack([np.c_[rng.uniform(3, 30, 40), np.full(40, y), np.zeros(40)] for y in (-4.0, 4.0)])
+    radar += rng.normal(0, 0.05, radar.shape)
+    cfg = _fine_cfg()
+    prior = _pose(0.5, 0.3, 0.0)  # the truth is the identity
+    found = yaw_search(build_field(lidar, cfg), radar, prior, cfg)
+    # across the corridor: to the walls, within a cell of the sharp field (the walls sit on cell
+    # edges here, the worst case of the cells' quantisation)
+    assert abs(found.T_start[1, 3]) < cfg.fine_cell_m
+    assert found.T_start[0, 3] == pytest.approx(0.5, abs=0.05)  # along it: the start's own
+
+
+def test_fields_are_uint8_and_sized_by_their_cells(yard):
+    lidar, _, _ = yard
+    field = build_field(lidar, _fine_cfg())
+    assert field.field.dtype == np.uint8 and field.field.shape == (320, 320)  # 2 x 40 m / 0.25 m
+    assert field.fine.field.dtype == np.uint8 and field.fine.field.shape == (800, 800)
+    assert field.fine.ground_z == field.ground_z
+    assert build_field(lidar, YawSearchConfig()).fine is None  # no sharp field when the stage is off
+    values = field.lookup(np.array([[-5.0, -4.0], [2.0, 0.0]]))
+    assert values.dtype == np.float32 and values[0] > 0.9 and values[1] < 0.01
+
+
+def test_a_skipped_search_says_why_in_the_result(yard):
+    lidar, radar, T_true = yard
+    frame_l = LidarFrame(0.0, lidar, np.zeros(len(lidar)))
+    flat = np.c_[radar[:, :2], np.full(len(radar), GROUND_Z - T_true[2, 3])]  # every radar point on the ground
+    frame_r = RadarFrame(0.0, flat, np.zeros(len(flat)), np.zeros(len(flat)))
+    res = build_registration("icp", load_registration_config(overrides={"yaw_search.enabled": True})).register(
+        frame_l, frame_r, T_true)
+    assert "yaw search skipped" in res.message and "height band" in res.message, res.message
+    assert res.search_yaw_deg == 0.0 and res.search_shift_m == 0.0

@@ -13,9 +13,10 @@ Contract of :meth:`Registration.register`:
   fewer than ``min_radar_points`` radar points, a non-finite or non-rigid prior, a library
   failure... give ``success=False``, ``T_l_r`` = the prior (identity when the prior itself is not
   a finite 4x4) and a ``message`` naming the cause;
-- success also needs ``fitness >= min_fitness`` and a correction from the prior within
-  ``max_correction_m`` / ``max_correction_deg`` (from the start of the correlative yaw search,
-  ``yaw_search``, when that moved the prior's heading);
+- success also needs ``fitness >= min_fitness``, a correction from the prior within
+  ``max_correction_m``, and a turn within ``max_correction_deg`` (from the start of the
+  correlative yaw search, ``yaw_search``, when that moved the prior: the search recovers
+  headings beyond the limit, while its position move, at most its fine stage's grid, is not);
 - it times itself with ``perf_counter``: ``time_ms`` is the whole call (validation, source
   preprocessing, the target preparation when a LidarFrame was passed, the alignment and the
   scoring); ``prepare_ms`` the part of it spent preparing the target (0 with a prepared target,
@@ -406,11 +407,12 @@ class Registration(abc.ABC):
             res.message = f"{self.name}: {target.error}"
             return
 
-        start = prior
+        start, skipped = prior, ""
         if cfg.yaw_search.enabled:
             if "yaw_field" not in target.payload:  # prepared with the search off
                 target.payload["yaw_field"] = build_field(target.points, cfg.yaw_search)
             found = yaw_search(target.payload["yaw_field"], radar_pts, prior, cfg.yaw_search)
+            skipped = found.why  # the method starts from the prior; the message says why
             if found.moved:
                 start = found.T_start
                 res.search_yaw_deg = found.yaw_deg
@@ -429,23 +431,29 @@ class Registration(abc.ABC):
         res.T_l_r = T_est
         res.fitness, res.rmse, res.score = self.evaluate(target, radar_pts, T_est)
         res.correction_m, res.correction_deg = pose_delta(prior, T_est)
-        # The limits bound the method's own move: from the yaw search's start when it moved the
-        # prior (the search's move is bounded by its range), else from the prior.
-        moved_m, moved_deg = (res.correction_m, res.correction_deg) if start is prior else pose_delta(start, T_est)
+        # The turn limit bounds the method's own turn, from the yaw search's start when it moved
+        # the prior (the search is there to recover headings beyond the limit; its own range
+        # bounds it). The position limit bounds the whole move from the prior: the search's
+        # fine stage moves the start by at most its grid, and an estimate that ends far from the
+        # prior is as suspect whichever of the two took it there.
+        moved_m = res.correction_m
+        moved_deg = res.correction_deg if start is prior else pose_delta(start, T_est)[1]
         since = "" if start is prior else " from the yaw search's start"
 
         problems = []
         if res.fitness < cfg.min_fitness:
             problems.append(f"fitness {res.fitness:.2f} < min_fitness {cfg.min_fitness:.2f}")
         if moved_m > cfg.max_correction_m:
-            problems.append(f"correction{since} {moved_m:.2f} m > max_correction_m {cfg.max_correction_m}")
+            problems.append(f"correction {moved_m:.2f} m > max_correction_m {cfg.max_correction_m}")
         if moved_deg > cfg.max_correction_deg:
             problems.append(f"correction{since} {moved_deg:.1f} deg > max_correction_deg "
                             f"{cfg.max_correction_deg}")
         res.success = not problems
         notes = "" if converged in (None, True) else f" (not converged in {iters} iterations)"
         if start is not prior:
-            notes += f" (yaw search start {res.search_yaw_deg:+.0f} deg, {res.search_shift_m:.2f} m)"
+            notes += f" (yaw search start {res.search_yaw_deg:+.1f} deg, {res.search_shift_m:.2f} m)"
+        elif skipped:
+            notes += f" (yaw search skipped: {skipped})"
         if problems:
             res.message = f"{self.name}: rejected: " + "; ".join(problems) + notes
         else:
