@@ -219,6 +219,8 @@ repeat:                # Sec. III-D; read by ltr2_ros.repeat.RepeatConfig
     floor_m: 0.002
   max_correction_m: 0.6         # registrations farther than this from the motion prediction are rejected
   max_correction_deg: 5.0
+  tracking_prior_sigma_m: 0.05  # the prediction's position error per axis, for the yaw search's fine stage
+                                # (place recognition and relocalisation keep its fine_prior_sigma_m)
   drop_moving_points: false     # true: register only the Doppler inliers (measured worse: README)
   doppler_wheel_gate: true      # Doppler RANSAC only near the wheels' velocity (crowds outnumber the static points)
   target_cache_nodes: 12

@@ -153,7 +153,7 @@ def test_a_height_difference_does_not_slide_the_estimate_along_the_corridor():
 class _AlongTrackBiased(TruthRegistration):
     """True registrations shifted 0.8 m back along the node's x: what the CMR did in the corridor."""
 
-    def register(self, target, radar, prior):
+    def register(self, target, radar, prior, prior_sigma_m=None):
         res = super().register(target, radar, prior)
         if res.success:
             res.T_l_r = from_xyz_yaw(-0.8, 0.0, 0.0, 0.0) @ res.T_l_r

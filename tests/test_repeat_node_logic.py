@@ -180,7 +180,7 @@ class FakeMethod:
         self.prepared.append(frame.stamp)
         return ("target", frame.stamp)
 
-    def register(self, target, radar, prior):
+    def register(self, target, radar, prior, prior_sigma_m=None):
         if self.raise_in_register:
             raise RuntimeError("boom")
         T = np.asarray(prior, float) @ rot_z(0.0, (0.1, 0.0, 0.0))

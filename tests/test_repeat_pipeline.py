@@ -118,7 +118,7 @@ class TruthRegistration:
     def prepare_target(self, frame):
         return SimpleNamespace(node=int(round(frame.stamp)), ok=True)
 
-    def register(self, target, radar, prior):
+    def register(self, target, radar, prior, prior_sigma_m=None):
         T_true = invert(self.T_route_l[target.node]) @ self.world.T_route_base @ T_BR
         if self.noise_m:
             T_true = T_true @ from_xyz_yaw(*self.rng.normal(0, self.noise_m, 2), 0.0, 0.0)
@@ -527,7 +527,7 @@ class _AliasedRegistration(TruthRegistration):
     """Every node "registers" with the prior unchanged (a corridor: no along-track
     information) and a score that grows down the route."""
 
-    def register(self, target, radar, prior):
+    def register(self, target, radar, prior, prior_sigma_m=None):
         return RegistrationResult(T_l_r=prior, score=0.6 + 0.01 * target.node, success=True, time_ms=1.0,
                                   method=self.name)
 
@@ -765,7 +765,7 @@ class _NodeWithoutTarget(TruthRegistration):
         tgt = super().prepare_target(frame)
         return SimpleNamespace(node=tgt.node, ok=tgt.node != self.bad)
 
-    def register(self, target, radar, prior):
+    def register(self, target, radar, prior, prior_sigma_m=None):
         if not target.ok:
             return RegistrationResult(T_l_r=prior, score=0.0, success=False, time_ms=1.0, method=self.name,
                                       message="no LiDAR points inside the radar's widened field of view")

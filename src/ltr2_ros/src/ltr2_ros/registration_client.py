@@ -202,8 +202,11 @@ class ServiceRegistration:
 
     # -- one registration ------------------------------------------------------------
 
-    def register(self, target: Any, radar: RadarFrame, T_l_r_prior: Any) -> RegistrationResult:
-        """Send one registration to the server. Never raises, never returns a non-finite pose."""
+    def register(self, target: Any, radar: RadarFrame, T_l_r_prior: Any,
+                 prior_sigma_m: float | None = None) -> RegistrationResult:
+        """Send one registration to the server. Never raises, never returns a non-finite pose.
+        ``prior_sigma_m`` is not sent (the service has no field for it): the server's yaw
+        search weighs the prior with its own config's ``fine_prior_sigma_m``."""
         t0 = time.perf_counter()
         fallback = safe_pose(T_l_r_prior)
         res = RegistrationResult(T_l_r=fallback.copy(), method=self.name)

@@ -193,6 +193,11 @@ class RepeatConfig(BaseModel):
     wheel_noise: WheelNoiseConfig = Field(default_factory=WheelNoiseConfig)
     max_correction_m: float = 0.6  #: a registration farther than this from the motion prediction is rejected
     max_correction_deg: float = 8.0
+    #: the tracking prediction's position error per axis, handed to the registration (its yaw
+    #: search's fine stage weighs the start against the scan with it, ``Registration.register``);
+    #: place recognition and relocalisation, whose priors are metres off, leave the search's own
+    #: ``fine_prior_sigma_m``. Stop 27, smoke closed loop: README ("Correlative yaw search")
+    tracking_prior_sigma_m: float = Field(0.05, gt=0.0)
     #: register only the points the Doppler consensus calls static (its outliers are moving
     #: people and cars, and ghosts). Off: with the shipped network, trained on whole frames, it
     #: made `pedestrians` fail at 41 m instead of succeeding (measured before the wheel gate; README)
@@ -699,11 +704,12 @@ class RepeatPipeline:
 
     # -- place recognition ------------------------------------------------------------------
 
-    def _register(self, n: int, frame: RadarFrame, prior: np.ndarray) -> Any:
-        """Register ``frame`` to node n from ``prior``; along a direction node n's scan does not
+    def _register(self, n: int, frame: RadarFrame, prior: np.ndarray, prior_sigma_m: float | None = None) -> Any:
+        """Register ``frame`` to node n from ``prior`` (``prior_sigma_m``: its position error per
+        axis, None: the registration's default); along a direction node n's scan does not
         constrain, the result keeps the prior's translation (``ltr2_cmr.degeneracy``)."""
         target = self.targets.target(n)
-        res = self.method.register(target, frame, prior)
+        res = self.method.register(target, frame, prior, prior_sigma_m=prior_sigma_m)
         deg = self.targets.degeneracy(n)
         if deg is not None and deg.degenerate and res.success:
             res = replace(res, T_l_r=remap_translation(res.T_l_r, prior, deg))
@@ -935,7 +941,7 @@ class RepeatPipeline:
             motion = np.eye(4)
         T_route_pred = self._on_terrain(self.last_T_route_s @ motion)
         prior = invert(self.targets.T_route_l[n]) @ T_route_pred
-        res = self._register(n, frame, prior)
+        res = self._register(n, frame, prior, self.cfg.tracking_prior_sigma_m)
         times["registration"] = res.time_ms
         corr_m, corr_deg = pose_delta(prior, res.T_l_r)
         accepted = bool(res.success and corr_m <= self.cfg.max_correction_m and corr_deg <= self.cfg.max_correction_deg)

@@ -352,13 +352,18 @@ class Registration(abc.ABC):
     # -- the call ----------------------------------------------------------------------
 
     def register(self, lidar_or_target: LidarFrame | PreparedTarget, radar: RadarFrame,
-                 T_l_r_prior: np.ndarray) -> RegistrationResult:
-        """Estimate ``T_l_r`` from the prior. Never raises, never returns a NaN pose."""
+                 T_l_r_prior: np.ndarray, prior_sigma_m: float | None = None) -> RegistrationResult:
+        """Estimate ``T_l_r`` from the prior. Never raises, never returns a NaN pose.
+
+        ``prior_sigma_m``: the caller's own knowledge of the prior's position error, per
+        horizontal axis (the repeat's tracking prediction is centimetres off, a relocalisation's
+        metres); it weighs the yaw search's fine stage against the scan. None: the config's
+        ``yaw_search.fine_prior_sigma_m``."""
         t0 = time.perf_counter()
         fallback = safe_pose(T_l_r_prior)
         res = RegistrationResult(T_l_r=fallback.copy(), method=self.name)
         try:
-            self._register(lidar_or_target, radar, T_l_r_prior, res)
+            self._register(lidar_or_target, radar, T_l_r_prior, res, prior_sigma_m)
         except Exception as exc:  # last line of defence: a library or numeric failure is a result
             res.success = False
             res.T_l_r = fallback.copy()
@@ -369,7 +374,8 @@ class Registration(abc.ABC):
         res.time_ms = _ms(t0)
         return res
 
-    def _register(self, lidar_or_target, radar, T_l_r_prior, res: RegistrationResult) -> None:
+    def _register(self, lidar_or_target, radar, T_l_r_prior, res: RegistrationResult,
+                  prior_sigma_m: float | None = None) -> None:
         cfg = self.cfg
         why = check_rigid(T_l_r_prior, cfg.rigid_tolerance)
         if why:
@@ -411,7 +417,7 @@ class Registration(abc.ABC):
         if cfg.yaw_search.enabled:
             if "yaw_field" not in target.payload:  # prepared with the search off
                 target.payload["yaw_field"] = build_field(target.points, cfg.yaw_search)
-            found = yaw_search(target.payload["yaw_field"], radar_pts, prior, cfg.yaw_search)
+            found = yaw_search(target.payload["yaw_field"], radar_pts, prior, cfg.yaw_search, prior_sigma_m)
             skipped = found.why  # the method starts from the prior; the message says why
             if found.moved:
                 start = found.T_start

@@ -221,10 +221,11 @@ def _moved(T: np.ndarray, yaw_deg: float, shift: np.ndarray) -> np.ndarray:
 
 
 def yaw_search(field: LikelihoodField | None, radar_pts: np.ndarray, T_prior: np.ndarray,
-               cfg: YawSearchConfig) -> YawSearchResult:
+               cfg: YawSearchConfig, prior_sigma_m: float | None = None) -> YawSearchResult:
     """The best of the grid of starts ``T_prior @ Rz(yaw)`` shifted by (dx, dy) in the LiDAR
-    frame, for radar points (N, 3) in their own frame; then, when ``fine_shift_m`` > 0, the best
-    of the fine grid about it."""
+    frame, for radar points (N, 3) in their own frame; then, when ``fine_shift_m`` > 0, the
+    posterior mean of the fine grid about it, with ``prior_sigma_m`` (default
+    ``cfg.fine_prior_sigma_m``) as the start's position error per axis."""
     stay = YawSearchResult(T_prior, 0.0, (0.0, 0.0), float("nan"), float("nan"), False)
     if field is None:
         stay.why = "no structure in the teach scan's height band"
@@ -255,12 +256,15 @@ def yaw_search(field: LikelihoodField | None, radar_pts: np.ndarray, T_prior: np
         found = YawSearchResult(_moved(T_prior, yaw_grid[j], shift), float(yaw_grid[j]),
                                 (float(shift[0]), float(shift[1])), best, prior_score, True)
     if cfg.fine_shift_m > 0.0 and field.fine is not None:
-        found = _fine_stage(field.fine, pts, found, cfg)
+        sigma = cfg.fine_prior_sigma_m if prior_sigma_m is None else float(prior_sigma_m)
+        if not (np.isfinite(sigma) and sigma > 0.0):
+            raise ValueError(f"prior_sigma_m must be finite and > 0, got {prior_sigma_m}")
+        found = _fine_stage(field.fine, pts, found, cfg, sigma)
     return found
 
 
 def _fine_stage(fine: LikelihoodField, pts: np.ndarray, found: YawSearchResult,
-                cfg: YawSearchConfig) -> YawSearchResult:
+                cfg: YawSearchConfig, prior_sigma_m: float) -> YawSearchResult:
     """The heading stage's start moved to the posterior mean of the fine grid about it.
 
     The mean, not the best cell: along a corridor or a row of parked cars many offsets score
@@ -276,7 +280,7 @@ def _fine_stage(fine: LikelihoodField, pts: np.ndarray, found: YawSearchResult,
     offsets = cells * fine.cell
     scores = _scores_on_cells(fine, pts, found.T_start, yaw_grid, cells)  # (Y, K)
     log_post = ((scores - scores.max()) / cfg.fine_temperature
-                - 0.5 * (offsets.astype(np.float64) ** 2).sum(1)[None] / cfg.fine_prior_sigma_m ** 2)
+                - 0.5 * (offsets.astype(np.float64) ** 2).sum(1)[None] / prior_sigma_m ** 2)
     w = np.exp(log_post - log_post.max())
     w /= w.sum()
     d_yaw = float(w.sum(1) @ yaw_grid)
