@@ -91,7 +91,7 @@ registration:          # classical baselines; every method shares the interface
     # registration (ltr2_cmr/registration/yaw_search.py). Headings +-range_deg about the prior, each at its
     # best offset within +-shift_m, scored in a 2-D likelihood field of the teach scan; the best replaces the
     # prior's heading when it scores min_gain + gain_per_deg * |turn| more. Stop 26: see
-    # README ("Correlative yaw search"); ~1.5 ms a frame.
+    # README ("Correlative yaw search"); ~1.6 ms a frame, 2.5 ms with the fine stage below (alone, stop 27).
     enabled: true
     range_deg: 45.0
     step_deg: 1.0

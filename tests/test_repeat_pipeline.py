@@ -114,11 +114,13 @@ class TruthRegistration:
         self.fail = False
         self.yaw_bias_deg = None  #: optional callable: registration count -> yaw error (deg)
         self.calls = 0
+        self.prior_sigmas: list[float | None] = []  #: what each call was told of its prior's error
 
     def prepare_target(self, frame):
         return SimpleNamespace(node=int(round(frame.stamp)), ok=True)
 
     def register(self, target, radar, prior, prior_sigma_m=None):
+        self.prior_sigmas.append(prior_sigma_m)
         T_true = invert(self.T_route_l[target.node]) @ self.world.T_route_base @ T_BR
         if self.noise_m:
             T_true = T_true @ from_xyz_yaw(*self.rng.normal(0, self.noise_m, 2), 0.0, 0.0)
@@ -199,6 +201,19 @@ def test_closed_loop_with_true_registrations_reaches_the_end_and_switches_in_ord
     xy = world.T_route_base[:2, 3]
     assert np.min(np.linalg.norm(path_xy - xy, axis=1)) < 0.3
     assert results[-1].command.v == pytest.approx(0.0, abs=1e-6)
+
+
+def test_tracking_tells_the_registration_its_prediction_error_and_place_recognition_does_not(tmp_path):
+    """The yaw search's fine stage weighs the start by the caller's prior error: the tracking
+    frames hand over ``tracking_prior_sigma_m``, the place recognition (metres off) nothing,
+    so the search's own, looser default applies there."""
+    pipe, world, _, _ = _pipeline(tmp_path)
+    results = _drive(pipe, world, np.random.default_rng(1), steps=60)
+    assert results[0].relocalized
+    sigmas = pipe.method.prior_sigmas
+    assert sigmas[0] is None  # the first frame: place recognition over the nodes
+    assert sigmas[-1] == pipe.cfg.tracking_prior_sigma_m == pytest.approx(0.05)
+    assert sum(s is None for s in sigmas) >= 1 and sum(s == 0.05 for s in sigmas) >= 40
 
 
 @pytest.mark.parametrize("freeze", [True, False])
@@ -395,7 +410,7 @@ def test_gross_registration_outlier_does_not_move_the_estimate(tmp_path):
     true = world.T_route_base.copy()
     good = method.register
 
-    def bad(target, radar, prior):  # 2 m off: the correction gate and the robust graph reject it
+    def bad(target, radar, prior, prior_sigma_m=None):  # 2 m off: the correction gate and the robust graph reject it
         r = good(target, radar, prior)
         r.T_l_r = r.T_l_r @ from_xyz_yaw(2.0, 1.0, 0.0, 0.3)
         return r
@@ -564,7 +579,7 @@ def test_moving_points_are_kept_out_of_the_registration(tmp_path, drop):
     seen: list[np.ndarray] = []
     register = method.register
 
-    def recording(target, radar, prior):
+    def recording(target, radar, prior, prior_sigma_m=None):
         seen.append(np.asarray(radar.power_db))
         return register(target, radar, prior)
 

@@ -224,3 +224,19 @@ def test_a_skipped_search_says_why_in_the_result(yard):
         frame_l, frame_r, T_true)
     assert "yaw search skipped" in res.message and "height band" in res.message, res.message
     assert res.search_yaw_deg == 0.0 and res.search_shift_m == 0.0
+
+
+def test_the_callers_prior_sigma_weighs_the_fine_stage(yard):
+    """A tracking prior (centimetres of error) is held where the scan is ambiguous at that
+    scale: with prior_sigma_m 0.01 the fine stage moves a 0.3 m-off start by little; with the
+    default 0.25 it goes to the truth. A non-positive sigma is refused."""
+    lidar, radar, T_true = yard
+    cfg = _fine_cfg()
+    field = build_field(lidar, cfg)
+    prior = T_true @ _pose(0.3, 0.0, 0.0)
+    loose = yaw_search(field, radar, prior, cfg)
+    tight = yaw_search(field, radar, prior, cfg, prior_sigma_m=0.01)
+    assert np.hypot(*(loose.T_start[:2, 3] - T_true[:2, 3])) < 0.1
+    assert np.hypot(*(tight.T_start[:2, 3] - prior[:2, 3])) < 0.05
+    with pytest.raises(ValueError, match="prior_sigma_m"):
+        yaw_search(field, radar, prior, cfg, prior_sigma_m=0.0)
