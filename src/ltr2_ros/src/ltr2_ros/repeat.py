@@ -196,7 +196,7 @@ class RepeatConfig(BaseModel):
     #: the tracking prediction's position error per axis, handed to the registration (its yaw
     #: search's fine stage weighs the start against the scan with it, ``Registration.register``);
     #: place recognition and relocalisation, whose priors are metres off, leave the search's own
-    #: ``fine_prior_sigma_m``. Stop 27, smoke closed loop: README ("Correlative yaw search")
+    #: ``fine_prior_sigma_m``. Stop 27, smoke closed loop: README ("The search's fine stage")
     tracking_prior_sigma_m: float = Field(0.05, gt=0.0)
     #: register only the points the Doppler consensus calls static (its outliers are moving
     #: people and cars, and ghosts). Off: with the shipped network, trained on whole frames, it
