@@ -227,9 +227,9 @@ def test_a_skipped_search_says_why_in_the_result(yard):
 
 
 def test_the_callers_prior_sigma_weighs_the_fine_stage(yard):
-    """A tracking prior (centimetres of error) is held where the scan is ambiguous at that
-    scale: with prior_sigma_m 0.01 the fine stage moves a 0.3 m-off start by little; with the
-    default 0.25 it goes to the truth. A non-positive sigma is refused."""
+    """The caller's prior error weighs the start against the scan: told the prior is 0.01 m
+    off, the fine stage moves a 0.3 m-off start by little; with the default 0.25 m it goes to
+    the truth. A non-positive sigma is refused."""
     lidar, radar, T_true = yard
     cfg = _fine_cfg()
     field = build_field(lidar, cfg)

@@ -172,15 +172,19 @@ def _scores(field: LikelihoodField, pts: np.ndarray, T: np.ndarray, yaw_deg: np.
             offsets: np.ndarray) -> np.ndarray:
     """Mean field value (Y, K) of the points (N, 2, radar frame) at the starts ``T @ Rz(yaw)``
     shifted by each offset (K, 2) in the LiDAR frame."""
+    lid = _into_lidar(pts, T, yaw_deg)
+    return field.lookup(lid[:, None] + offsets[None, :, None]).mean(-1)
+
+
+def _into_lidar(pts: np.ndarray, T: np.ndarray, yaw_deg: np.ndarray) -> np.ndarray:
+    """Radar points (N, 2) rotated about the radar by each yaw, then into the LiDAR frame by the
+    start's planar part (its roll and pitch are small and move nothing in the plane to first
+    order): (Y, N, 2) float32."""
     yaws = np.radians(yaw_deg).astype(np.float32)
     c, s = np.cos(yaws), np.sin(yaws)
-    # the points rotated about the radar by each yaw, in the radar frame's x, y: (Y, N, 2)
     rot = np.stack([c[:, None] * pts[:, 0] - s[:, None] * pts[:, 1],
                     s[:, None] * pts[:, 0] + c[:, None] * pts[:, 1]], -1)
-    # then into the LiDAR frame by the start's planar part (its roll and pitch are small and
-    # move nothing in the plane to first order)
-    lid = rot @ T[:2, :2].astype(np.float32).T + T[:2, 3].astype(np.float32)  # (Y, N, 2)
-    return field.lookup(lid[:, None] + offsets[None, :, None]).mean(-1)
+    return rot @ T[:2, :2].astype(np.float32).T + T[:2, 3].astype(np.float32)
 
 
 def _scores_on_cells(field: LikelihoodField, pts: np.ndarray, T: np.ndarray, yaw_deg: np.ndarray,
@@ -189,11 +193,7 @@ def _scores_on_cells(field: LikelihoodField, pts: np.ndarray, T: np.ndarray, yaw
     found once and the offsets become integer shifts of its flat index (the fine grid has 30x
     the coarse one's hypotheses). A point whose shifted cells would leave the grid scores 0,
     as off the grid in ``lookup``."""
-    yaws = np.radians(yaw_deg).astype(np.float32)
-    c, s = np.cos(yaws), np.sin(yaws)
-    rot = np.stack([c[:, None] * pts[:, 0] - s[:, None] * pts[:, 1],
-                    s[:, None] * pts[:, 0] + c[:, None] * pts[:, 1]], -1)
-    lid = rot @ T[:2, :2].astype(np.float32).T + T[:2, 3].astype(np.float32)  # (Y, N, 2)
+    lid = _into_lidar(pts, T, yaw_deg)
     n = field.field.shape[0]
     ij = np.floor((lid - field.origin) * (1.0 / field.cell)).astype(np.int64)
     pad = int(np.abs(cells).max())
@@ -277,14 +277,14 @@ def _fine_stage(fine: LikelihoodField, pts: np.ndarray, found: YawSearchResult,
     yaw_grid = _grid(cfg.fine_yaw_deg, cfg.fine_yaw_step_deg)
     step = int(round(cfg.fine_step_m / fine.cell))  # whole cells (the config's check): integer index shifts
     cells = _offsets(cfg.fine_shift_m / fine.cell, step).astype(np.int64)  # (K, 2)
-    offsets = cells * fine.cell
+    offsets = cells * fine.cell  # float64, metres
     scores = _scores_on_cells(fine, pts, found.T_start, yaw_grid, cells)  # (Y, K)
     log_post = ((scores - scores.max()) / cfg.fine_temperature
-                - 0.5 * (offsets.astype(np.float64) ** 2).sum(1)[None] / prior_sigma_m ** 2)
+                - 0.5 * (offsets ** 2).sum(1)[None] / prior_sigma_m ** 2)
     w = np.exp(log_post - log_post.max())
     w /= w.sum()
     d_yaw = float(w.sum(1) @ yaw_grid)
-    d_xy = w.sum(0) @ offsets.astype(np.float64)
+    d_xy = w.sum(0) @ offsets
     if abs(d_yaw) < 1e-3 and float(np.hypot(*d_xy)) < 1e-3:
         return found
     T = _moved(found.T_start, d_yaw, d_xy)
