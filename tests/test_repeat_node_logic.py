@@ -173,6 +173,7 @@ class FakeMethod:
 
     def __init__(self, fail: bool = False, raise_in_register: bool = False) -> None:
         self.prepared: list[float] = []
+        self.sigmas: list[float | None] = []  # the prior_sigma_m of every registration
         self.fail = fail
         self.raise_in_register = raise_in_register
 
@@ -181,6 +182,7 @@ class FakeMethod:
         return ("target", frame.stamp)
 
     def register(self, target, radar, prior, prior_sigma_m=None):
+        self.sigmas.append(prior_sigma_m)
         if self.raise_in_register:
             raise RuntimeError("boom")
         T = np.asarray(prior, float) @ rot_z(0.0, (0.1, 0.0, 0.0))
@@ -214,9 +216,10 @@ def fake_cloud(n: int = 30):
                            row_step=20 * n, data=arr.tobytes(), is_dense=True)
 
 
-def _req(node: int = 1, prior=None, cloud=None):
+def _req(node: int = 1, prior=None, cloud=None, prior_sigma_m: float = 0.0):
     return SimpleNamespace(radar=fake_cloud() if cloud is None else cloud, node=node,
-                           T_l_r_prior=matrix_to_row_major(np.eye(4) if prior is None else prior))
+                           T_l_r_prior=matrix_to_row_major(np.eye(4) if prior is None else prior),
+                           prior_sigma_m=prior_sigma_m)
 
 
 def _resp():
@@ -235,6 +238,10 @@ def test_server_registers_and_caches_the_node_target() -> None:
     assert method.prepared == [52.0]  # prepared once, then cached
     rejected = RegistrationServer(fake_route(), FakeMethod(fail=True)).serve(_req(1), _resp())
     assert not rejected.success and rejected.message == "fake: rejected"
+    server.serve(_req(2, prior, prior_sigma_m=0.05), _resp())
+    # 0 (and a request of an older client, without the field) is the server's default: None
+    server.serve(SimpleNamespace(radar=fake_cloud(), node=2, T_l_r_prior=matrix_to_row_major(prior)), _resp())
+    assert method.sigmas == [None, None, pytest.approx(0.05), None]
 
 
 @pytest.mark.parametrize(("req", "why"), [
@@ -244,6 +251,8 @@ def test_server_registers_and_caches_the_node_target() -> None:
     (SimpleNamespace(radar=fake_cloud(), node=1, T_l_r_prior=[0.0] * 15), "16 finite numbers"),
     (SimpleNamespace(radar=fake_cloud(), node=1, T_l_r_prior=[float("nan")] * 16), "16 finite numbers"),
     (_req(1, prior=np.diag([2.0, 1.0, 1.0, 1.0])), "not rigid"),
+    (_req(1, prior_sigma_m=-0.1), "prior_sigma_m must be positive (0: the server's default), got -0.1"),
+    (_req(1, prior_sigma_m=float("nan")), "prior_sigma_m must be positive"),
 ])
 def test_server_answers_bad_requests_with_a_message(req, why) -> None:
     r = RegistrationServer(fake_route(), FakeMethod()).serve(req, _resp())
@@ -335,12 +344,13 @@ def test_register_srv_classes_and_radar_cloud_round_trip() -> None:
     from ltr2_ros.registration_client import RADAR_FIELDS, radar_cloud_msg, radar_frame_from_cloud
 
     assert srv.Register._request_class is srv.RegisterRequest
-    assert srv.RegisterRequest.__slots__ == ["radar", "node", "T_l_r_prior"]
+    assert srv.RegisterRequest.__slots__ == ["radar", "node", "T_l_r_prior", "prior_sigma_m"]
     assert srv.RegisterResponse.__slots__ == ["success", "T_l_r", "score", "fitness", "time_ms", "message"]
     rng = np.random.default_rng(0)
     frame = RadarFrame(stamp=1700000012.345678, points=rng.normal(0, 10, (40, 3)), doppler=rng.normal(0, 1, 40),
                        power_db=rng.uniform(5, 30, 40))
-    req = srv.RegisterRequest(radar=radar_cloud_msg(frame), node=3, T_l_r_prior=matrix_to_row_major(rot_z(0.2)))
+    req = srv.RegisterRequest(radar=radar_cloud_msg(frame), node=3, T_l_r_prior=matrix_to_row_major(rot_z(0.2)),
+                              prior_sigma_m=0.05)
     got = _roundtrip(req)  # the wire format
     cloud = got.radar
     assert [f.name for f in cloud.fields] == list(RADAR_FIELDS) and cloud.point_step == 20
@@ -350,7 +360,7 @@ def test_register_srv_classes_and_radar_cloud_round_trip() -> None:
     np.testing.assert_allclose(back.points, frame.points, rtol=1e-6, atol=1e-5)
     np.testing.assert_allclose(back.doppler, frame.doppler, rtol=1e-6, atol=1e-6)
     np.testing.assert_allclose(back.power_db, frame.power_db, rtol=1e-6)
-    assert got.node == 3
+    assert got.node == 3 and got.prior_sigma_m == pytest.approx(0.05)
     np.testing.assert_allclose(matrix_from_row_major(got.T_l_r_prior), rot_z(0.2))
     empty = radar_frame_from_cloud(_roundtrip(radar_cloud_msg(RadarFrame(0.0, np.zeros((0, 3)), np.zeros(0),
                                                                           np.zeros(0)))))
@@ -380,7 +390,8 @@ def _frame(n: int = 30) -> RadarFrame:
 @ros
 def test_service_client_end_to_end_through_the_server_logic() -> None:
     srv = _srv()
-    server = RegistrationServer(fake_route(), FakeMethod(), prefetch_nodes=0)
+    method = FakeMethod()
+    server = RegistrationServer(fake_route(), method, prefetch_nodes=0)
 
     def proxy(req):  # what rospy would do: serialize, serve, serialize back
         return _roundtrip(server.serve(_roundtrip(req), srv.RegisterResponse()))
@@ -396,6 +407,12 @@ def test_service_client_end_to_end_through_the_server_logic() -> None:
     assert not bad.success and "out of range" in bad.message
     np.testing.assert_allclose(bad.T_l_r, prior)
     assert len(made) == 1  # one persistent proxy for all the calls
+    # the tracking prior's sigma reaches the server's method; None travels as 0, the default
+    assert client.register(client.prepare_target(NodeRef(2)), _frame(), prior, prior_sigma_m=0.05).success
+    assert method.sigmas == [None, pytest.approx(0.05)]
+    refused = client.register(client.prepare_target(NodeRef(2)), _frame(), prior, prior_sigma_m=0.0)
+    assert not refused.success and "prior_sigma_m must be a positive number of metres, got 0.0" in refused.message
+    assert len(method.sigmas) == 2  # refused before it was sent
 
 
 @ros

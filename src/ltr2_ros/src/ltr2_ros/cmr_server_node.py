@@ -108,6 +108,10 @@ class RegistrationServer:
         if why:
             resp.message = why
             return
+        sigma = _prior_sigma(getattr(req, "prior_sigma_m", 0.0))
+        if isinstance(sigma, str):
+            resp.message = sigma
+            return
         cloud = getattr(req, "radar", None)
         if cloud is None or int(getattr(cloud, "width", 0)) * int(getattr(cloud, "height", 0)) == 0:
             resp.message = "empty radar cloud"
@@ -122,7 +126,7 @@ class RegistrationServer:
             return
         with self._lock:
             target = self.targets.target(node)
-            res = self.method.register(target, frame, prior)
+            res = self.method.register(target, frame, prior, prior_sigma_m=sigma)
         resp.success = bool(res.success)
         resp.T_l_r = [float(v) for v in np.asarray(res.T_l_r, dtype=np.float64).reshape(16)]
         resp.score = float(res.score) if np.isfinite(res.score) else 0.0
@@ -175,6 +179,20 @@ def _prior16(values: Any) -> list[float] | None:
     if a.shape != (16,) or not np.all(np.isfinite(a)):
         return None
     return [float(v) for v in a]
+
+
+def _prior_sigma(value: Any) -> float | None | str:
+    """The request's ``prior_sigma_m``: None for 0 (the server's default), the value when it
+    is a positive finite number, else the message that refuses the request."""
+    try:
+        sigma = float(value)
+    except (TypeError, ValueError):
+        return f"prior_sigma_m must be a number of metres, got {value!r}"
+    if sigma == 0.0:
+        return None
+    if not (np.isfinite(sigma) and sigma > 0.0):
+        return f"prior_sigma_m must be positive (0: the server's default), got {sigma!r}"
+    return sigma
 
 
 def load_server(route_path: str, method_name: str = "cmr", checkpoint: str = "", config: str = "",

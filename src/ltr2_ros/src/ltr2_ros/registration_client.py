@@ -205,13 +205,13 @@ class ServiceRegistration:
     def register(self, target: Any, radar: RadarFrame, T_l_r_prior: Any,
                  prior_sigma_m: float | None = None) -> RegistrationResult:
         """Send one registration to the server. Never raises, never returns a non-finite pose.
-        ``prior_sigma_m`` is not sent (the service has no field for it): the server's yaw
-        search weighs the prior with its own config's ``fine_prior_sigma_m``."""
+        ``prior_sigma_m`` travels in the request (0 when None: the server's yaw search then
+        weighs the prior with its own config's ``fine_prior_sigma_m``)."""
         t0 = time.perf_counter()
         fallback = safe_pose(T_l_r_prior)
         res = RegistrationResult(T_l_r=fallback.copy(), method=self.name)
         try:
-            self._register(target, radar, T_l_r_prior, res)
+            self._register(target, radar, T_l_r_prior, res, prior_sigma_m)
         except Exception as exc:  # noqa: BLE001 - the contract: a failure is a result
             res.success = False
             res.T_l_r = fallback.copy()
@@ -222,11 +222,15 @@ class ServiceRegistration:
         res.time_ms = (time.perf_counter() - t0) * 1e3
         return res
 
-    def _register(self, target: Any, radar: RadarFrame, prior: Any, res: RegistrationResult) -> None:
+    def _register(self, target: Any, radar: RadarFrame, prior: Any, res: RegistrationResult,
+                  prior_sigma_m: float | None = None) -> None:
         who = f"{self.name}@{self.service_name}"
         why = check_rigid(prior)
         if why:
             res.message = f"{who}: {why}"
+            return
+        if prior_sigma_m is not None and not (np.isfinite(prior_sigma_m) and prior_sigma_m > 0.0):
+            res.message = f"{who}: prior_sigma_m must be a positive number of metres, got {prior_sigma_m!r}"
             return
         if not isinstance(target, NodeTarget):
             target = self.prepare_target(target)
@@ -238,6 +242,7 @@ class ServiceRegistration:
         req.radar = radar_cloud_msg(radar)
         req.node = int(target.node_index)
         req.T_l_r_prior = matrix_to_row_major(prior)
+        req.prior_sigma_m = 0.0 if prior_sigma_m is None else float(prior_sigma_m)
         try:
             resp = self._call(req)
         except ServiceTimeout:
