@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 import torch
 import yaml
+from pydantic import ValidationError
 
 from ltr2_cmr.cmr.data import (
     AugmentConfig,
@@ -28,7 +29,7 @@ from ltr2_cmr.cmr.data import (
     discover_sources,
     pair_to_tensors,
 )
-from ltr2_cmr.cmr.train import TrainError, config_hash, load_checkpoint, train
+from ltr2_cmr.cmr.train import TrainConfig, TrainError, config_hash, load_checkpoint, train
 from ltr2_gtsam.metrics import relative_pose_error
 
 COLS = 90
@@ -319,6 +320,8 @@ def test_trainable_fits_only_the_named_levels_and_refuses_a_prefix_that_names_no
         train(cfg, [bags], tmp_path / "bad", cache_dir=cache_dir, progress=False,
               overrides={"train.init_from": str(out / "best.pt"), "train.trainable": ["level.2."]})
     assert "\n" not in str(exc.value)
+    with pytest.raises(ValidationError, match="an empty list would freeze the whole network"):
+        TrainConfig(trainable=[])
 
 
 def test_extend_checkpoint_applies_the_finest_level_again_with_its_own_hash(short_run, cache, tmp_path):

@@ -34,7 +34,7 @@ from typing import Any, Literal
 
 import numpy as np
 import torch
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from ltr2_cmr.cmr.data import (
     AugmentConfig,
@@ -108,6 +108,14 @@ class TrainConfig(BaseModel):
     #: (``levels.4.``: pose level 4), the rest frozen; the loss scales always train. None: all.
     #: How new levels are fitted onto a trained network without moving what it had learnt.
     trainable: list[str] | None = None
+
+    @field_validator("trainable")
+    @classmethod
+    def _some_trainable(cls, v: list[str] | None) -> list[str] | None:
+        if v is not None and not v:  # every parameter would be frozen, silently
+            raise ValueError("trainable: an empty list would freeze the whole network; "
+                             "leave it out (null) to train every parameter")
+        return v
     #: train through the point-to-plane steps the ``cmr`` method runs on the network's pose
     #: (``registration.cmr_plane``'s schema): their pose is one more loss level, the finest
     #: (``loss.level_weights`` then needs one weight more), and validation scores it. The
