@@ -328,7 +328,9 @@ class Stage1Context:
         p = self.cfg.stage1_prior
         dx, dy = self._rng.normal(0.0, p.sigma_t_m, 2)
         prior = T_true @ from_xyz_yaw(dx, dy, 0.0, np.deg2rad(self._rng.normal(0.0, p.sigma_yaw_deg)))
-        res = self.method.register(self._targets[i], self._radars[j], prior)
+        # the prior's own error is known here, and the search's fine stage weighs it as such
+        # (an exact prior, sigma 0, is held by a millimetre's)
+        res = self.method.register(self._targets[i], self._radars[j], prior, prior_sigma_m=max(p.sigma_t_m, 1e-3))
         self.tests += 1
         err_t, err_yaw = relative_pose_error(T_true, res.T_l_r)
         ns = self.cfg.node_selection
