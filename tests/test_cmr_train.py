@@ -198,6 +198,45 @@ def test_single_bag_pairs_by_time_with_odometry(bags, cache_dir):
                     cache_dir)
 
 
+def test_single_bag_poses_from_lidar_odometry_agree_with_ground_truth(bags, cache_dir):
+    """``single_poses: kiss-icp``: a robot bag without a usable odometry topic gets its relative
+    poses from LiDAR odometry over its own LiDAR stream. On the same pairs they agree with the
+    ground-truth topic's to centimetres, where no motion at all would be off by the robot's
+    motion between the paired stamps (median ~4 cm here). The points 0.4 m below the LiDAR are
+    dropped: on the simulator's smooth ground kiss-icp otherwise stalls (1.4 of 14.7 m here;
+    README, teach odometry drift)."""
+    base = {**DATA, "radar_per_lidar": 2}
+    truth = build_cache(Source("single", (bags / "tiny_teach.bag",)), DataConfig(**base), cache_dir)
+    kiss_cfg = DataConfig(**base, single_poses="kiss-icp", odom_topic="/not_in_the_bag",
+                          lidar_odometry={"min_height_m": -0.4})
+    kiss = build_cache(Source("single", (bags / "tiny_teach.bag",)), kiss_cfg, cache_dir)
+    assert kiss.path != truth.path and kiss.meta["data"]["single_poses"] == "kiss-icp"
+    for name in ("pair_lidar", "pair_radar"):
+        np.testing.assert_array_equal(kiss.arrays[name], truth.arrays[name])
+    T_ext = np.asarray(truth.arrays["T_crop"])
+    motion = [relative_pose_error(T_ext, T)[0] for T in np.asarray(truth.arrays["T_true"])]
+    err = np.array([relative_pose_error(a, b) for a, b in zip(truth.arrays["T_true"], kiss.arrays["T_true"],
+                                                              strict=True)])
+    assert np.median(motion) > 0.02  # the check below could not pass by ignoring the motion
+    assert np.median(err[:, 0]) < 0.012 and err[:, 0].max() < 0.06 and err[:, 1].max() < 0.5
+
+
+def test_lidar_odometry_settings_default_to_the_teachs_and_an_unknown_pose_source_is_refused():
+    from ltr2_cmr.cmr.data import LidarOdometrySettings
+    from ltr2_cmr.odometry import TeachOdometryConfig
+
+    teach = TeachOdometryConfig().model_dump()
+    assert {k: teach[k] for k in LidarOdometrySettings.model_fields} == LidarOdometrySettings().model_dump()
+    with pytest.raises(ValidationError):
+        DataConfig(single_poses="wheels")
+
+
+def test_lost_lidar_odometry_is_refused_with_its_reason(bags, cache_dir):
+    cfg = DataConfig(**DATA, single_poses="kiss-icp", lidar_odometry={"max_frame_translation_m": 1e-4})
+    with pytest.raises(DataError, match=r"tiny_teach: LiDAR odometry \(kiss-icp\) failed: .*track lost"):
+        build_cache(Source("single", (bags / "tiny_teach.bag",)), cfg, cache_dir)
+
+
 # ----------------------------------------------------------------------------- training
 
 

@@ -50,6 +50,8 @@ train:
   data:
     ground_truth_topic: /ground_truth/odom   # teach/repeat pairs (simulator)
     odom_topic: /ground_truth/odom           # single bags; on a robot: its odometry topic
+    single_poses: topic                      # single bags: odom_topic's poses, or kiss-icp (LiDAR odometry,
+                                             # settings under lidar_odometry:, defaults as teach.odometry)
     max_pair_distance_m: 3.0
     pair_ahead_m: [0.0, 5.0]                 # teach/repeat: LiDAR 0-5 m ahead of the radar (a node spacing)
     radar_per_lidar: 3                       # N radar frames per LiDAR frame (single bags)

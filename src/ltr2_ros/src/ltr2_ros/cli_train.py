@@ -14,7 +14,8 @@ DESCRIPTION = """Pre-train the CMR network (paper Sec. III-B) on bags.
 --data takes bags and directories: X_teach.bag + X_repeat.bag (same folder) form a simulator
 teach/repeat pair (each repeat radar frame with the teach LiDAR frame nearest ahead within 3 m,
 by /ground_truth/odom); any other bag is a robot recording whose LiDAR frames are paired by
-time with N radar frames (extrinsics from /tf_static, relative poses from train.data.odom_topic).
+time with N radar frames (extrinsics from /tf_static, relative poses from train.data.odom_topic,
+or from kiss-icp LiDAR odometry over the bag with --set train.data.single_poses=kiss-icp).
 Validation runs every epoch on the --val bags, or on held-out sequences of --data.
 Writes DIR/{config.json,train.log,history.json,curves.png,last.pt,best.pt}; the preprocessed
 pairs are cached in DIR/cache (or --cache). Under torchrun --nproc_per_node=N it trains with DDP.

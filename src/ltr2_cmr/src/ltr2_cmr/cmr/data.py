@@ -9,7 +9,8 @@ Two kinds of **sources**, each turned into (LiDAR frame, radar frame, ``T_true``
   teach LiDAR deskewed with the ground truth.
 - ``single``: one bag of a robot: each LiDAR frame with the ``radar_per_lidar`` radar frames
   nearest in time within ``max_dt_s`` (``bagio.pair_by_time``), extrinsics from ``/tf_static``
-  and relative poses from the odometry topic ``odom_topic``; LiDAR deskewed with it.
+  and relative poses from the odometry topic ``odom_topic`` or, with ``single_poses:
+  kiss-icp``, from LiDAR odometry over the bag's own LiDAR stream; LiDAR deskewed with them.
 
 Preprocessing (bag decoding, deskew, crop, projection) is the expensive part, so every
 source is preprocessed once into an on-disk **cache** of prior-independent data:
@@ -104,11 +105,35 @@ class AugmentConfig(_Model):
     tracking_sigma_yaw_deg: float = Field(1.0, ge=0.0)
 
 
+class LidarOdometrySettings(_Model):
+    """kiss-icp's settings for ``single_poses: kiss-icp`` (``train.data.lidar_odometry``): the
+    LiDAR-odometry fields of ``ltr2_cmr.odometry.TeachOdometryConfig``, same meanings and defaults
+    (``tests/test_cmr_train.py`` keeps the defaults equal). The teach-only fields (Doppler
+    scale, LiDAR attitude) are left out: a training pair spans at most ``max_dt_s`` (0.2 s), over
+    which neither a scale error of a few per cent nor a tilt moves the relative pose by a
+    millimetre worth fixing."""
+
+    max_range_m: float = 80.0
+    min_range_m: float = 1.0
+    voxel_size_m: float = 0.5
+    deskew: bool = True
+    max_points_per_voxel: int = 20
+    max_threads: int = 1
+    min_height_m: float | None = None
+    max_frame_translation_m: float = 1.0
+    max_gap_s: float = 0.5
+
+
 class DataConfig(_Model):
     """How bags become pairs (``train.data`` in config/cmr/*.yaml)."""
 
     ground_truth_topic: str = "/ground_truth/odom"  #: teach/repeat pairing (simulator)
     odom_topic: str = "/ground_truth/odom"  #: single bags: relative poses (a robot: its odometry)
+    #: single bags: where the relative poses come from. ``topic``: ``odom_topic``; ``kiss-icp``:
+    #: LiDAR odometry over every LiDAR frame of the bag (a robot whose odometry topic is wheels
+    #: only, or absent), with ``lidar_odometry``'s settings
+    single_poses: Literal["topic", "kiss-icp"] = "topic"
+    lidar_odometry: LidarOdometrySettings = Field(default_factory=LidarOdometrySettings)
     tf_topic: str = "/tf_static"
     base_frame: str = "base_link"
     lidar_topic: str | None = None  #: default: config/sensors LiDAR topic
@@ -217,7 +242,10 @@ def load_data_preprocess_config(cfg: DataConfig) -> PreprocessConfig:
 
 def cache_key(source: Source, cfg: DataConfig, pre: PreprocessConfig) -> str:
     _, _, names = _sensor_config(cfg)
-    relevant = cfg.model_dump(mode="json", exclude={"preprocess_config", "preprocess_overrides"})
+    omit = {"preprocess_config", "preprocess_overrides"}
+    if cfg.single_poses == "topic":  # kiss-icp's settings do not matter (and caches built before it existed stay valid)
+        omit |= {"single_poses", "lidar_odometry"}
+    relevant = cfg.model_dump(mode="json", exclude=omit)
     blob = {"version": CACHE_VERSION, "kind": source.kind, "bags": [_file_id(b) for b in source.bags],
             "data": relevant, "names": names, "preprocess": pre.model_dump(mode="json")}
     return hashlib.sha256(json.dumps(blob, sort_keys=True).encode()).hexdigest()[:20]
@@ -371,22 +399,54 @@ def _plan_teach_repeat(source: Source, cfg: DataConfig, names: dict[str, str]) -
             "radar_stamps": r_st, "pose": (gt_t, gt_T, T_bl), "T_crop": np.linalg.inv(T_bl_rep) @ T_br}
 
 
-def _plan_single(source: Source, cfg: DataConfig, names: dict[str, str]) -> dict[str, Any]:
+def _lidar_odometry(bag: Any, cfg: DataConfig, names: dict[str, str], T_bl: np.ndarray, source_name: str,
+                    log: Callable[[str], None] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """kiss-icp over every LiDAR frame of the bag (``ltr2_cmr.odometry.KissOdometry``, the teach's
+    LiDAR odometry): base poses (stamps (N,), ``T_odom_base`` (N, 4, 4)) at the LiDAR header
+    stamps, the form an odometry topic gives. A lost track or a gap is a ``DataError``."""
+    from ltr2_cmr import adapters, bagio
+    from ltr2_cmr.frames import FrameError
+    from ltr2_cmr.odometry import KissOdometry, TeachOdometryConfig
+    from ltr2_gtsam.se3 import invert
+
+    lidar_cfg, _, _ = _sensor_config(cfg)
+    topic = names["lidar_topic"]
+    n = len(bagio.topic_stamps(bag, topic, source="header"))
+    if log:
+        log(f"{source_name}: kiss-icp over {n} LiDAR frames for the relative poses")
+    odo = KissOdometry(TeachOdometryConfig(source="kiss-icp", **cfg.lidar_odometry.model_dump()))
+    try:  # OdometryError is a FrameError, as is a malformed message
+        for _, msg in bag.messages(topic):
+            odo.process(adapters.lidar_from_pointcloud2(msg, lidar_cfg, topic=topic))
+        track = odo.track()
+    except FrameError as exc:
+        raise DataError(f"{source_name}: LiDAR odometry (kiss-icp) failed: {exc}") from exc
+    return track.stamps, track.T_route_lidar @ invert(T_bl)
+
+
+def _plan_single(source: Source, cfg: DataConfig, names: dict[str, str],
+                 log: Callable[[str], None] | None = None) -> dict[str, Any]:
     from ltr2_cmr import bagio
 
     (path,) = source.bags
+    by_topic = cfg.single_poses == "topic"
+    pose_source = cfg.odom_topic if by_topic else "kiss-icp"
     bag = bagio.Bag(path)
     try:
-        _require_topics(bag, [names["lidar_topic"], names["radar_topic"], cfg.odom_topic, cfg.tf_topic], "")
+        _require_topics(bag, [names["lidar_topic"], names["radar_topic"], cfg.tf_topic]
+                        + ([cfg.odom_topic] if by_topic else []), "")
         T_bl = _extrinsic(bag, cfg, names["lidar_frame"])
         T_br = _extrinsic(bag, cfg, names["radar_frame"])
-        od_t, od_T, _ = bagio.read_odometry(bag, cfg.odom_topic)
+        if by_topic:
+            od_t, od_T, _ = bagio.read_odometry(bag, cfg.odom_topic)
+        else:
+            od_t, od_T = _lidar_odometry(bag, cfg, names, T_bl, source.name, log)
         l_st = bagio.topic_stamps(bag, names["lidar_topic"], source="header")
         r_st = bagio.topic_stamps(bag, names["radar_topic"], source="header")
     finally:
         bag.close()
     if len(od_t) < 2:
-        raise DataError(f"{source.name}: {cfg.odom_topic} has fewer than 2 poses")
+        raise DataError(f"{source.name}: {pose_source} has fewer than 2 poses")
     lidx = np.flatnonzero((l_st >= od_t[0]) & (l_st <= od_t[-1]))[:: cfg.lidar_stride]
     ridx = np.flatnonzero((r_st >= od_t[0]) & (r_st <= od_t[-1]))
     matches = bagio.pair_by_time(l_st[lidx], r_st[ridx], cfg.max_dt_s, max_per_lidar=cfg.radar_per_lidar)
@@ -432,7 +492,8 @@ def build_cache(source: Source, cfg: DataConfig, cache_dir: str | os.PathLike[st
         return SourceCache(final)
     lidar_cfg, radar_cfg, names = _sensor_config(cfg)
     start = time.perf_counter()
-    plan = (_plan_teach_repeat if source.kind == "teach_repeat" else _plan_single)(source, cfg, names)
+    plan = (_plan_teach_repeat(source, cfg, names) if source.kind == "teach_repeat"
+            else _plan_single(source, cfg, names, log))
     triples = plan["triples"]
     lidar_ids = sorted({li for li, _, _ in triples})
     radar_ids = sorted({ri for _, ri, _ in triples})
