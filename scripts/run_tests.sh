@@ -3,7 +3,8 @@
 #   1. ruff check .
 #   2. scripts/check_launch.py   (every launch/*.launch, src/*/launch/*.launch, tests/rostest/*.test)
 #   3. pytest -q tests/          (exit 5, "no tests collected", is a failure)
-#   4. rostest, one tests/rostest/*.test after another (each starts its own master)
+#   4. rostest, one tests/rostest/*.test after another (each starts its own master), then the
+#      variants in ROSTEST_VARIANTS (a .test with roslaunch arguments)
 # Called by `make test` after `make setup`. Extra arguments go to pytest.
 # ROSTEST_TIMEOUT (seconds, default 600) bounds each rostest run.
 set -euo pipefail
@@ -67,22 +68,28 @@ else
 fi
 
 # 4. rostest --------------------------------------------------------------------------------
+# Variants: the same .test with other arguments. The repeat through cmr_server_node (Register.srv)
+# is the only path that carries the registration over the wire, so it runs here too.
+ROSTEST_VARIANTS=("tests/rostest/repeat_bag.test registration:=service")
 shopt -s nullglob
 tests=(tests/rostest/*.test)
 shopt -u nullglob
+runs=("${tests[@]}" "${ROSTEST_VARIANTS[@]}")
 n_ok=0
-for t in "${tests[@]}"; do
-    name=$(basename "$t" .test)
-    step "rostest $t"
+for run in "${runs[@]}"; do
+    read -r -a argv <<< "$run"
+    name=$(basename "${argv[0]}" .test)
+    [ "${#argv[@]}" -gt 1 ] && name="$name-$(printf '%s' "${argv[*]:1}" | tr -c 'A-Za-z0-9_.=' '_')"
+    step "rostest $run"
     set +e
     # scripts/rostest.sh: the .test files live outside any package (see there).
-    timeout --kill-after=20 "$ROSTEST_TIMEOUT" scripts/rostest.sh "$t" 2>&1 \
+    timeout --kill-after=20 "$ROSTEST_TIMEOUT" scripts/rostest.sh "${argv[@]}" 2>&1 \
         | tee "$LOGS/rostest-$name.log"
     rc=${PIPESTATUS[0]}
     set -e
     if [ "$rc" -ne 0 ]; then
         [ "$rc" -eq 124 ] && rc_why="timed out after ${ROSTEST_TIMEOUT}s" || rc_why="exit $rc"
-        summary+=("rostest:      $n_ok of ${#tests[@]} passed; $t FAILED ($rc_why)")
+        summary+=("rostest:      $n_ok of ${#runs[@]} passed; $run FAILED ($rc_why)")
         finish 1
     fi
     n_ok=$((n_ok + 1))
@@ -90,7 +97,7 @@ done
 if [ "${#tests[@]}" -eq 0 ]; then
     summary+=("rostest:      no tests/rostest/*.test files")
 else
-    summary+=("rostest:      ${#tests[@]} of ${#tests[@]} passed ($(cd tests/rostest && ls ./*.test | sed 's|^\./||' | tr '\n' ' ' | sed 's/ $//'))")
+    summary+=("rostest:      ${#runs[@]} of ${#runs[@]} passed ($(cd tests/rostest && ls ./*.test | sed 's|^\./||' | tr '\n' ' ' | sed 's/ $//'); variants: $(IFS=';'; echo "${ROSTEST_VARIANTS[*]#tests/rostest/}"))")
 fi
 
 finish 0
