@@ -108,10 +108,10 @@ class AugmentConfig(_Model):
 class LidarOdometrySettings(_Model):
     """kiss-icp's settings for ``single_poses: kiss-icp`` (``train.data.lidar_odometry``): the
     LiDAR-odometry fields of ``ltr2_cmr.odometry.TeachOdometryConfig``, same meanings and defaults
-    (``tests/test_cmr_train.py`` keeps the defaults equal). The teach-only fields (Doppler
-    scale, LiDAR attitude) are left out: a training pair spans at most ``max_dt_s`` (0.2 s), over
-    which neither a scale error of a few per cent nor a tilt moves the relative pose by a
-    millimetre worth fixing."""
+    (``tests/test_cmr_train.py`` keeps the defaults equal). The teach-only fields are left out.
+    The Doppler scale: a training pair spans at most ``max_dt_s`` (0.2 s, ~0.3 m of motion),
+    where a scale error of a few per cent is under a centimetre. The LiDAR attitude: it gives a
+    planar (wheel) odometry its roll and pitch, which kiss-icp estimates itself."""
 
     max_range_m: float = 80.0
     min_range_m: float = 1.0
