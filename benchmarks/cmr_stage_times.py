@@ -11,8 +11,15 @@ the projection-aware window kNN, the point-to-plane steps and the final score. T
 inclusive, so nested stages overlap (``window_knn`` runs inside the levels and the plane steps;
 the levels, the plane steps and the radar branches inside ``forward_radar``); the table gives
 each stage's mean per radar frame and per call. The timers wrap the functions the pipeline
-calls (module attributes and methods, replaced for this process only); a stage that never
-ran is an error, so a renamed function cannot drop out of the table unnoticed.
+calls (module attributes and methods, replaced for this process only). A stage the
+configuration switches off (the plane steps at ``cmr_plane.iterations=0``, the search when
+disabled, the grouped radar branches of a no-intensity checkpoint) is listed with no calls;
+one of the stages every frame must run (``REQUIRED``) missing is an error, and
+``tests/test_cmr_stage_times.py`` checks that every timed function still exists.
+
+Run it alone, or with ``OMP_NUM_THREADS=1`` beside other work: with two torch threads on two
+busy cores a frame took 2.2 s instead of 39 ms (measured beside ``make demo``; the threads
+wait on each other).
 
 Writes ``stages.json`` (the stages, the open-loop result's timing and accuracy, the settings)
 and ``stages.png`` (a bar chart of the per-frame means) under ``--out``, beside the open-loop
@@ -41,11 +48,16 @@ STAGES: dict[str, tuple[str, str]] = {
     "forward_radar": ("ltr2_cmr.cmr.model", "CMRNet.forward_radar"),
     "radar sparse plan": ("ltr2_cmr.cmr.model", "SwinEncoder.sparse_plan"),
     "radar branches": ("ltr2_cmr.cmr.grouped", "GroupedSparseSwin.forward_sparse"),
+    "radar branch (no intensity)": ("ltr2_cmr.cmr.model", "SwinEncoder.forward_sparse"),
     "pose levels": ("ltr2_cmr.cmr.model", "AssociationLevel.forward"),
     "radar kNN": ("ltr2_cmr.cmr.model", "radar_knn"),
     "window kNN": ("ltr2_cmr.cmr.model", "window_knn"),
     "plane steps": ("ltr2_cmr.cmr.model", "plane_refine"),
 }
+
+
+#: stages every registered frame runs, whatever the configuration
+REQUIRED = ("register (whole frame)", "network call (_align)", "forward_radar", "pose levels")
 
 
 class StageTimer:
@@ -101,13 +113,14 @@ def summarize(timer: StageTimer) -> dict[str, dict[str, float]]:
     if timer.frames == 0:
         raise SystemExit("no radar frame was registered")
     names = ["register (whole frame)", *STAGES]
-    silent = [n for n in names if not timer.seconds.get(n)]
+    silent = [n for n in REQUIRED if not timer.seconds.get(n)]
     if silent:
-        raise SystemExit(f"stages that never ran (renamed, or switched off by the config?): {', '.join(silent)}")
+        raise SystemExit(f"stages every frame runs never ran: {', '.join(silent)}")
     out = {}
     for n in names:
-        s = np.asarray(timer.seconds[n]) * 1e3
-        out[n] = {"ms_per_frame_mean": float(s.sum() / timer.frames), "ms_per_call_median": float(np.median(s)),
+        s = np.asarray(timer.seconds.get(n, []), dtype=float) * 1e3
+        out[n] = {"ms_per_frame_mean": float(s.sum() / timer.frames),
+                  "ms_per_call_median": float(np.median(s)) if len(s) else 0.0,
                   "calls_per_frame": len(s) / timer.frames}
     return out
 
@@ -165,7 +178,10 @@ def main() -> None:
     plot(stages, f"cmr per radar frame: {args.scenario} seed {args.seed}, {timer.frames} frames "
                  f"(median {r0['ms_per_frame_median']:.1f} ms)", args.out / "stages.png")
     for n, s in stages.items():
-        print(f"{n:24s} {s['ms_per_frame_mean']:7.2f} ms a frame  ({s['calls_per_frame']:.0f} calls, "
+        if not s["calls_per_frame"]:
+            print(f"{n:28s} did not run")
+            continue
+        print(f"{n:28s} {s['ms_per_frame_mean']:7.2f} ms a frame  ({s['calls_per_frame']:.0f} calls, "
               f"median {s['ms_per_call_median']:.2f} ms a call)")
     print(f"open loop: median {r0['ms_per_frame_median']:.1f} ms, p95 {r0['ms_per_frame_p95']:.1f} ms; "
           f"wrote {args.out / 'stages.json'}, {args.out / 'stages.png'}")
