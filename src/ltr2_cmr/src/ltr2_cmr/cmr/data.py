@@ -400,20 +400,19 @@ def _plan_teach_repeat(source: Source, cfg: DataConfig, names: dict[str, str]) -
 
 
 def _lidar_odometry(bag: Any, cfg: DataConfig, names: dict[str, str], T_bl: np.ndarray, source_name: str,
-                    log: Callable[[str], None] | None = None) -> tuple[np.ndarray, np.ndarray]:
+                    n_frames: int, log: Callable[[str], None] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """kiss-icp over every LiDAR frame of the bag (``ltr2_cmr.odometry.KissOdometry``, the teach's
     LiDAR odometry): base poses (stamps (N,), ``T_odom_base`` (N, 4, 4)) at the LiDAR header
     stamps, the form an odometry topic gives. A lost track or a gap is a ``DataError``."""
-    from ltr2_cmr import adapters, bagio
+    from ltr2_cmr import adapters
     from ltr2_cmr.frames import FrameError
     from ltr2_cmr.odometry import KissOdometry, TeachOdometryConfig
     from ltr2_gtsam.se3 import invert
 
     lidar_cfg, _, _ = _sensor_config(cfg)
     topic = names["lidar_topic"]
-    n = len(bagio.topic_stamps(bag, topic, source="header"))
     if log:
-        log(f"{source_name}: kiss-icp over {n} LiDAR frames for the relative poses")
+        log(f"{source_name}: kiss-icp over {n_frames} LiDAR frames for the relative poses")
     odo = KissOdometry(TeachOdometryConfig(source="kiss-icp", **cfg.lidar_odometry.model_dump()))
     try:  # OdometryError is a FrameError, as is a malformed message
         for _, msg in bag.messages(topic):
@@ -437,12 +436,12 @@ def _plan_single(source: Source, cfg: DataConfig, names: dict[str, str],
                         + ([cfg.odom_topic] if by_topic else []), "")
         T_bl = _extrinsic(bag, cfg, names["lidar_frame"])
         T_br = _extrinsic(bag, cfg, names["radar_frame"])
+        l_st = bagio.topic_stamps(bag, names["lidar_topic"], source="header")
+        r_st = bagio.topic_stamps(bag, names["radar_topic"], source="header")
         if by_topic:
             od_t, od_T, _ = bagio.read_odometry(bag, cfg.odom_topic)
         else:
-            od_t, od_T = _lidar_odometry(bag, cfg, names, T_bl, source.name, log)
-        l_st = bagio.topic_stamps(bag, names["lidar_topic"], source="header")
-        r_st = bagio.topic_stamps(bag, names["radar_topic"], source="header")
+            od_t, od_T = _lidar_odometry(bag, cfg, names, T_bl, source.name, len(l_st), log)
     finally:
         bag.close()
     if len(od_t) < 2:
