@@ -125,6 +125,27 @@ def test_pair_ahead_option_pairs_at_the_drawn_offsets_on_the_same_bags(short_run
     assert saved["registration"]["max_iterations"] == 7  # the overridden registration config is the one saved
 
 
+def test_bound_option_puts_the_radar_noise_floor_beside_the_methods(short_run, tmp_path):
+    """``bound``: each pair's Cramér-Rao bound of x, y and yaw from the radar's noise (oracle
+    association), summarised beside the methods and kept per pair. A real method on the same
+    pairs cannot beat it on average, and the floor is far from zero and from the prior."""
+    out, _ = short_run
+    cfg = OpenLoopConfig("smoke", seed=7, length_m=30.0, methods=["icp"], yaw_noise_deg=[0.0], stride=3,
+                         max_pairs=12, bag_dir=str(out / "bags"), bound=True)
+    run_openloop(cfg, tmp_path, progress=False)
+    data = json.loads((tmp_path / "results.json").read_text())
+    b, icp = data["bound"], data["results"]["icp"]["0"]
+    assert b["observable_fraction"] == 1.0 and b["points_median"] > 50
+    assert 0.003 < b["rte_xy_m"] < icp["rte_xy_m"] < icp["prior_rte_m"]
+    assert 0.01 < b["rye_deg"] < icp["rye_deg"]
+    assert data["config"]["openloop"]["bound"] is True
+    pairs = np.load(tmp_path / "pairs.npz")
+    assert pairs["bound/trans_xy"].shape == (12,)
+    assert pairs["bound/trans_xy"].mean() == pytest.approx(b["rte_xy_m"])
+    np.testing.assert_allclose(np.linalg.norm(pairs["icp/0/err_xyz"][:, :2], axis=1).mean(), icp["rte_xy_m"])
+    assert "Radar-noise bound" in (tmp_path / "tables.md").read_text()
+
+
 def test_exact_prior_is_the_true_pose():
     rng = np.random.default_rng(0)
     T = from_xyz_yaw(2.0, 0.5, 0.1, 0.4)

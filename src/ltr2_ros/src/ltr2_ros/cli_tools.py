@@ -68,6 +68,9 @@ def add_bench_parser(sub: argparse._SubParsersAction) -> None:
     ol.add_argument("--set", dest="overrides", type=parse_set, action="append", default=[],
                     metavar="registration.KEY=VALUE",
                     help="override a registration setting for every method, e.g. --set cmr_plane.iterations=0")
+    ol.add_argument("--bound", action="store_true",
+                    help="also compute each pair's radar-noise Cramér-Rao bound of x, y and yaw "
+                         "(ltr2_cmr.noise_bound): the floor of an estimator that knew each point's teach surface")
     ol.add_argument("--stride", type=int, default=5, help="evaluate every N-th repeat radar frame (default 5)")
     ol.add_argument("--max-pairs", type=int, default=None, help="stop after this many pairs")
     ol.add_argument("--bag-dir", type=Path, default=None, help="where bags are recorded or reused (DIR/bags)")
@@ -150,7 +153,7 @@ def cmd_bench_openloop(args: argparse.Namespace) -> int:
                          sigma_t_m=args.prior_sigma_t, sigma_yaw_deg=args.prior_sigma_yaw,
                          pair_ahead_m=tuple(args.pair_ahead) if args.pair_ahead else None, stride=args.stride,
                          max_pairs=args.max_pairs, bag_dir=str(args.bag_dir) if args.bag_dir else None,
-                         checkpoints=checkpoints, registration_overrides=dict(args.overrides))
+                         checkpoints=checkpoints, registration_overrides=dict(args.overrides), bound=args.bound)
     result = run_openloop(cfg, args.out, progress=not args.quiet)
     print((args.out / "tables.md").read_text())
     print(f"wrote {args.out / 'results.json'} ({result['pairs']} pairs, {result['wall_seconds']} s)")

@@ -46,6 +46,8 @@ class OpenLoopConfig:
     bag_dir: str | None = None  #: where bags are recorded or reused (default OUT/bags)
     checkpoints: dict[str, str] = field(default_factory=dict)  #: learned method -> checkpoint (default shipped)
     registration_overrides: dict[str, Any] = field(default_factory=dict)  #: e.g. {"cmr_plane.iterations": 0}
+    #: also compute each pair's radar-noise Cramér-Rao bound (``ltr2_cmr.noise_bound``)
+    bound: bool = False
 
 
 @dataclass
@@ -153,6 +155,19 @@ def write_outputs(out: Path, result: dict) -> None:
                     cells.append(f"{v:.1f} (p95 {r['ms_per_frame_p95']:.1f})")
             lines.append(f"| {m} | " + " | ".join(cells) + " |")
         lines.append("")
+    if "bound" in result:
+        b = result["bound"]
+        lines += ["## Radar-noise bound (`--bound`)", "",
+                  f"An efficient estimator that knew which teach surface each radar point lies on: planar RTE "
+                  f"{b['rte_xy_m']:.4f} m (median {b['rte_xy_median_m']:.4f}), RYE {b['rye_deg']:.3f}° "
+                  f"(median {b['rye_median_deg']:.3f}) over the {b['observable_fraction']:.1%} of pairs that "
+                  f"observe x, y and yaw ({b['points_median']:.0f} radar points on planes, median).", "",
+                  "| method | " + " | ".join(f"planar RTE @ {lv}°" for lv in levels) + " |",
+                  "|---|" + "---|" * len(levels)]
+        for m in methods:
+            cells = " | ".join(f"{result['results'][m][lv]['rte_xy_m']:.4f}" for lv in levels)
+            lines.append(f"| {m} | {cells} |")
+        lines.append("")
     dop = result["doppler"]
     lines += ["## Doppler ego-speed error", "",
               f"median {dop['speed_error_median_mps']:.3f} m/s, p95 {dop['speed_error_p95_mps']:.3f} m/s over "
@@ -161,6 +176,9 @@ def write_outputs(out: Path, result: dict) -> None:
     # every pair's numbers, for analyses the summary does not hold (errors against the offset)
     per_pair = {f"{m}/{lv}/{k}": np.asarray(v) for m in methods for lv in levels
                 for k, v in result["_raw"][m][lv].items()}
+    if len(result.get("_bound", ())):
+        per_pair |= {"bound/trans_xy": result["_bound"][:, 0], "bound/yaw": result["_bound"][:, 1],
+                     "bound/points": result["_bound"][:, 2]}
     np.savez_compressed(out / "pairs.npz", T_true=result["_T_true"], **per_pair)
 
     raw = result["_raw"]
@@ -204,8 +222,46 @@ def summarize(raw: dict, methods: list[str], levels: list[str]) -> dict:
                 # per axis of the true radar frame (x forward, y left, z up): mean (bias) and RMS
                 "err_mean_xyz_m": [round(float(v), 4) for v in exyz.mean(0)] if len(exyz) else [],
                 "err_rms_xyz_m": [round(float(v), 4) for v in np.sqrt((exyz ** 2).mean(0))] if len(exyz) else [],
+                # the planar part of the RTE (x, y of the true radar frame): what the bound compares with
+                "rte_xy_m": float(np.linalg.norm(exyz[:, :2], axis=1).mean()) if len(exyz) else float("nan"),
             }
     return out
+
+
+def _pair_bounds(lidar, pair_ids: list[int], pairs: list[Pair], radar: dict, r_idx: np.ndarray,
+                 radar_cfg) -> dict[int, tuple[float, float, int]]:
+    """The radar-noise bound of each pair on one teach LiDAR frame (one KD-tree for them all)."""
+    from scipy.spatial import cKDTree
+
+    from ltr2_cmr.noise_bound import RadarNoise, planar_bound
+
+    noise = RadarNoise.from_resolution(radar_cfg.position_noise_fraction, radar_cfg.range_resolution_m,
+                                       radar_cfg.azimuth_resolution_deg, radar_cfg.elevation_resolution_deg)
+    pts = np.asarray(lidar.points, dtype=float)
+    pts = pts[np.all(np.isfinite(pts), 1)]
+    tree = cKDTree(pts)
+    out = {}
+    for n in pair_ids:
+        b = planar_bound(pts, radar[int(r_idx[pairs[n].radar_index])].points, pairs[n].T_true, noise, tree=tree)
+        out[n] = (b.expected_translation_m, b.expected_yaw_deg, b.points)
+    return out
+
+
+def summarize_bound(rows: list[tuple[float, float, int]]) -> dict:
+    """Means over the pairs whose pose the radar's planes observe at all (the rest counted)."""
+    a = np.asarray(rows, dtype=float).reshape(-1, 3)
+    ok = np.isfinite(a[:, 0]) & np.isfinite(a[:, 1])
+    b = a[ok]
+    nan = float("nan")
+    return {
+        "what": "E|error| of an efficient unbiased estimator, radar noise only, oracle association (a floor)",
+        "rte_xy_m": float(b[:, 0].mean()) if len(b) else nan,
+        "rte_xy_median_m": float(np.median(b[:, 0])) if len(b) else nan,
+        "rye_deg": float(b[:, 1].mean()) if len(b) else nan,
+        "rye_median_deg": float(np.median(b[:, 1])) if len(b) else nan,
+        "observable_fraction": float(ok.mean()) if len(a) else nan,
+        "points_median": float(np.median(a[:, 2])) if len(a) else nan,
+    }
 
 
 def evaluate_pair(method, target, radar, T_true: np.ndarray, prior: np.ndarray, sink: dict) -> None:
@@ -329,11 +385,15 @@ def run_openloop(cfg: OpenLoopConfig, out: Path, progress: bool = True) -> dict:
         by_lidar: dict[int, list[int]] = {}
         for n, p in enumerate(pairs):
             by_lidar.setdefault(p.lidar_index, []).append(n)
+        bound_rows: list[tuple[float, float, int]] = []  # per pair: E|e_xy| m, E|e_yaw| deg, points
+        bound_of: dict[int, tuple[float, float, int]] = {}
         pose_at = lambda ts: bagio.interpolate_pose(gt_t_teach, gt_T_teach, ts, clamp_s=0.2) @ T_bl  # noqa: E731
         start = time.perf_counter()
         bar = tqdm(total=len(pairs), desc=f"openloop {cfg.scenario}", unit="pair", disable=not progress)
         for li in sorted(by_lidar):
             lidar = deskew(bagio.lidar_at(teach, sensors.lidar, li), pose_at)
+            if cfg.bound:
+                bound_of.update(_pair_bounds(lidar, by_lidar[li], pairs, radar, r_idx, sensors.radar))
             for name, method in methods.items():
                 target = method.prepare_target(lidar)
                 raw[name]["_prepare_ms"].append(float(getattr(target, "prepare_ms", float("nan"))))
@@ -344,6 +404,7 @@ def run_openloop(cfg: OpenLoopConfig, out: Path, progress: bool = True) -> dict:
             bar.update(len(by_lidar[li]))
         bar.close()
         wall = time.perf_counter() - start
+        bound_rows = [bound_of[n] for n in range(len(pairs))] if cfg.bound else []
 
     result = {
         "benchmark": "openloop",
@@ -361,6 +422,7 @@ def run_openloop(cfg: OpenLoopConfig, out: Path, progress: bool = True) -> dict:
             "speed_error_p95_mps": percentile_summary(np.asarray(speed_err), (95,))["p95"],
             "velocity_error_median_mps": percentile_summary(np.asarray(vec_err), (50,))["p50"],
         },
+        **({"bound": summarize_bound(bound_rows)} if cfg.bound else {}),
         "wall_seconds": round(wall, 1),
         "checkpoints": {name: {"path": str(m.checkpoint), "config_hash": m.config_hash}
                         for name, m in methods.items() if hasattr(m, "checkpoint")},
@@ -370,6 +432,7 @@ def run_openloop(cfg: OpenLoopConfig, out: Path, progress: bool = True) -> dict:
                    "doppler": dop_cfg.model_dump(mode="json")},
         "_raw": raw,
         "_T_true": np.stack([p.T_true for p in pairs]),
+        "_bound": np.asarray(bound_rows, dtype=float).reshape(-1, 3),
     }
     write_outputs(out, result)
     return result
