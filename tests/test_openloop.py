@@ -139,6 +139,9 @@ def test_bound_option_puts_the_radar_noise_floor_beside_the_methods(short_run, t
     assert 0.003 < b["rte_xy_m"] < icp["rte_xy_m"] < icp["prior_rte_m"]
     assert 0.01 < b["rye_deg"] < icp["rye_deg"]
     assert data["config"]["openloop"]["bound"] is True
+    # the noise and plane settings it used are saved with it: the sensor config's, 0.3 x its cells
+    assert data["config"]["bound"]["radar_noise"]["range_m"] == pytest.approx(0.3 * 0.86)
+    assert data["config"]["bound"]["planes"]["k"] == 20
     pairs = np.load(tmp_path / "pairs.npz")
     assert pairs["bound/trans_xy"].shape == (12,)
     assert pairs["bound/trans_xy"].mean() == pytest.approx(b["rte_xy_m"])

@@ -19,8 +19,8 @@ reported so that it reads like the benchmark's RTE (planar: x and y) and RYE.
 The normals are PCA planes of the ``k`` nearest LiDAR points within ``radius_m`` (scipy's
 KD-tree), kept only where the neighbourhood spreads in two directions (``min_spread_m``):
 a single LiDAR ring's points are collinear, and the "normal" of a line is arbitrary. Written
-with numpy rather than open3d's ``estimate_normals`` because the test needs the planarity and
-spread of each neighbourhood, not only its normal. Pure numpy/scipy: no ROS, no torch.
+with numpy rather than open3d's ``estimate_normals`` because the bound needs each
+neighbourhood's planarity and spread, not only its normal. Pure numpy/scipy: no ROS, no torch.
 """
 
 from __future__ import annotations

@@ -228,21 +228,30 @@ def summarize(raw: dict, methods: list[str], levels: list[str]) -> dict:
     return out
 
 
-def _pair_bounds(lidar, pair_ids: list[int], pairs: list[Pair], radar: dict, r_idx: np.ndarray,
-                 radar_cfg) -> dict[int, tuple[float, float, int]]:
-    """The radar-noise bound of each pair on one teach LiDAR frame (one KD-tree for them all)."""
-    from scipy.spatial import cKDTree
-
-    from ltr2_cmr.noise_bound import RadarNoise, planar_bound
+def bound_settings(radar_cfg) -> tuple:
+    """The bound's radar noise (the sensor config's: a fraction of its resolution cell, as the
+    simulator draws it) and its plane settings (``ltr2_cmr.noise_bound`` defaults)."""
+    from ltr2_cmr.noise_bound import BoundConfig, RadarNoise
 
     noise = RadarNoise.from_resolution(radar_cfg.position_noise_fraction, radar_cfg.range_resolution_m,
                                        radar_cfg.azimuth_resolution_deg, radar_cfg.elevation_resolution_deg)
+    return noise, BoundConfig()
+
+
+def _pair_bounds(lidar, pair_ids: list[int], pairs: list[Pair], radar: dict, r_idx: np.ndarray, noise,
+                 bound_cfg) -> dict[int, tuple[float, float, int]]:
+    """The radar-noise bound of each pair on one teach LiDAR frame (one KD-tree for them all)."""
+    from scipy.spatial import cKDTree
+
+    from ltr2_cmr.noise_bound import planar_bound
+
     pts = np.asarray(lidar.points, dtype=float)
     pts = pts[np.all(np.isfinite(pts), 1)]
-    tree = cKDTree(pts)
+    tree = cKDTree(pts) if len(pts) else None
     out = {}
     for n in pair_ids:
-        b = planar_bound(pts, radar[int(r_idx[pairs[n].radar_index])].points, pairs[n].T_true, noise, tree=tree)
+        b = planar_bound(pts, radar[int(r_idx[pairs[n].radar_index])].points, pairs[n].T_true, noise, bound_cfg,
+                         tree=tree)
         out[n] = (b.expected_translation_m, b.expected_yaw_deg, b.points)
     return out
 
@@ -387,13 +396,14 @@ def run_openloop(cfg: OpenLoopConfig, out: Path, progress: bool = True) -> dict:
             by_lidar.setdefault(p.lidar_index, []).append(n)
         bound_rows: list[tuple[float, float, int]] = []  # per pair: E|e_xy| m, E|e_yaw| deg, points
         bound_of: dict[int, tuple[float, float, int]] = {}
+        noise, bound_cfg = bound_settings(sensors.radar)
         pose_at = lambda ts: bagio.interpolate_pose(gt_t_teach, gt_T_teach, ts, clamp_s=0.2) @ T_bl  # noqa: E731
         start = time.perf_counter()
         bar = tqdm(total=len(pairs), desc=f"openloop {cfg.scenario}", unit="pair", disable=not progress)
         for li in sorted(by_lidar):
             lidar = deskew(bagio.lidar_at(teach, sensors.lidar, li), pose_at)
             if cfg.bound:
-                bound_of.update(_pair_bounds(lidar, by_lidar[li], pairs, radar, r_idx, sensors.radar))
+                bound_of.update(_pair_bounds(lidar, by_lidar[li], pairs, radar, r_idx, noise, bound_cfg))
             for name, method in methods.items():
                 target = method.prepare_target(lidar)
                 raw[name]["_prepare_ms"].append(float(getattr(target, "prepare_ms", float("nan"))))
@@ -429,7 +439,9 @@ def run_openloop(cfg: OpenLoopConfig, out: Path, progress: bool = True) -> dict:
         "bags": {k: str(v) for k, v in bags.items()},
         "git_revision": git_revision(),
         "config": {"openloop": asdict(cfg), "registration": reg_cfg.model_dump(mode="json"),
-                   "doppler": dop_cfg.model_dump(mode="json")},
+                   "doppler": dop_cfg.model_dump(mode="json"),
+                   **({"bound": {"radar_noise": noise.model_dump(), "planes": bound_cfg.model_dump()}}
+                      if cfg.bound else {})},
         "_raw": raw,
         "_T_true": np.stack([p.T_true for p in pairs]),
         "_bound": np.asarray(bound_rows, dtype=float).reshape(-1, 3),
