@@ -4,7 +4,9 @@ Records (or reuses) a teach and a repeat bag of a scenario, pairs each repeat ra
 with the teach LiDAR frame nearest *ahead* of it within 3 m (ground truth), gives every
 method the same prior — the true ``T_l_r`` perturbed by σ_t per horizontal axis and σ_yaw,
 plus an extra yaw noise level — and measures RTE, RYE, success rate and time per frame.
-It also measures the Doppler ego-speed error of every evaluated radar frame.
+It also measures the Doppler ego-speed error of every evaluated radar frame and, with
+``bound``, each pair's radar-noise Cramér-Rao bound (``ltr2_cmr.noise_bound``): the floor an
+estimator that knew each radar point's teach surface would reach, beside the methods.
 
 Teach LiDAR frames are deskewed with ground truth to their header stamp (what a teach
 graph built with good odometry holds); repeat radar frames are used as recorded.
@@ -394,8 +396,7 @@ def run_openloop(cfg: OpenLoopConfig, out: Path, progress: bool = True) -> dict:
         by_lidar: dict[int, list[int]] = {}
         for n, p in enumerate(pairs):
             by_lidar.setdefault(p.lidar_index, []).append(n)
-        bound_rows: list[tuple[float, float, int]] = []  # per pair: E|e_xy| m, E|e_yaw| deg, points
-        bound_of: dict[int, tuple[float, float, int]] = {}
+        bound_of: dict[int, tuple[float, float, int]] = {}  # per pair: E|e_xy| m, E|e_yaw| deg, points
         noise, bound_cfg = bound_settings(sensors.radar)
         pose_at = lambda ts: bagio.interpolate_pose(gt_t_teach, gt_T_teach, ts, clamp_s=0.2) @ T_bl  # noqa: E731
         start = time.perf_counter()
