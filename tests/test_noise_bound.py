@@ -56,6 +56,9 @@ def test_expected_norm_matches_sampling():
     assert expected_norm_2d(cov) == pytest.approx(np.linalg.norm(e, axis=1).mean(), rel=0.01)
     # isotropic: Rayleigh mean sigma sqrt(pi / 2)
     assert expected_norm_2d(np.eye(2) * 0.01) == pytest.approx(0.1 * math.sqrt(math.pi / 2), rel=1e-6)
+    # all along one axis: |N(0, 1)| has mean sqrt(2 / pi)
+    assert expected_norm_2d(np.diag([0.0, 1.0])) == pytest.approx(math.sqrt(2 / math.pi), rel=1e-9)
+    assert expected_norm_2d(np.zeros((2, 2))) == 0.0
     assert expected_norm_2d(np.full((2, 2), np.inf)) == math.inf
 
 

@@ -31,6 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 from scipy.spatial import cKDTree
+from scipy.special import ellipe
 
 
 class RadarNoise(BaseModel):
@@ -88,16 +89,18 @@ class PlanarBound:
         return math.degrees(math.sqrt(2.0 / math.pi) * math.sqrt(var)) if np.isfinite(var) else float("inf")
 
 
-def expected_norm_2d(cov: np.ndarray, n_angles: int = 720) -> float:
-    """E|e| for e ~ N(0, cov) in 2-D. With eigenvalues λ₁, λ₂, |e| = r·sqrt(λ₁cos²θ + λ₂sin²θ)
-    with r Rayleigh (E r = sqrt(π/2)) and θ uniform, independent; the θ mean is a quadrature
-    (an elliptic integral has no closed form in numpy). inf when cov is not finite."""
+def expected_norm_2d(cov: np.ndarray) -> float:
+    """E|e| for e ~ N(0, cov) in 2-D. With eigenvalues λ_max ≥ λ_min, |e| is a Rayleigh radius
+    (mean sqrt(π/2)) times the ellipse's mean radius, which is the complete elliptic integral of
+    the second kind: E|e| = sqrt(2/π) sqrt(λ_max) E(1 − λ_min/λ_max) (scipy's ``ellipe``, the
+    parameter convention). inf when cov is not finite."""
     cov = np.asarray(cov, dtype=float)
     if not np.all(np.isfinite(cov)):
         return float("inf")
-    lam = np.clip(np.linalg.eigvalsh(0.5 * (cov + cov.T)), 0.0, None)
-    theta = (np.arange(n_angles) + 0.5) * (2.0 * math.pi / n_angles)
-    return float(math.sqrt(math.pi / 2.0) * np.sqrt(lam[0] * np.cos(theta) ** 2 + lam[1] * np.sin(theta) ** 2).mean())
+    lam_min, lam_max = np.clip(np.linalg.eigvalsh(0.5 * (cov + cov.T)), 0.0, None)
+    if lam_max <= 0.0:
+        return 0.0
+    return float(math.sqrt(2.0 / math.pi) * math.sqrt(lam_max) * ellipe(1.0 - lam_min / lam_max))
 
 
 def normal_sigmas(points_r: np.ndarray, normals_r: np.ndarray, noise: RadarNoise) -> np.ndarray:
