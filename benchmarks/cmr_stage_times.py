@@ -17,9 +17,9 @@ disabled, the grouped radar branches of a no-intensity checkpoint) is listed wit
 one of the stages every frame must run (``REQUIRED``) missing is an error, and
 ``tests/test_cmr_stage_times.py`` checks that every timed function still exists.
 
-Run it alone, or with ``OMP_NUM_THREADS=1`` beside other work: with two torch threads on two
-busy cores a frame took 2.2 s instead of 39 ms (measured beside ``make demo``; the threads
-wait on each other).
+The open-loop run uses one torch thread (``OpenLoopConfig.torch_threads``, as the repeat node):
+with two torch threads on two busy cores a frame took 2.2 s instead of 39 ms (measured beside
+``make demo``; the threads wait on each other). Run it alone for timings you report.
 
 Writes ``stages.json`` (the stages, the open-loop result's timing and accuracy, the settings)
 and ``stages.png`` (a bar chart of the per-frame means) under ``--out``, beside the open-loop

@@ -129,10 +129,18 @@ def test_bound_option_puts_the_radar_noise_floor_beside_the_methods(short_run, t
     """``bound``: each pair's Cramér-Rao bound of x, y and yaw from the radar's noise (oracle
     association), summarised beside the methods and kept per pair. A real method on the same
     pairs cannot beat it on average, and the floor is far from zero and from the prior."""
+    import torch
+
     out, _ = short_run
     cfg = OpenLoopConfig("smoke", seed=7, length_m=30.0, methods=["icp"], yaw_noise_deg=[0.0], stride=3,
                          max_pairs=12, bag_dir=str(out / "bags"), bound=True)
-    run_openloop(cfg, tmp_path, progress=False)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        run_openloop(cfg, tmp_path, progress=False)
+        assert torch.get_num_threads() == 1  # torch_threads: 1 by default, as the repeat node runs the CMR
+    finally:
+        torch.set_num_threads(threads)
     data = json.loads((tmp_path / "results.json").read_text())
     b, icp = data["bound"], data["results"]["icp"]["0"]
     assert b["observable_fraction"] == 1.0 and b["points_median"] > 50
@@ -159,6 +167,13 @@ def test_bench_cli_rejects_negative_prior_sigmas(tmp_path):
     out = subprocess.run([sys.executable, "-m", "ltr2_ros.cli", "bench", "openloop", "--scenario", "smoke",
                           "--prior-sigma-t", "-0.1", "--out", str(tmp_path)], capture_output=True, text=True)
     assert out.returncode == 2 and "prior sigmas must be >= 0" in out.stderr
+
+
+def test_bench_cli_rejects_negative_torch_threads(tmp_path):
+    out = subprocess.run([sys.executable, "-m", "ltr2_ros.cli", "bench", "openloop", "--scenario", "smoke",
+                          "--torch-threads", "-1", "--out", str(tmp_path)], capture_output=True, text=True)
+    assert out.returncode == 2 and "--torch-threads must be >= 0" in out.stderr
+    assert not (tmp_path / "results.json").exists()
 
 
 def test_bench_cli_rejects_an_empty_pair_offset_range(tmp_path):

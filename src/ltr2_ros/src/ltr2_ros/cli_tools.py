@@ -71,6 +71,8 @@ def add_bench_parser(sub: argparse._SubParsersAction) -> None:
     ol.add_argument("--bound", action="store_true",
                     help="also compute each pair's radar-noise Cramér-Rao bound of x, y and yaw "
                          "(ltr2_cmr.noise_bound): the floor of an estimator that knew each point's teach surface")
+    ol.add_argument("--torch-threads", type=int, default=1, metavar="N",
+                    help="torch CPU threads for cmr (default 1, as the repeat node; 0: torch's default, all cores)")
     ol.add_argument("--stride", type=int, default=5, help="evaluate every N-th repeat radar frame (default 5)")
     ol.add_argument("--max-pairs", type=int, default=None, help="stop after this many pairs")
     ol.add_argument("--bag-dir", type=Path, default=None, help="where bags are recorded or reused (DIR/bags)")
@@ -136,6 +138,8 @@ def cmd_bench_openloop(args: argparse.Namespace) -> int:
         raise ToolError(f"--stride must be at least 1, got {args.stride}")
     if args.prior_sigma_t < 0 or args.prior_sigma_yaw < 0:
         raise ToolError(f"prior sigmas must be >= 0, got {args.prior_sigma_t} m and {args.prior_sigma_yaw} deg")
+    if args.torch_threads < 0:
+        raise ToolError(f"--torch-threads must be >= 0 (0: torch's default), got {args.torch_threads}")
     from pydantic import ValidationError
 
     try:  # an override naming no setting, or a value it refuses, before any bag is recorded
@@ -153,7 +157,8 @@ def cmd_bench_openloop(args: argparse.Namespace) -> int:
                          sigma_t_m=args.prior_sigma_t, sigma_yaw_deg=args.prior_sigma_yaw,
                          pair_ahead_m=tuple(args.pair_ahead) if args.pair_ahead else None, stride=args.stride,
                          max_pairs=args.max_pairs, bag_dir=str(args.bag_dir) if args.bag_dir else None,
-                         checkpoints=checkpoints, registration_overrides=dict(args.overrides), bound=args.bound)
+                         checkpoints=checkpoints, registration_overrides=dict(args.overrides), bound=args.bound,
+                         torch_threads=args.torch_threads)
     result = run_openloop(cfg, args.out, progress=not args.quiet)
     print((args.out / "tables.md").read_text())
     print(f"wrote {args.out / 'results.json'} ({result['pairs']} pairs, {result['wall_seconds']} s)")

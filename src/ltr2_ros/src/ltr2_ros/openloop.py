@@ -16,6 +16,7 @@ Pure Python: bags through ``ltr2_cmr.bagio``, no ROS master.
 from __future__ import annotations
 
 import json
+import sys
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -50,6 +51,9 @@ class OpenLoopConfig:
     registration_overrides: dict[str, Any] = field(default_factory=dict)  #: e.g. {"cmr_plane.iterations": 0}
     #: also compute each pair's radar-noise Cramér-Rao bound (``ltr2_cmr.noise_bound``)
     bound: bool = False
+    #: torch CPU threads for the learned methods: 1, as the repeat node and the closed loop run
+    #: them (two threads on two busy cores took 2.2 s a frame against 74 ms, stop 29); 0: torch's own
+    torch_threads: int = 1
 
 
 @dataclass
@@ -337,6 +341,9 @@ def run_openloop(cfg: OpenLoopConfig, out: Path, progress: bool = True) -> dict:
     reg_cfg = load_registration_config(overrides=dict(cfg.registration_overrides))
     dop_cfg = load_doppler_config()
     methods = {name: build_registration(name, reg_cfg, checkpoint=cfg.checkpoints.get(name)) for name in cfg.methods}
+    torch = sys.modules.get("torch")  # loaded by the learned methods only
+    if torch is not None and cfg.torch_threads > 0:
+        torch.set_num_threads(cfg.torch_threads)
     levels = [f"{x:g}" for x in cfg.yaw_noise_deg]
 
     with bagio.Bag(bags["teach"]) as teach, bagio.Bag(bags["repeat"]) as repeat:
