@@ -293,3 +293,43 @@ repeat:                # Sec. III-D; read by ltr2_ros.repeat.RepeatConfig
     goal_tolerance_m: 0.3
     slow_down_distance_m: 2.0
     rotate_in_place_deg: 60.0
+
+finetune:              # Sec. III-E, Alg. 2; read by ltr2_cmr.finetune.config.FinetuneConfig
+  # sliding windows along the teach path (arc length of each frame's nearest teach point)
+  window_m: 10.0                # ~8 s of driving, ~110 radar frames at 1.2 m/s and 14 Hz
+  stride_m: 5.0                 # half a window: every frame lies in two windows
+  min_window_frames: 10
+  classifier: offset            # offset: negative when mu - a*sigma - b > 0 (DESIGN.md); paper: a*sigma - mu - b > 0
+  a: 0.3
+  b: 0.245
+  positive_margin_m: 0.1        # positive: mu - a*sigma - b < -0.1 m (consistent, not borderline)
+  positive_ratio: 3.0           # r_a: positive samples per negative one
+  tau_mu_m: 0.25                # the rule: max mu of the negative windows > tau_mu ...
+  min_negative_length_m: 400.0  # ... or the negative windows cover more than L_min
+  frames: registered            # registered (every successful registration) | accepted
+  seed: 0
+  train:
+    epochs: 30
+    lr: 1.0e-4
+    ssim_weight: 0.5            # lambda of eq. 17 (the paper gives none)
+    anchor_weight: 1.0          # beta: positives pulled to the repeat's accepted poses (0: the paper's loss alone)
+    pairs_per_node: 2
+    anchors_per_node: 2
+    nn_max_m: 1.0
+    heldout_fraction: 0.2
+    trainable: ["radar_geo.", "radar_int.", "levels."]   # the LiDAR branches stay frozen (cached node features)
+    grad_clip: 10.0
+    torch_threads: 0
+    seed: 0
+    ssim:
+      rows: 16
+      cols: 96
+      azimuth_deg: 140.0
+      elevation_deg: [-30.0, 30.0]
+      max_range_m: 60.0
+      blur_sigma_px: 1.0
+      window: 5
+  gate:
+    positive_tolerance_m: 0.005
+    min_negative_gain_m: 0.0
+    max_frames: 300

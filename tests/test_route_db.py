@@ -454,7 +454,7 @@ def test_newer_schema_is_refused(tmp_path):
     conn = sqlite3.connect(path)
     conn.execute("PRAGMA user_version = 99")
     conn.close()
-    with pytest.raises(RouteError, match=r"route schema v99 is newer than this LTR2 supports \(v1\)"):
+    with pytest.raises(RouteError, match=r"route schema v99 is newer than this LTR2 supports \(v2\)"):
         Route.open(path)
 
 

@@ -5,8 +5,9 @@ from the bag: the teach graph nodes (pose in the ``route`` frame, stamp, index o
 frame in the teach bag, a compact LiDAR scan, a kind such as ``'start'``/``'stage1'``/
 ``'end'``), the edges between consecutive nodes (``T_src_dst = inv(T_route_src) @
 T_route_dst`` and a 6x6 covariance in GTSAM Pose3 tangent order, rotation first), the
-full-rate teach odometry, JSON metadata, and two tables filled by later stages: a
-fine-tuning sample library and a checkpoint history.
+full-rate teach odometry, JSON metadata, and the tables filled by later stages: the repeat
+runs (one row a run, one row a radar frame: what fine-tuning needs, streamed while the robot
+drives), a fine-tuning sample library and a checkpoint history.
 
 Why SQLite: one self-contained file, transactional writes (a teach killed at any point
 leaves a file that opens and says ``complete = False``, never a silently half-written one),
@@ -26,7 +27,14 @@ bytes inside a row, and a flipped byte in a pose is a silently wrong route. So `
 stores SHA-256 digests of the teach content (meta, nodes without their scan bytes, edges,
 odometry) in ``meta['digests']``; the reader checks meta, nodes and edges on open and the
 odometry when it first reads it. Each scan blob carries zlib's Adler-32 and is checked when
-decoded. Samples and checkpoints, appended later, are not covered.
+decoded. Runs, samples and checkpoints, appended later, are not covered.
+
+Repeat runs (schema v2; a v1 route gets the tables the first time a run is recorded):
+:class:`RunRecorder` streams a run's frames in transactions of ``commit_every`` frames, so
+memory stays bounded on a route of any length and a repeat killed at any moment leaves every
+committed frame readable (``runs.complete`` stays 0) and the teach content untouched. The
+recorder's connection never checkpoints the WAL while it records (``wal_autocheckpoint = 0``):
+the repeat reads node scans from the same file, and the main file's pages do not move under it.
 
 Usage::
 
@@ -57,7 +65,7 @@ from typing import Any
 
 import numpy as np
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  #: v2 added the runs and run_frames tables (v1 routes are read and migrated)
 APPLICATION_ID = 0x4C545232  #: 'LTR2' in the SQLite header, so a route is recognisable as one
 XYZ_SCALE_M = 0.004  #: CompactScan coordinate unit (m): int16 covers +-131.068 m
 XYZ_LIMIT_M = 32767 * XYZ_SCALE_M
@@ -68,7 +76,8 @@ _SCAN_MAGIC = b"LTR2SCN"
 _SCAN_VERSION = 1
 _SCAN_HEADER = struct.Struct("<7sBHHd")  # magic, version, rows, cols, scale (m)
 _ZLIB_LEVEL = 6
-_TABLES = ("meta", "nodes", "edges", "odometry", "samples", "checkpoints")
+_TABLES = ("meta", "nodes", "edges", "odometry", "samples", "checkpoints")  #: v1 tables (every route has them)
+_RUN_TABLES = ("runs", "run_frames")  #: v2
 _OWNED_KEYS = frozenset({"schema_version", "created_utc", "complete", "finalized_utc", "summary", "ltr2_version",
                          "digests"})
 
@@ -113,6 +122,28 @@ CREATE TABLE checkpoints (
     sha256 TEXT,
     note TEXT,
     active INTEGER NOT NULL DEFAULT 0
+);
+""" + """
+CREATE TABLE IF NOT EXISTS runs (
+    id INTEGER PRIMARY KEY,
+    created_utc TEXT NOT NULL,
+    meta TEXT NOT NULL,       -- JSON: date, checkpoint (path, sha256, config hash), git revision, settings
+    complete INTEGER NOT NULL DEFAULT 0,
+    summary TEXT              -- JSON, written when the run ends
+);
+CREATE TABLE IF NOT EXISTS run_frames (
+    run_id INTEGER NOT NULL REFERENCES runs(id),
+    idx INTEGER NOT NULL,     -- radar frame counter of the run
+    stamp REAL NOT NULL,
+    target INTEGER NOT NULL,  -- target node, as a row of Route.node_ids (-1 before localization)
+    reg_node INTEGER NOT NULL, -- node the registration ran against (a row, -1: no registration)
+    accepted INTEGER NOT NULL,-- the pipeline used the registration (a graph factor)
+    success INTEGER NOT NULL, -- the registration itself succeeded
+    score REAL,
+    state TEXT,
+    poses BLOB,               -- 5 x 16 float64 (RUN_POSE_SLOTS), NaN where none
+    radar BLOB,               -- (N, 5) float32: x y z doppler power_db, as the frame arrived
+    PRIMARY KEY (run_id, idx)
 );
 """
 
@@ -742,6 +773,183 @@ class RouteWriter:
                             (_utc_now(), str(path), str(config_hash), str(sha256), str(note), int(bool(active))))
             return int(cur.lastrowid)
 
+    def set_active_checkpoint(self, checkpoint_id: int) -> None:
+        """Make checkpoint ``checkpoint_id`` the only active one (one transaction)."""
+        with self._tx() as c:
+            if c.execute("SELECT 1 FROM checkpoints WHERE id = ?", (int(checkpoint_id),)).fetchone() is None:
+                raise _fail(self.path, f"no checkpoint {checkpoint_id} in the route's history")
+            c.execute("UPDATE checkpoints SET active = (id = ?)", (int(checkpoint_id),))
+
+    def add_samples(self, rows: Sequence[tuple[str, int | None, float | None, bytes]]) -> int:
+        """Add many samples (kind, node_id, stamp, data) in one transaction; returns how many."""
+        now = _utc_now()
+        with self._tx() as c:
+            c.executemany("INSERT INTO samples (created_utc, kind, node_id, stamp, data) VALUES (?, ?, ?, ?, ?)",
+                          [(now, str(k), None if n is None else int(n), None if t is None else float(t), bytes(d))
+                           for k, n, t, d in rows])
+        return len(rows)
+
+
+def prepare_run_tables(path: str | os.PathLike) -> None:
+    """Give a v1 route its run tables now (a no-op on v2). Call it before the route is opened
+    for reading by a repeat: adding tables changes the schema under an open reader."""
+    path = Path(path)
+    with Route.open(path, require_complete=True) as route:
+        if route.schema_version >= SCHEMA_VERSION:
+            return
+    try:
+        conn = sqlite3.connect(path, isolation_level=None)
+    except sqlite3.Error as exc:
+        raise _fail(path, f"cannot open for writing ({exc})") from None
+    try:
+        _ensure_run_tables(path, conn)
+    finally:
+        conn.close()
+
+
+def _ensure_run_tables(path: Path, conn: sqlite3.Connection) -> None:
+    """Create the v2 run tables in a v1 route (idempotent) and mark it v2."""
+    try:
+        conn.execute("BEGIN IMMEDIATE")
+        for statement in _SCHEMA.split(";"):
+            if "IF NOT EXISTS" in statement:
+                conn.execute(statement)
+        if int(conn.execute("PRAGMA user_version").fetchone()[0]) < SCHEMA_VERSION:
+            conn.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
+        conn.execute("COMMIT")
+    except sqlite3.Error as exc:
+        if conn.in_transaction:
+            conn.execute("ROLLBACK")
+        raise _fail(path, f"cannot add the run tables ({exc})") from None
+
+
+#: pose slots of a run frame's ``poses`` blob, in order
+RUN_POSE_SLOTS = ("prior", "start", "T_l_r", "T_route_radar", "truth")
+
+
+class RunRecorder:
+    """Streams one repeat run into a route: a ``runs`` row, then a ``run_frames`` row a radar frame.
+
+    Frames are buffered and written ``commit_every`` at a time (one transaction), so memory is
+    bounded whatever the route's length and a kill loses at most the uncommitted buffer; the
+    run's row is marked complete by :meth:`finish`. Poses are ``T_node_radar`` in the node's
+    LiDAR frame (``prior``, ``start``: the pose handed to the method after the yaw search,
+    ``T_l_r``: the method's output), ``T_route_radar`` (the pipeline's estimate) and ``truth``
+    (``T_node_radar`` from a simulator's ground truth; NaN on a robot).
+    """
+
+    def __init__(self, path: Path, conn: sqlite3.Connection, run_id: int, commit_every: int) -> None:
+        self.path = path
+        self.run_id = run_id
+        self.commit_every = max(int(commit_every), 1)
+        self._conn: sqlite3.Connection | None = conn
+        self._buffer: list[tuple] = []
+        self._next = 0
+        self.frames = 0
+
+    @classmethod
+    def start(cls, path: str | os.PathLike, metadata: dict[str, Any], commit_every: int = 14) -> RunRecorder:
+        """Open ``path`` (a complete route) and add a run with ``metadata`` (JSON-able)."""
+        path = Path(path)
+        with Route.open(path, require_complete=True):
+            pass  # the same checks as a reader: an LTR2 route, undamaged, complete
+        meta = _to_json(path, "run metadata", dict(metadata))
+        try:
+            conn = sqlite3.connect(path, isolation_level=None, check_same_thread=False)
+            conn.execute("PRAGMA foreign_keys = ON")
+            conn.execute("PRAGMA wal_autocheckpoint = 0")  # the main file's pages stay put while the repeat reads
+        except sqlite3.Error as exc:
+            raise _fail(path, f"cannot open for recording ({exc})") from None
+        _ensure_run_tables(path, conn)
+        try:
+            cur = conn.execute("INSERT INTO runs (created_utc, meta) VALUES (?, ?)", (_utc_now(), meta))
+        except sqlite3.Error as exc:
+            conn.close()
+            raise _fail(path, f"cannot add a run ({exc})") from None
+        return cls(path, conn, int(cur.lastrowid), commit_every)
+
+    def add_frame(self, stamp: float, target: int, reg_node: int, accepted: bool, success: bool, score: float,
+                  radar: np.ndarray, state: str = "", prior: np.ndarray | None = None,
+                  start: np.ndarray | None = None, T_l_r: np.ndarray | None = None,
+                  T_route_radar: np.ndarray | None = None, truth: np.ndarray | None = None) -> None:
+        """Buffer one frame (``radar``: (N, 5) x y z doppler power_db); commit when the buffer is full."""
+        if self._conn is None:
+            raise _fail(self.path, f"run {self.run_id} recorder is closed")
+        poses = np.full((len(RUN_POSE_SLOTS), 4, 4), np.nan)
+        for i, T in enumerate((prior, start, T_l_r, T_route_radar, truth)):
+            if T is not None:
+                poses[i] = np.asarray(T, float)
+        radar = np.asarray(radar, np.float32).reshape(-1, 5)
+        score = float(score) if score is not None and np.isfinite(score) else None
+        self._buffer.append((self.run_id, self._next, float(stamp), int(target), int(reg_node), int(bool(accepted)),
+                             int(bool(success)), score, str(state), poses.astype("<f8").tobytes(),
+                             radar.astype("<f4").tobytes()))
+        self._next += 1
+        if len(self._buffer) >= self.commit_every:
+            self.flush()
+
+    def flush(self) -> None:
+        """Commit the buffered frames."""
+        if not self._buffer or self._conn is None:
+            return
+        c = self._conn
+        try:
+            c.execute("BEGIN IMMEDIATE")
+            c.executemany("INSERT INTO run_frames (run_id, idx, stamp, target, reg_node, accepted, success, score, "
+                          "state, poses, radar) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)", self._buffer)
+            c.execute("COMMIT")
+        except sqlite3.Error as exc:
+            if c.in_transaction:
+                c.execute("ROLLBACK")
+            raise _fail(self.path, f"run {self.run_id}: writing frames failed ({exc})") from None
+        self.frames += len(self._buffer)
+        self._buffer.clear()
+
+    def finish(self, summary: dict[str, Any] | None = None) -> None:
+        """Commit what is buffered, mark the run complete with ``summary``, fold the WAL in, close."""
+        self.flush()
+        if self._conn is None:
+            return
+        text = _to_json(self.path, "run summary", summary or {})
+        self._conn.execute("UPDATE runs SET complete = 1, summary = ? WHERE id = ?", (text, self.run_id))
+        self.close()
+
+    def close(self) -> None:
+        """Commit the buffer and close (the run stays incomplete unless :meth:`finish` ran)."""
+        if self._conn is None:
+            return
+        try:
+            self.flush()
+            self._conn.execute("PRAGMA wal_checkpoint(PASSIVE)").fetchall()
+        finally:
+            self._conn.close()
+            self._conn = None
+
+    def __enter__(self) -> RunRecorder:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+@dataclass
+class RunFrames:
+    """A recorded run's frames as arrays (rows in recording order); radar points read separately."""
+
+    run_id: int
+    idx: np.ndarray  #: (F,) frame counter
+    stamp: np.ndarray
+    target: np.ndarray  #: (F,) target node row (-1 before localization)
+    reg_node: np.ndarray  #: (F,) registration node row (-1: none)
+    accepted: np.ndarray  #: (F,) bool
+    success: np.ndarray
+    score: np.ndarray  #: NaN where none
+    state: list[str]
+    poses: dict[str, np.ndarray]  #: slot (RUN_POSE_SLOTS) -> (F, 4, 4), NaN where none
+
+    def __len__(self) -> int:
+        return int(len(self.idx))
+
 
 def _replaceable(path: Path) -> bool:
     """True for an empty file or an LTR2 route (the only files ``overwrite`` may delete)."""
@@ -1012,6 +1220,72 @@ class Route:
         keys = ("id", "created_utc", "path", "config_hash", "sha256", "note", "active")
         rows = self._query(f"SELECT {', '.join(keys)} FROM checkpoints ORDER BY id")
         return [{**dict(zip(keys, r, strict=True)), "active": bool(r[-1])} for r in rows]
+
+    def active_checkpoint(self) -> dict[str, Any] | None:
+        """The active entry of the checkpoint history, or None."""
+        active = [c for c in self.checkpoints() if c["active"]]
+        return active[-1] if active else None
+
+    # -- repeat runs -----------------------------------------------------------------------------
+
+    def _has_run_tables(self) -> bool:
+        names = {r[0] for r in self._query("SELECT name FROM sqlite_master WHERE type = 'table'")}
+        return set(_RUN_TABLES) <= names
+
+    def runs(self) -> list[dict[str, Any]]:
+        """Recorded repeat runs, oldest first: id, created_utc, meta, complete, summary, frames."""
+        if not self._has_run_tables():
+            return []
+        rows = self._query("SELECT r.id, r.created_utc, r.meta, r.complete, r.summary, "
+                           "(SELECT COUNT(*) FROM run_frames f WHERE f.run_id = r.id) FROM runs r ORDER BY r.id")
+        out = []
+        for rid, created, meta, complete, summary, frames in rows:
+            try:
+                meta_d = json.loads(meta)
+                summary_d = json.loads(summary) if summary else None
+            except (TypeError, ValueError):
+                raise _fail(self.path, f"route file is damaged (run {rid}'s metadata is not JSON)") from None
+            out.append({"id": int(rid), "created_utc": created, "meta": meta_d, "complete": bool(complete),
+                        "summary": summary_d, "frames": int(frames)})
+        return out
+
+    def run_frames(self, run_id: int) -> RunFrames:
+        """Every recorded frame of run ``run_id`` (without radar points: :meth:`run_radar`)."""
+        if not any(r["id"] == int(run_id) for r in self.runs()):
+            known = ", ".join(str(r["id"]) for r in self.runs()) or "none"
+            raise _fail(self.path, f"no run {run_id} recorded in this route (runs: {known})")
+        rows = self._query("SELECT idx, stamp, target, reg_node, accepted, success, score, state, poses "
+                           "FROM run_frames WHERE run_id = ? ORDER BY idx", (int(run_id),))
+        n_slots = len(RUN_POSE_SLOTS)
+        size = n_slots * 16 * 8
+        if any(not isinstance(r[8], bytes) or len(r[8]) != size for r in rows):
+            raise _fail(self.path, f"route file is damaged (run {run_id}: a frame's poses are not {size} bytes)")
+        poses = np.frombuffer(b"".join(r[8] for r in rows), "<f8").reshape(len(rows), n_slots, 4, 4)
+        return RunFrames(
+            run_id=int(run_id), idx=np.array([r[0] for r in rows], np.int64),
+            stamp=np.array([r[1] for r in rows], float), target=np.array([r[2] for r in rows], np.int64),
+            reg_node=np.array([r[3] for r in rows], np.int64), accepted=np.array([bool(r[4]) for r in rows]),
+            success=np.array([bool(r[5]) for r in rows]),
+            score=np.array([np.nan if r[6] is None else r[6] for r in rows], float),
+            state=[r[7] or "" for r in rows],
+            poses={slot: poses[:, i].copy() for i, slot in enumerate(RUN_POSE_SLOTS)})
+
+    def run_radar(self, run_id: int, idx: Iterable[int]) -> dict[int, np.ndarray]:
+        """Radar points ((N, 5) float32: x y z doppler power_db) of frames ``idx`` of run ``run_id``."""
+        out: dict[int, np.ndarray] = {}
+        wanted = sorted({int(i) for i in idx})
+        for k in range(0, len(wanted), 500):  # SQLite's bound-parameter limit
+            chunk = wanted[k:k + 500]
+            rows = self._query(f"SELECT idx, radar FROM run_frames WHERE run_id = ? AND idx IN "
+                               f"({', '.join('?' * len(chunk))})", (int(run_id), *chunk))
+            for i, blob in rows:
+                if not isinstance(blob, bytes) or len(blob) % 20:
+                    raise _fail(self.path, f"route file is damaged (run {run_id} frame {i}: radar blob)")
+                out[int(i)] = np.frombuffer(blob, "<f4").reshape(-1, 5).copy()
+        missing = [i for i in wanted if i not in out]
+        if missing:
+            raise _fail(self.path, f"run {run_id} has no frame {missing[0]}")
+        return out
 
     # -- sizes ---------------------------------------------------------------------------------
 

@@ -11,6 +11,7 @@ import argparse
 import sys
 
 from ltr2_cmr.frames import FrameError
+from ltr2_ros.cli_finetune import add_finetune_parser
 from ltr2_ros.cli_repeat import add_repeat_parser
 from ltr2_ros.cli_route import add_route_parsers
 from ltr2_ros.cli_tools import ToolError, add_bench_parser, add_viz_parser
@@ -43,6 +44,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_train_parser(sub)
     add_route_parsers(sub)
     add_repeat_parser(sub)
+    add_finetune_parser(sub)
     add_viz_parser(sub)
     add_demo_parser(sub)
     return parser

@@ -37,6 +37,8 @@ from ltr2_gtsam.se3 import invert
 
 LIDAR_METHODS = {"lidar-gicp": "gicp"}
 RADAR_TEACH_METHODS = {"radar-gicp": "gicp", "radar-ndt": "ndt"}
+#: methods that run the default network, and so the route's fine-tuned one when it has one
+ROUTE_CHECKPOINT_METHODS = ("cmr", "cmr-gicp")
 
 
 class ClosedLoopError(RuntimeError):
@@ -72,6 +74,8 @@ class ClosedLoopConfig:
     #: after a switch took 65 ms in the median against 46-54 ms with one (README, stop 22)
     torch_threads: int = 1
     overrides: dict[str, Any] = field(default_factory=dict)  #: repeat.* (and registration.*) config overrides
+    #: stream every radar frame into the route as a repeat run (what fine-tuning evaluates)
+    record: bool = True
 
 
 def _meta_of_bag(bag: Path) -> dict:
@@ -172,9 +176,11 @@ def run_closed_loop(cfg: ClosedLoopConfig, out: Path, progress: bool = True) -> 
     from tqdm import tqdm
 
     from ltr2_cmr.doppler import load_doppler_config
+    from ltr2_cmr.finetune.checkpoints import CheckpointChoice, resolve_checkpoint
     from ltr2_cmr.registration import build_registration, load_registration_config
-    from ltr2_gtsam.route_db import Route
+    from ltr2_gtsam.route_db import Route, RunRecorder, prepare_run_tables
     from ltr2_ros.repeat import RepeatPipeline, check_route_sensors, load_repeat_config
+    from ltr2_ros.run_recording import record_frame, run_metadata
     from ltr2_sim.record import git_revision
     from ltr2_sim.simulator import Simulator
     from ltr2_sim.types import LidarScan, OdomSample, RadarScan
@@ -182,6 +188,8 @@ def run_closed_loop(cfg: ClosedLoopConfig, out: Path, progress: bool = True) -> 
     revision = git_revision()  # now: the code this process runs (the tree may change during the run)
     out.mkdir(parents=True, exist_ok=True)
     route_path = Path(cfg.route)
+    if cfg.record:  # before the route is opened for reading: a v1 route gets its run tables now
+        prepare_run_tables(route_path)
     route = Route.open(route_path, require_complete=True)
     source_bag = Path(route.metadata.get("source_bag", ""))
     meta = _meta_of_bag(source_bag) if source_bag.name else {}
@@ -197,8 +205,13 @@ def run_closed_loop(cfg: ClosedLoopConfig, out: Path, progress: bool = True) -> 
     rcfg = load_repeat_config(None, repeat_overrides)
     mode = "lidar" if cfg.method in LIDAR_METHODS else "radar-teach" if cfg.method in RADAR_TEACH_METHODS else "radar"
     reg_name = LIDAR_METHODS.get(cfg.method) or RADAR_TEACH_METHODS.get(cfg.method) or cfg.method
+    choice = None
+    if reg_name in ROUTE_CHECKPOINT_METHODS:  # the route's fine-tuned network unless told otherwise
+        choice = resolve_checkpoint(route, cfg.checkpoint, rcfg.checkpoint)
+    elif cfg.checkpoint or rcfg.checkpoint:
+        choice = CheckpointChoice(str(cfg.checkpoint or rcfg.checkpoint), "explicit" if cfg.checkpoint else "config")
     method = build_registration(reg_name, load_registration_config(overrides=reg_overrides),
-                                checkpoint=cfg.checkpoint or rcfg.checkpoint)
+                                checkpoint=None if choice is None else choice.path)
     torch = sys.modules.get("torch")  # loaded by the learned methods only
     if torch is not None and cfg.torch_threads > 0:
         torch.set_num_threads(cfg.torch_threads)
@@ -211,6 +224,14 @@ def run_closed_loop(cfg: ClosedLoopConfig, out: Path, progress: bool = True) -> 
     pipeline = RepeatPipeline(route, rcfg, method, T_bl, T_br, load_doppler_config(), node_frames=node_frames,
                               T_base_sensor=T_bl if mode == "lidar" else None)
     gt_t, gt_T = teach_ground_truth(route_path, source_bag)
+    recorder = None
+    if cfg.record:
+        settings = {"repeat": json.loads(rcfg.model_dump_json()), "registration": method.cfg.model_dump(mode="json"),
+                    "method": cfg.method, "use_wheel_odometry": cfg.use_wheel_odometry}
+        recorder = RunRecorder.start(route_path, run_metadata(
+            "closed-loop", route_path, None if choice is None else choice.as_dict(), settings, T_bl, T_br,
+            getattr(method, "config_hash", ""),
+            extra={"simulator": {"scenario": scenario, "seed": int(seed), "length_m": length}}))
     from ltr2_cmr.bagio import PoseInterpolator
 
     gt_pose = PoseInterpolator(gt_t, gt_T)  # the teach truth at a node's stamp, every frame
@@ -274,6 +295,7 @@ def run_closed_loop(cfg: ClosedLoopConfig, out: Path, progress: bool = True) -> 
             row.update({"sim_time": round(sim.time, 3), "gt_xy": [round(float(T_gt[0, 3]), 3),
                                                                    round(float(T_gt[1, 3]), 3)],
                         "ate_m": round(float(d), 4), "yae_deg": round(e_yaw, 3)})
+            truth = None  #: the radar's true pose in the registration node's LiDAR frame (recorded)
             if res.T_route_radar is not None and pipeline.initialized:
                 n = res.target_node
                 t_node = float(route.stamps[n])
@@ -290,6 +312,7 @@ def run_closed_loop(cfg: ClosedLoopConfig, out: Path, progress: bool = True) -> 
                     if res.registration_node != n:
                         t_reg = float(np.clip(route.stamps[res.registration_node], gt_t[0], gt_t[-1]))
                         T_w_lr = gt_pose(t_reg) @ T_bl
+                    truth = invert(T_w_lr) @ T_true
                     for key, T_rel in (("prior", res.T_node_radar_prior), ("reg", res.T_node_radar_registered)):
                         if T_rel is not None:
                             parts = _localization_error_parts(T_w_lr @ T_rel, T_true)
@@ -297,6 +320,8 @@ def run_closed_loop(cfg: ClosedLoopConfig, out: Path, progress: bool = True) -> 
                             row[f"{key}_err_rpy_deg"] = parts["loc_err_rpy_deg"]
                 loc_err.append(row["loc_err_m"])
             frame_log.append(json.dumps(row))
+            if recorder is not None and mode == "radar":
+                record_frame(recorder, frame, res, truth)
             if pipeline.initialized:
                 ate.append(float(d))
                 yae.append(e_yaw)
@@ -356,6 +381,8 @@ def run_closed_loop(cfg: ClosedLoopConfig, out: Path, progress: bool = True) -> 
         "latency_ms_max": _stat(lat_tracking, np.max),
         "frames": frames, "sim_seconds": round(sim.time, 2), "wall_seconds": round(wall, 1),
         "states": {s: sum(1 for r in rows if r["state"] == s) for s in sorted({r["state"] for r in rows})},
+        "checkpoint": None if choice is None else choice.as_dict(),
+        "recorded_run": None if recorder is None else recorder.run_id,
         "config": json.loads(rcfg.model_dump_json()), "registration": method.cfg.model_dump(mode="json"),
         "closed_loop": cfg.__dict__, "git_revision": revision,
     }
@@ -367,6 +394,8 @@ def run_closed_loop(cfg: ClosedLoopConfig, out: Path, progress: bool = True) -> 
                 f"{scenario} seed {seed}, {cfg.method}: {'success' if not failure else failure[:60]}, "
                 f"ATE {result['ate_m']} m, YAE {result['yae_deg']} deg")
     route.close()
+    if recorder is not None:  # after the route's reader is closed: the WAL is folded into the file
+        recorder.finish({k: result[k] for k in ("success", "failure", "max_run_distance_m", "ate_m", "yae_deg")})
     return result
 
 

@@ -547,6 +547,10 @@ class FrameResult:
     T_node_radar_prior: np.ndarray | None = None
     T_node_radar_registered: np.ndarray | None = None
     registration_node: int = -1  #: the node of the two above (``target_node`` may have switched since)
+    #: the pose the registration method itself started from (after the yaw search); fine-tuning replays it
+    T_node_radar_start: np.ndarray | None = None
+    #: the method's output whether or not it succeeded (None: the method never ran)
+    T_node_radar_output: np.ndarray | None = None
 
     def log_row(self) -> dict[str, Any]:
         row = {"stamp": round(self.stamp, 4), "frame": self.frame_index, "state": str(self.status.state),
@@ -992,7 +996,8 @@ class RepeatPipeline:
                     correction_m=corr_m, correction_deg=corr_deg, chi2=chi2, doppler_status=ego.status,
                     speed_mps=ego.speed, message=graph_message or (res.message if not res.success else ""),
                     T_node_radar_prior=prior, T_node_radar_registered=res.T_l_r if res.success else None,
-                    registration_node=n)
+                    T_node_radar_start=res.T_start, registration_node=n,
+                    T_node_radar_output=res.T_l_r if res.T_start is not None else None)
 
     def _advance_weak_axis(self, node: int | None, step: float) -> None:
         """Count ``step`` as dead reckoning along a weak axis unless an accepted registration

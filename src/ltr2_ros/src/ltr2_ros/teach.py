@@ -119,33 +119,21 @@ def compact_scan(frame: LidarFrame, projector: Any):
 
 
 def scan_to_frame(scan: Any, stamp: float, frame_id: str = "rslidar", projector: Any = None) -> LidarFrame:
-    """A route node's compact scan back as a LiDAR frame.
+    """A route node's compact scan back as a LiDAR frame (:func:`ltr2_cmr.route_scans.scan_to_frame`)."""
+    from ltr2_cmr.route_scans import ScanShapeError
+    from ltr2_cmr.route_scans import scan_to_frame as _scan_to_frame
 
-    Image rows are ordered by elevation, rings by the driver (the Helios's are not
-    monotonic), so each point's ring is the projector's ``row_to_ring`` of its row: the
-    frame then projects back onto exactly the pixels it came from.
-    """
-    pts, inten, rows = scan.to_points()
-    projector = projector or default_projector()
-    if tuple(projector.shape) != tuple(scan.shape):
-        raise TeachError(f"route scans are {scan.shape[0]} x {scan.shape[1]}, the projector is "
-                         f"{projector.shape[0]} x {projector.shape[1]}: another LiDAR or preprocessing config")
-    ring = projector.row_to_ring[rows].astype(np.int64)
-    return LidarFrame(stamp=float(stamp), points=pts, intensity=inten, frame_id=frame_id,
-                      ring=ring, timestamps=None, num_rings=int(scan.shape[0]))
-
-
-_PROJECTOR: Any = None
+    try:
+        return _scan_to_frame(scan, stamp, frame_id, projector)
+    except ScanShapeError as exc:
+        raise TeachError(str(exc)) from None
 
 
 def default_projector() -> Any:
     """The cylindrical projector of config/ltr2.yaml's preprocessing (cached)."""
-    global _PROJECTOR
-    if _PROJECTOR is None:
-        from ltr2_cmr.preprocess import CylindricalProjector, load_preprocess_config
+    from ltr2_cmr.route_scans import default_projector as _default_projector
 
-        _PROJECTOR = CylindricalProjector.from_config(load_preprocess_config())
-    return _PROJECTOR
+    return _default_projector()
 
 
 # ----------------------------------------------------------------------------- odometry

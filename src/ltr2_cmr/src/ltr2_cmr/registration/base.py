@@ -187,6 +187,9 @@ class RegistrationResult:
     search_yaw_deg: float = 0.0  #: heading change of the yaw search's start from the prior
     search_shift_m: float = 0.0  #: its planar offset
     converged: bool | None = None  #: where the library reports it (small_gicp)
+    #: the pose the method itself started from (the prior, or the yaw search's start); None
+    #: when it never ran. Fine-tuning replays the network from it (ltr2_cmr.finetune)
+    T_start: np.ndarray | None = None
 
 
 @dataclass
@@ -424,6 +427,7 @@ class Registration(abc.ABC):
                 res.search_yaw_deg = found.yaw_deg
                 res.search_shift_m = float(np.hypot(*found.shift_m))
         # The frame and the finite rows' indices go along so a method can read per-point extras.
+        res.T_start = np.array(start, dtype=np.float64)
         T_est, iters, converged = self._align(target, radar_pts, radar, radar_idx, start)
         res.iterations = iters
         res.converged = converged

@@ -82,15 +82,8 @@ class CMRRegistration(Registration):
         target = super().prepare_target(lidar)  # downsampled cloud + KD-tree for the score
         if not target.ok:
             return target
-        from ltr2_cmr.cmr.data import _lidar_record
-
-        pix, xyz, inten = _lidar_record(lidar, self.T_crop, self.pre, self.projector)
-        H, W = self.projector.shape
-        geom = np.zeros((H * W, 3), np.float32)
-        img = np.zeros(H * W, np.float32)
-        mask = np.zeros(H * W, bool)
-        geom[pix], img[pix], mask[pix] = xyz, inten, True
-        in_view, need = int(mask.sum()), self.cfg.min_target_pixels_in_view
+        batch = self.lidar_batch(lidar)
+        in_view, need = int(batch["lidar_mask"].sum()), self.cfg.min_target_pixels_in_view
         if in_view == 0:
             target.error = "no LiDAR points inside the radar's widened field of view"
             return target
@@ -98,12 +91,6 @@ class CMRRegistration(Registration):
             target.error = (f"only {in_view} LiDAR pixels inside the radar's widened field of view "
                             f"(< min_target_pixels_in_view {need})")
             return target
-        batch = {
-            "lidar_geometry": torch.from_numpy(geom.reshape(H, W, 3).transpose(2, 0, 1)[None].copy()),
-            "lidar_intensity": torch.from_numpy(img.reshape(1, 1, H, W)),
-            "lidar_mask": torch.from_numpy(mask.reshape(1, 1, H, W)),
-        }
-        batch = {k: v.to(self.device) for k, v in batch.items()}
         with torch.inference_mode():  # ~10 % faster than no_grad on the 2-core CPU (measured)
             features = self.model.encode_lidar(batch)
         target.payload["features"] = features  # the LiDAR images themselves are not needed again
@@ -112,13 +99,28 @@ class CMRRegistration(Registration):
         target.prepare_ms = (time.perf_counter() - t0) * 1e3
         return target
 
-    def _prepare(self, down: np.ndarray, raw: np.ndarray) -> dict[str, Any]:
-        return {}  # the network side is added in prepare_target, which sees the whole frame
+    def lidar_batch(self, lidar: LidarFrame) -> dict[str, torch.Tensor]:
+        """The network's LiDAR input of one frame (batch of 1, on the method's device): the frame
+        cropped to the radar's widened field of view and projected."""
+        from ltr2_cmr.cmr.data import _lidar_record
 
-    # -- one radar frame ---------------------------------------------------------------
+        pix, xyz, inten = _lidar_record(lidar, self.T_crop, self.pre, self.projector)
+        H, W = self.projector.shape
+        geom = np.zeros((H * W, 3), np.float32)
+        img = np.zeros(H * W, np.float32)
+        mask = np.zeros(H * W, bool)
+        geom[pix], img[pix], mask[pix] = xyz, inten, True
+        batch = {
+            "lidar_geometry": torch.from_numpy(geom.reshape(H, W, 3).transpose(2, 0, 1)[None].copy()),
+            "lidar_intensity": torch.from_numpy(img.reshape(1, 1, H, W)),
+            "lidar_mask": torch.from_numpy(mask.reshape(1, 1, H, W)),
+        }
+        return {k: v.to(self.device) for k, v in batch.items()}
 
-    def _align(self, target: PreparedTarget, radar: np.ndarray, radar_frame: RadarFrame, radar_idx: np.ndarray,
-               T_init: np.ndarray) -> tuple[np.ndarray, int | None, bool | None]:
+    def radar_batch(self, radar_frame: RadarFrame, T_init: np.ndarray) -> tuple[dict[str, torch.Tensor], np.ndarray]:
+        """The network's radar input of one frame mapped by ``T_init`` (batch of 1, on the method's
+        device), and the range-gated radar points (radar frame) it holds. Raises ValueError when
+        no point is inside the range gate."""
         from ltr2_cmr.cmr.data import radar_record
 
         pts, vals, dop = radar_record(radar_frame, self.pre)
@@ -141,7 +143,16 @@ class CMRRegistration(Registration):
             "radar_point_valid": torch.ones(1, len(pts), dtype=torch.bool),
             "T_prior": torch.from_numpy(T_init[None].astype(f32)),
         }
-        batch = {k: v.to(self.device) for k, v in radar_batch.items()}
+        return {k: v.to(self.device) for k, v in radar_batch.items()}, pts
+
+    def _prepare(self, down: np.ndarray, raw: np.ndarray) -> dict[str, Any]:
+        return {}  # the network side is added in prepare_target, which sees the whole frame
+
+    # -- one radar frame ---------------------------------------------------------------
+
+    def _align(self, target: PreparedTarget, radar: np.ndarray, radar_frame: RadarFrame, radar_idx: np.ndarray,
+               T_init: np.ndarray) -> tuple[np.ndarray, int | None, bool | None]:
+        batch, _ = self.radar_batch(radar_frame, T_init)
         with torch.inference_mode():  # ~10 % faster than no_grad on the 2-core CPU (measured)
             out = self.model.forward_radar(target.payload["features"], batch, self.plane)
         delta = out.T[0].detach().cpu().double().numpy()
