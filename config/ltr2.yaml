@@ -314,12 +314,13 @@ finetune:              # Sec. III-E, Alg. 2; read by ltr2_cmr.finetune.config.Fi
     ssim_weight: 0.5            # lambda of eq. 17 (the paper gives none)
     anchor_weight: 1.0          # beta: positives pulled to the repeat's accepted poses (0: the paper's loss alone)
     pairs_per_node: 2
+    max_steps_per_epoch: 120    # an epoch visits a random subset of the nodes beyond this (30 epochs in ~25 min on 2 cores)
     anchors_per_node: 2
     nn_max_m: 1.0
     heldout_fraction: 0.2
     trainable: ["radar_geo.", "radar_int.", "levels."]   # the LiDAR branches stay frozen (cached node features)
     grad_clip: 10.0
-    torch_threads: 0
+    torch_threads: 1             # 0: all cores
     seed: 0
     ssim:
       rows: 16

@@ -17,7 +17,10 @@ changed buildings) with our controller driving, in lockstep with the localizatio
 Scenario, seed and length default to the route's teach bag. Methods: cmr, cmr-gicp (the CMR refined by GICP),
 cmr-no-intensity, icp, gicp, ndt, gicp_sg, vgicp, adpgicp (cross-modal, radar to LiDAR
 nodes), lidar-gicp (LiDAR-teach LiDAR-repeat), radar-gicp, radar-ndt (radar-teach
-radar-repeat). Writes DIR/results.json, DIR/frames.jsonl and DIR/repeat.png."""
+radar-repeat). Writes DIR/results.json, DIR/frames.jsonl and DIR/repeat.png, and records the
+run into the route (every radar frame, for `ltr2 finetune`; --no-record to skip). The CMR uses
+the route's active (fine-tuned) checkpoint unless --checkpoint is given. --supervised: the
+simulator's pilot drives while the localization runs and records (a teleoperated drive)."""
 
 
 def add_repeat_parser(sub: argparse._SubParsersAction) -> None:
@@ -36,6 +39,9 @@ def add_repeat_parser(sub: argparse._SubParsersAction) -> None:
                    help="give up after S seconds of wall-clock time (a slow baseline in lockstep can take hours)")
     p.add_argument("--lidar-voxel", type=float, default=None, metavar="M",
                    help="lidar-gicp: voxel (m) the sweep is thinned to (default: registration.voxel_m; 0: none)")
+    p.add_argument("--supervised", action="store_true",
+                   help="the simulator's pilot drives (a teleoperated drive) while the localization runs and records")
+    p.add_argument("--no-record", action="store_true", help="do not record the run into the route (fine-tuning)")
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--set", dest="overrides", type=parse_set, action="append", default=[], metavar="repeat.KEY=VALUE",
                    help="override a repeat setting, e.g. --set tracking.speed_mps=1.0, or a registration one "
@@ -45,6 +51,7 @@ def add_repeat_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_repeat(args: argparse.Namespace) -> int:
+    from ltr2_cmr.finetune import FinetuneError
     from ltr2_gtsam.route_db import RouteError
     from ltr2_ros.closed_loop import ClosedLoopConfig, ClosedLoopError, run_closed_loop
     from ltr2_ros.repeat import RepeatError
@@ -52,14 +59,16 @@ def cmd_repeat(args: argparse.Namespace) -> int:
     cfg = ClosedLoopConfig(route=str(args.route), scenario=args.scenario, seed=args.seed, length_m=args.length,
                            method=args.method, checkpoint=args.checkpoint, overrides=dict(args.overrides),
                            use_wheel_odometry=not args.no_wheel, max_wall_s=args.max_wall,
-                           torch_threads=args.torch_threads)
+                           torch_threads=args.torch_threads, record=not args.no_record,
+                           supervised=args.supervised)
     if args.lidar_voxel is not None:
         cfg.lidar_source_voxel_m = args.lidar_voxel
     try:
         res = run_closed_loop(cfg, args.out, progress=not args.quiet)
-    except (RouteError, RepeatError, ClosedLoopError) as exc:
+    except (RouteError, RepeatError, ClosedLoopError, FinetuneError) as exc:
         raise ToolError(str(exc)) from exc
-    keys = ("success", "failure", "route_length_m", "max_run_distance_m", "ate_m", "ate_std_m", "yae_deg",
+    keys = ("success", "failure", "checkpoint", "recorded_run",
+            "route_length_m", "max_run_distance_m", "ate_m", "ate_std_m", "yae_deg",
             "yae_std_deg", "localization_error_m", "registration_hz", "latency_ms_median", "latency_ms_p95",
             "latency_ms_max")
     print(json.dumps({k: res[k] for k in keys}, indent=1))

@@ -76,6 +76,10 @@ class ClosedLoopConfig:
     overrides: dict[str, Any] = field(default_factory=dict)  #: repeat.* (and registration.*) config overrides
     #: stream every radar frame into the route as a repeat run (what fine-tuning evaluates)
     record: bool = True
+    #: a supervised drive: the simulator's pilot drives the route (as an operator would on the
+    #: robot) while the localization runs and records; its commands are not used, so a lost
+    #: localization cannot end the run and the recording covers the whole route
+    supervised: bool = False
 
 
 def _meta_of_bag(bag: Path) -> dict:
@@ -217,7 +221,8 @@ def run_closed_loop(cfg: ClosedLoopConfig, out: Path, progress: bool = True) -> 
         torch.set_num_threads(cfg.torch_threads)
     lidar_voxel_m = method.cfg.voxel_m if cfg.lidar_source_voxel_m is None else cfg.lidar_source_voxel_m
 
-    sim = Simulator(scenario, int(seed), length, "repeat", driver="external", render_lidar=(mode == "lidar"))
+    sim = Simulator(scenario, int(seed), length, "repeat", driver="pilot" if cfg.supervised else "external",
+                    render_lidar=(mode == "lidar"))
     T_bl, T_br = sim.extrinsics.T_base_lidar, sim.extrinsics.T_base_radar
     check_route_sensors(route, T_bl, T_br)
     node_frames = _radar_node_frames(route, source_bag, invert(T_bl) @ T_br) if mode == "radar-teach" else None
@@ -231,7 +236,8 @@ def run_closed_loop(cfg: ClosedLoopConfig, out: Path, progress: bool = True) -> 
         recorder = RunRecorder.start(route_path, run_metadata(
             "closed-loop", route_path, None if choice is None else choice.as_dict(), settings, T_bl, T_br,
             getattr(method, "config_hash", ""),
-            extra={"simulator": {"scenario": scenario, "seed": int(seed), "length_m": length}}))
+            extra={"simulator": {"scenario": scenario, "seed": int(seed), "length_m": length},
+                   "supervised": cfg.supervised}))
     from ltr2_cmr.bagio import PoseInterpolator
 
     gt_pose = PoseInterpolator(gt_t, gt_T)  # the teach truth at a node's stamp, every frame
@@ -326,10 +332,10 @@ def run_closed_loop(cfg: ClosedLoopConfig, out: Path, progress: bool = True) -> 
                 ate.append(float(d))
                 yae.append(e_yaw)
                 xy_rep.append(T_gt[:2, 3].copy())
-            if d > cfg.max_deviation_m and pipeline.initialized:
+            if d > cfg.max_deviation_m and pipeline.initialized and not cfg.supervised:
                 failure = f"left the teach path by {d:.2f} m at {distance:.1f} m (collision risk)"
             moving = cmd is not None and (abs(cmd.v) > 1e-3 or abs(cmd.omega) > 1e-3)
-            if not moving and not pipeline.finished:
+            if not moving and not pipeline.finished and not cfg.supervised:
                 stopped_since = sim.time if stopped_since is None else stopped_since
                 if sim.time - stopped_since > cfg.max_stop_s:
                     failure = f"stopped for {cfg.max_stop_s:.0f} s ({res.status.reason or res.status.state})"
@@ -340,6 +346,8 @@ def run_closed_loop(cfg: ClosedLoopConfig, out: Path, progress: bool = True) -> 
         distance += step
         last_xy = xy.copy()
         bar.update(step)
+        if cfg.supervised and sim.finished:
+            break
         if failure or (pipeline.finished and abs(sim.base.state.v_wheel) < 1e-3) or sim.time > timeout:
             break
         if cfg.max_wall_s is not None and time.perf_counter() - t_wall > cfg.max_wall_s:
@@ -350,7 +358,7 @@ def run_closed_loop(cfg: ClosedLoopConfig, out: Path, progress: bool = True) -> 
     pipeline.close()
     wall = time.perf_counter() - t_wall
     end_gap = float(np.linalg.norm(sim.T_world_base[:2, 3] - teach_xy[-1]))
-    if not failure and not pipeline.finished:
+    if not failure and not pipeline.finished and not cfg.supervised:
         failure = f"timeout after {sim.time:.0f} s"
     if not failure and end_gap > cfg.max_end_distance_m:
         failure = f"stopped {end_gap:.2f} m from the route's end (the estimate believed it had arrived)"

@@ -41,13 +41,16 @@ class FinetuneTrainConfig(_Model):
     #: alignment the two consistency terms cannot see); 0 is the paper's loss alone
     anchor_weight: float = Field(1.0, ge=0.0)
     pairs_per_node: int = Field(2, ge=1)  #: radar pairs drawn per library node per epoch
+    #: an epoch visits a random subset of the nodes when all of them would take more steps (the
+    #: 30-epoch budget of a 400 m route on 2 CPU cores; ~0.4 s a step there, measured)
+    max_steps_per_epoch: int = Field(120, ge=1)
     anchors_per_node: int = Field(2, ge=0)  #: positive samples anchored per node per epoch
     nn_max_m: float = Field(1.0, gt=0.0)  #: nearest-neighbour pairs of L_geo farther apart are dropped
     heldout_fraction: float = Field(0.2, ge=0.0, lt=1.0)  #: positive samples kept out for the gate
     #: parameter prefixes trained; the LiDAR branches stay frozen so the nodes' cached features stay valid
     trainable: list[str] = Field(default_factory=lambda: ["radar_geo.", "radar_int.", "levels."])
     grad_clip: float = Field(10.0, gt=0.0)
-    torch_threads: int = Field(0, ge=0)  #: 0: torch's default
+    torch_threads: int = Field(1, ge=0)  #: 0: torch's default (all cores); 1 leaves a core to the rest
     seed: int = 0
     ssim: SsimConfig = SsimConfig()
 

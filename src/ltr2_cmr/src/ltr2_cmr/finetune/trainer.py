@@ -181,7 +181,7 @@ class Finetuner:
             labels = torch.from_numpy(np.stack([a.label for a in anchors]).astype(np.float32)).to(self.dev)
             anc = anchor_loss(T[2:], labels, pts[2:], ok[2:])
             loss = loss + tc.anchor_weight * anc
-        return loss, {"geo": float(geo), "ssim": float(ssim), "anchor": float(anc)}
+        return loss, {"geo": geo.item(), "ssim": ssim.item(), "anchor": anc.item()}
 
     def train(self, train_set: list[Sample], epochs: int | None = None,
               progress: Callable[[float], None] | None = None,
@@ -201,14 +201,16 @@ class Finetuner:
         opt = torch.optim.Adam(params, lr=tc.lr, betas=(0.9, 0.999))
         self.model.train()
         history = []
-        total = epochs * len(nodes) * tc.pairs_per_node
+        #: nodes an epoch visits: all, or a random subset when they would exceed max_steps_per_epoch
+        per_epoch = min(len(nodes), max(1, tc.max_steps_per_epoch // tc.pairs_per_node))
+        total = epochs * per_epoch * tc.pairs_per_node
         done = 0
         try:
             for epoch in range(1, epochs + 1):
                 t0 = time.perf_counter()
                 sums = {"loss": 0.0, "geo": 0.0, "ssim": 0.0, "anchor": 0.0}
                 steps = 0
-                for node in rng.permutation(nodes):
+                for node in rng.permutation(nodes)[:per_epoch]:
                     frames = by_node[int(node)]
                     positives = [s for s in frames if s.kind == "positive" and s.label is not None]
                     for _ in range(tc.pairs_per_node):
@@ -224,7 +226,7 @@ class Finetuner:
                         loss.backward()
                         torch.nn.utils.clip_grad_norm_(params, tc.grad_clip)
                         opt.step()
-                        sums["loss"] += float(loss)
+                        sums["loss"] += loss.item()
                         for k, v in parts.items():
                             sums[k] += v
                         steps += 1
