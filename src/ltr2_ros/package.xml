@@ -2,7 +2,7 @@
 <package format="2">
   <name>ltr2_ros</name>
   <version>0.1.0</version>
-  <description>LTR2 ROS integration: teach builder, repeat localizer, target-node switching, controller, fine-tune manager, rospy nodes, driver adapters and the ltr2 CLI.</description>
+  <description>LTR2 ROS integration: teach builder, repeat localizer, target-node switching, controller, fine-tune node, rospy nodes, driver adapters and the ltr2 CLI.</description>
   <maintainer email="ltr2@example.com">LTR2 maintainers</maintainer>
   <license>BSD-3-Clause</license>
 
