@@ -1,7 +1,8 @@
 <?xml version="1.0"?>
 <!-- LTR2 registration server: a route's registration method (the CMR) behind the service
      ~register (ltr2_ros/Register), for repeat.launch registration:=service. Parameters:
-     src/ltr2_ros/src/ltr2_ros/cmr_server_node.py.
+     src/ltr2_ros/src/ltr2_ros/cmr_server_node.py. It loads the route's active (fine-tuned)
+     checkpoint unless checkpoint:= names one, and reports its choice on ~status (latched).
 
      repeat.launch starts it itself (start_server:=true). To run the network on another host
      (a GPU machine), start it there with the same ROS master and the route file, and the
@@ -14,7 +15,7 @@
   <arg name="route" default="" doc="route database (absolute path: nodes start in ~/.ros); required"/>
   <arg name="wait_for_route_s" default="0" doc="wait this long for the route to appear complete; 0: fail at once"/>
   <arg name="method" default="cmr" doc="registration method"/>
-  <arg name="checkpoint" default="" doc="CMR checkpoint; empty: the config's or the shipped one"/>
+  <arg name="checkpoint" default="" doc="CMR checkpoint; empty: the route's active (fine-tuned) one, else the config's or the shipped one"/>
   <arg name="config" default="" doc="ltr2.yaml (or its directory); empty: the repository's"/>
   <arg name="device" default="cpu" doc="torch device: cpu or cuda"/>
   <arg name="torch_threads" default="1" doc="torch CPU threads"/>

@@ -8,6 +8,10 @@
      roslaunch launch/repeat.launch route:=$PWD/runs/demo/route.db
      roslaunch launch/repeat.launch route:=$PWD/route.db registration:=service     (+ cmr_server)
      roslaunch launch/repeat.launch route:=$PWD/route.db method:=icp overrides:="{tracking.speed_mps: 0.8}"
+     roslaunch launch/repeat.launch route:=$PWD/route.db record:=false      (do not record the run into the route)
+
+     Every run is recorded into the route (record:=true) for launch/finetune.launch; the CMR
+     uses the route's active (fine-tuned) checkpoint unless checkpoint:= names one.
 
      With a simulator: launch/demo.launch, or sim.launch driver:=cmd_vel phase:=repeat
      lockstep:=true beside this file. Give the route as an absolute path: roslaunch starts
@@ -17,7 +21,7 @@
   <arg name="route" default="" doc="route database built by ltr2 teach (absolute path); required"/>
   <arg name="wait_for_route_s" default="0" doc="wait this long for the route to appear complete; 0: fail at once"/>
   <arg name="method" default="cmr" doc="registration method: cmr, cmr-no-intensity, icp, gicp, ndt, ..."/>
-  <arg name="checkpoint" default="" doc="CMR checkpoint; empty: the config's or the shipped one"/>
+  <arg name="checkpoint" default="" doc="CMR checkpoint; empty: the route's active (fine-tuned) one, else the config's or the shipped one"/>
   <arg name="config" default="" doc="ltr2.yaml (or its directory); empty: the repository's config/"/>
   <arg name="overrides" default="{}" doc="repeat.* config overrides as a YAML mapping"/>
   <arg name="registration" default="inprocess" doc="inprocess, or service (the cmr_server_node)"/>
@@ -36,6 +40,7 @@
   <arg name="tf_timeout_s" default="30.0" doc="wall seconds to wait for the extrinsics on /tf_static"/>
   <arg name="lockstep_ack" default="true" doc="publish /ltr2/frame_ack after each frame (sim lockstep)"/>
   <arg name="frame_log" default="" doc="per-frame JSON-lines log file; empty: none"/>
+  <arg name="record" default="true" doc="record the run into the route (what finetune.launch learns from)"/>
   <arg name="rviz" default="false" doc="start rviz with config/rviz/ltr2.rviz"/>
   <arg name="rviz_config" default="$(dirname)/../config/rviz/ltr2.rviz"/>
   <arg name="ns" default="ltr2"/>
@@ -78,6 +83,7 @@
       <param name="tf_timeout_s" value="$(arg tf_timeout_s)"/>
       <param name="lockstep_ack" value="$(arg lockstep_ack)"/>
       <param name="frame_log" value="$(arg frame_log)"/>
+      <param name="record" value="$(arg record)"/>
     </node>
   </group>
 

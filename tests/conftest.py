@@ -50,3 +50,26 @@ def campus_sim_frames():
             elif isinstance(e, RadarScan) and lidar is not None:
                 radar = RadarFrame(e.stamp, e.xyz.astype(float), e.doppler.astype(float), e.power_db.astype(float))
     return lidar, radar, np.linalg.inv(sim.extrinsics.T_base_lidar) @ sim.extrinsics.T_base_radar
+
+
+@pytest.fixture
+def tiny_route():
+    """Writes a complete two-node route (scans, an edge, odometry) at the path it is given."""
+    import numpy as np
+
+    from ltr2_gtsam.route_db import CompactScan, RouteWriter
+
+    def write(path: Path) -> Path:
+        T1 = np.eye(4)
+        T1[0, 3] = 1.0
+        scan = CompactScan.from_pixels((4, 8), np.array([0, 1]), np.array([2, 3]),
+                                       np.array([[1.0, 2.0, 0.5], [3.0, -1.0, 0.2]]), np.array([10.0, 20.0]))
+        with RouteWriter.create(path, {}) as w:
+            w.add_node(0, frame_index=0, stamp=1.0, T_route_node=np.eye(4), scan=scan, kind="start")
+            w.add_node(1, frame_index=5, stamp=2.0, T_route_node=T1, scan=scan, kind="end")
+            w.add_edge(0, 1, T1, np.eye(6) * 1e-4)
+            w.set_odometry(np.array([1.0, 2.0]), np.stack([np.eye(4), T1]))
+            w.finalize()
+        return path
+
+    return write

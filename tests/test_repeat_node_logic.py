@@ -13,6 +13,7 @@ import io
 import math
 import threading
 import time
+from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
@@ -187,7 +188,8 @@ class FakeMethod:
             raise RuntimeError("boom")
         T = np.asarray(prior, float) @ rot_z(0.0, (0.1, 0.0, 0.0))
         return RegistrationResult(T_l_r=T, score=0.7, success=not self.fail, fitness=0.9,
-                                  message="fake: rejected" if self.fail else "fake: ok")
+                                  message="fake: rejected" if self.fail else "fake: ok",
+                                  T_start=np.asarray(prior, float).copy())
 
 
 class FakeScan:
@@ -287,20 +289,13 @@ def test_server_prefetches_the_next_nodes_in_the_background() -> None:
 # ----------------------------------------------------------------------------- route in threads
 
 
-def test_a_route_opened_in_one_thread_is_read_in_another(tmp_path) -> None:
+def test_a_route_opened_in_one_thread_is_read_in_another(tmp_path, tiny_route) -> None:
     """A ROS node opens the route in its main thread and reads scans in callbacks (sqlite3's
     check_same_thread used to make that a misleading 'route file is damaged')."""
-    from ltr2_gtsam.route_db import CompactScan, Route, RouteWriter
+    from ltr2_gtsam.route_db import Route
 
     path = tmp_path / "r.db"
-    scan = CompactScan.from_pixels((4, 8), np.array([0, 1]), np.array([2, 3]),
-                                   np.array([[1.0, 2.0, 0.5], [3.0, -1.0, 0.2]]), np.array([10.0, 20.0]))
-    with RouteWriter.create(path, {}) as w:
-        w.add_node(0, frame_index=0, stamp=1.0, T_route_node=np.eye(4), scan=scan, kind="start")
-        w.add_node(1, frame_index=5, stamp=2.0, T_route_node=rot_z(0.0, (1.0, 0.0, 0.0)), scan=scan, kind="end")
-        w.add_edge(0, 1, rot_z(0.0, (1.0, 0.0, 0.0)), np.eye(6) * 1e-4)
-        w.set_odometry(np.array([1.0, 2.0]), np.stack([np.eye(4), rot_z(0.0, (1.0, 0.0, 0.0))]))
-        w.finalize()
+    tiny_route(path)
     route = Route.open(path, require_complete=True)
     out: dict = {}
 
@@ -345,7 +340,7 @@ def test_register_srv_classes_and_radar_cloud_round_trip() -> None:
 
     assert srv.Register._request_class is srv.RegisterRequest
     assert srv.RegisterRequest.__slots__ == ["radar", "node", "T_l_r_prior", "prior_sigma_m"]
-    assert srv.RegisterResponse.__slots__ == ["success", "T_l_r", "score", "fitness", "time_ms", "message"]
+    assert srv.RegisterResponse.__slots__ == ["success", "T_l_r", "score", "fitness", "time_ms", "message", "T_start"]
     rng = np.random.default_rng(0)
     frame = RadarFrame(stamp=1700000012.345678, points=rng.normal(0, 10, (40, 3)), doppler=rng.normal(0, 1, 40),
                        power_db=rng.uniform(5, 30, 40))
@@ -403,9 +398,11 @@ def test_service_client_end_to_end_through_the_server_logic() -> None:
     np.testing.assert_allclose(res.T_l_r, prior @ rot_z(0.0, (0.1, 0.0, 0.0)), atol=1e-12)
     assert res.score == pytest.approx(0.7) and res.time_ms > 0.0
     assert res.correction_m == pytest.approx(0.1)
+    np.testing.assert_allclose(res.T_start, prior, atol=1e-12)  # the method's start travels back (recorded)
     bad = client.register(client.prepare_target(NodeRef(9)), _frame(), prior)
     assert not bad.success and "out of range" in bad.message
     np.testing.assert_allclose(bad.T_l_r, prior)
+    assert bad.T_start is None  # the method never ran
     assert len(made) == 1  # one persistent proxy for all the calls
     # the tracking prior's sigma reaches the server's method; None travels as 0, the default
     assert client.register(client.prepare_target(NodeRef(2)), _frame(), prior, prior_sigma_m=0.05).success
@@ -504,3 +501,160 @@ def test_pose_tf_path_and_graph_messages() -> None:
     assert [m.id for m in g.markers] == [0, 1] and all(len(m.points) == 4 for m in g.markers)
     assert g.markers[0].type == g.markers[0].SPHERE_LIST and g.markers[1].type == g.markers[1].LINE_STRIP
     assert all(m.header.frame_id == "route" for m in g.markers)
+
+
+# ----------------------------------------------------------------------------- recording the run
+
+
+def _frame_result(k: int, registered: bool = True):
+    from ltr2_ros.repeat import FrameResult
+
+    T = rot_z(0.01 * k, (0.1 * k, 0.0, 0.0))
+    return FrameResult(stamp=10.0 + 0.07 * k, frame_index=k, status=SimpleNamespace(state="ok", reason="ok"),
+                       command=None, T_route_base=T, T_route_radar=T, target_node=1, registration_ok=registered,
+                       registration_score=0.6, T_node_radar_prior=T, T_node_radar_registered=T if registered else None,
+                       registration_node=1 if registered else -1, T_node_radar_start=T if registered else None)
+
+
+class _Logs:
+    def __init__(self) -> None:
+        self.errors: list[str] = []
+        self.infos: list[str] = []
+
+    def recording(self, path, **kw):
+        from ltr2_ros.repeat_node import RunRecording
+
+        return RunRecording(path, log_error=self.errors.append, log_info=self.infos.append, **kw)
+
+
+def test_the_node_records_its_run_into_the_route(tmp_path, tiny_route) -> None:
+    from ltr2_gtsam.route_db import Route
+
+    path = tmp_path / "r.db"
+    tiny_route(path)
+    logs = _Logs()
+    rec = logs.recording(path, commit_every=3)
+    rec.prepare()
+    assert rec.start({"kind": "node", "checkpoint": {"source": "shipped"}}) and rec.active and rec.run_id == 1
+    for k in range(7):
+        rec.frame(_frame(), _frame_result(k, registered=k != 3))
+    rec.finish({"end": "route end"})
+    rec.frame(_frame(), _frame_result(8))  # after the end: nothing more is recorded
+    assert not rec.active and rec.finished and not logs.errors
+    with Route.open(path) as route:
+        (run,) = route.runs()
+        frames = route.run_frames(run["id"])
+        radar = route.run_radar(run["id"], [0])
+    assert run["complete"] and run["frames"] == 7 and run["meta"]["checkpoint"] == {"source": "shipped"}
+    assert run["summary"] == {"end": "route end", "frames_recorded": 7}
+    assert frames.success.tolist() == [True, True, True, False, True, True, True]
+    assert frames.reg_node[3] == -1 and np.isnan(frames.poses["start"][3]).all()
+    np.testing.assert_allclose(frames.poses["T_l_r"][5], _frame_result(5).T_node_radar_registered)
+    assert radar[0].shape == (30, 5)
+
+
+def test_a_recording_failure_is_logged_once_and_turns_recording_off(tmp_path, tiny_route) -> None:
+    """Disk full mid-run: the frame callback never raises, the robot goes on, recording stops."""
+    from ltr2_gtsam.route_db import Route, RouteError
+
+    path = tmp_path / "r.db"
+    tiny_route(path)
+    logs = _Logs()
+    rec = logs.recording(path, commit_every=2)
+    assert rec.start({"kind": "node"})
+    rec.frame(_frame(), _frame_result(0))
+    rec.frame(_frame(), _frame_result(1))  # committed
+
+    def full(**kw):
+        raise RouteError(f"{path}: run 1: writing frames failed (database or disk is full)")
+
+    rec.recorder.add_frame = full
+    for k in range(2, 6):
+        rec.frame(_frame(), _frame_result(k))  # must not raise
+    rec.finish({"end": "shutdown"})  # nothing to finish: already off
+    assert not rec.active and not rec.finished
+    assert len(logs.errors) == 1 and "disk is full" in logs.errors[0] and "recording is off" in logs.errors[0]
+    with Route.open(path) as route:
+        (run,) = route.runs()
+    assert run["frames"] == 2 and not run["complete"]  # the committed frames stay, the run incomplete
+
+
+def test_a_route_that_cannot_be_recorded_into_still_repeats(tmp_path, monkeypatch, tiny_route) -> None:
+    import ltr2_gtsam.route_db as route_db
+    from ltr2_gtsam.route_db import RouteError
+
+    logs = _Logs()
+    rec = logs.recording(tmp_path / "missing.db")
+    with pytest.raises(RouteError, match="not found"):
+        rec.prepare()  # not there yet: the node waits for it (~wait_for_route_s)
+    path = tmp_path / "r.db"
+    tiny_route(path)
+
+    def read_only(p):
+        raise RouteError(f"{p}: cannot add the run tables (attempt to write a readonly database)")
+
+    monkeypatch.setattr(route_db, "prepare_run_tables", read_only)
+    rec = logs.recording(path)
+    rec.prepare()  # does not raise: the node opens the route for reading all the same
+    assert not rec.start({"kind": "node"}) and not rec.active
+    assert len(logs.errors) == 1 and "readonly" in logs.errors[0]
+
+    def no_run(*a, **kw):
+        raise RouteError(f"{path}: cannot add a run (disk I/O error)")
+
+    monkeypatch.setattr(route_db.RunRecorder, "start", no_run)
+    rec = logs.recording(path)
+    assert not rec.start({}) and "disk I/O error" in logs.errors[-1]
+    rec.frame(_frame(), _frame_result(0))
+    rec.finish({})
+    off = logs.recording(path, enabled=False)
+    off.prepare()
+    assert not off.start({}) and "~record: false" in logs.infos[-1]
+    assert len(logs.errors) == 2
+
+
+# ----------------------------------------------------------------------------- the checkpoint
+
+
+def test_the_route_checkpoint_rule_and_the_server_report(tmp_path) -> None:
+    from ltr2_cmr.finetune import FinetuneError
+    from ltr2_cmr.finetune.checkpoints import shipped_checkpoint
+    from ltr2_ros.repeat_node import choose_checkpoint, describe_checkpoint, server_status_topic
+
+    no_history = SimpleNamespace(path=tmp_path / "r.db", active_checkpoint=lambda: None)
+    assert choose_checkpoint(no_history, "icp", "x.pt", "y.pt") is None  # no network
+    assert choose_checkpoint(no_history, "cmr", "x.pt", "y.pt").source == "explicit"
+    assert choose_checkpoint(no_history, "cmr-gicp", "", "y.pt").source == "config"
+    shipped = choose_checkpoint(no_history, "cmr", "", None)
+    assert shipped.source == "shipped" and shipped.path == str(shipped_checkpoint())
+    ck = tmp_path / "r.db.checkpoints" / "ft.pt"
+    ck.parent.mkdir()
+    ck.write_bytes(b"weights")
+    entry = {"id": 2, "path": "r.db.checkpoints/ft.pt", "sha256": "", "active": True}
+    routed = SimpleNamespace(path=tmp_path / "r.db", active_checkpoint=lambda: entry)
+    choice = choose_checkpoint(routed, "cmr", "", "y.pt")
+    assert (choice.source, choice.history_id, Path(choice.path)) == ("route", 2, ck)
+    assert "the route's active checkpoint, history id 2" in describe_checkpoint(choice.as_dict())
+    ck.unlink()
+    with pytest.raises(FinetuneError, match="missing"):
+        choose_checkpoint(routed, "cmr", "", None)
+    assert server_status_topic("/ltr2/cmr_server/register") == "/ltr2/cmr_server/status"
+    server = RegistrationServer(fake_route(), FakeMethod(), checkpoint=choice.as_dict())
+    d = server.status("/r.db", "cpu")
+    assert d["state"] == "ready" and d["checkpoint"]["source"] == "route" and d["nodes"] == 5
+    failed = RegistrationServer(None, None, error="checkpoint: r.db: active checkpoint 2 is missing").status()
+    assert failed["state"] == "failed" and "missing" in failed["error"] and failed["checkpoint"] is None
+
+
+def test_a_missing_active_checkpoint_is_a_failed_server_load(tmp_path, tiny_route) -> None:
+    from ltr2_gtsam.route_db import RouteWriter
+    from ltr2_ros.cmr_server_node import load_server
+
+    path = tmp_path / "r.db"
+    tiny_route(path)
+    with RouteWriter.append(path) as w:
+        cid = w.add_checkpoint("r.db.checkpoints/gone.pt", "", "", "{}")
+        w.set_active_checkpoint(cid)
+    server = load_server(str(path), "cmr")
+    assert server.targets is None and server.error.startswith("checkpoint: ") and "missing" in server.error
+    assert "rollback" in server.error

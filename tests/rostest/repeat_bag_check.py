@@ -64,6 +64,7 @@ class RepeatBagTest(unittest.TestCase):
         status_topic = str(rospy.get_param("~status_topic", "/ltr2/repeat/status"))
         pose_topic = str(rospy.get_param("~pose_topic", "/ltr2/repeat/pose"))
         keep = bool(rospy.get_param("~keep", False))
+        method = str(rospy.get_param("~method", "cmr"))
 
         lock = threading.Lock()
         poses: list[tuple[float, np.ndarray, np.ndarray]] = []
@@ -145,6 +146,20 @@ class RepeatBagTest(unittest.TestCase):
             self.assertTrue(cov, "no pose carried a covariance")
             for C in cov:
                 self.assertTrue(np.allclose(C, C.T, atol=1e-9) and np.all(np.diag(C) >= 0.0), f"bad covariance {C}")
+            # the run is being recorded into the route (committed frames are readable while the
+            # node runs; it finishes at the route's end or at shutdown), with the checkpoint the
+            # registration used: the server's own report with registration:=service
+            rec = util.recorded_run(built["route"])
+            rospy.loginfo("repeat bag: recorded run %s", {k: v for k, v in rec.items() if k != "meta"})
+            self.assertEqual(rec["runs"], 1, "the repeat node did not record its run into the route")
+            self.assertGreater(rec["frames"], 0.5 * len(got))
+            self.assertEqual(rec["meta"]["settings"]["registration"], status.get("registration"))
+            if method in ("cmr", "cmr-gicp"):
+                ck = rec["meta"]["checkpoint"]
+                self.assertEqual(ck.get("source"), "shipped", f"checkpoint of the run: {ck}")
+                self.assertEqual(status.get("checkpoint", {}).get("path"), ck.get("path"))
+                self.assertTrue(rec["meta"]["config_hash"], "no network config hash in the run's metadata")
+            self.assertGreater(rec["start_fraction"], 0.9, "successful registrations without their start pose")
         finally:
             if not keep:
                 shutil.rmtree(workdir, ignore_errors=True)

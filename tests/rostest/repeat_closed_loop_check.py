@@ -164,6 +164,18 @@ class ClosedLoopTest(unittest.TestCase):
             self.assertLess(end_dist, max_end, f"stopped {end_dist:.3f} m from the route's end")
             self.assertLess(dev, max_dev, f"left the teach path by {dev:.3f} m")
             self.assertNotIn("fault", states)
+            # the run was recorded into the route, and finished at the route's end
+            rec = util.recorded_run(built["route"])
+            rospy.loginfo("closed loop: recorded run %s", {k: v for k, v in rec.items() if k != "meta"})
+            self.assertEqual(rec["runs"], 1, "the repeat node did not record its run into the route")
+            self.assertTrue(rec["complete"] and rec["summary"]["end"] == "route end", f"run not finished: {rec}")
+            self.assertEqual(rec["frames"], rec["summary"]["frames_recorded"])
+            self.assertGreater(rec["frames"], 100)
+            self.assertEqual(rec["meta"]["kind"], "node")
+            self.assertTrue(rec["meta"]["checkpoint"].get("path") and rec["meta"]["config_hash"],
+                            f"no checkpoint in the run's metadata: {rec['meta'].get('checkpoint')}")
+            self.assertEqual(rec["meta"]["checkpoint"]["source"], last_status.get("checkpoint", {}).get("source"))
+            self.assertGreater(rec["start_fraction"], 0.9, "successful registrations without their start pose")
         finally:
             if not keep:
                 shutil.rmtree(workdir, ignore_errors=True)

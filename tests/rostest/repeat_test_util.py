@@ -82,3 +82,23 @@ def planar_errors(T_est: np.ndarray, T_true: np.ndarray) -> tuple[float, float, 
     """(position error, along-track, cross-track) of the estimate in the true base frame."""
     d = np.linalg.inv(T_true) @ T_est
     return float(np.hypot(d[0, 3], d[1, 3])), float(d[0, 3]), float(d[1, 3])
+
+
+def recorded_run(route_path: Path) -> dict:
+    """The repeat node's recording of its run into the route (``~record``): the newest run's
+    id, completeness, frame count, metadata and summary, and the fraction of its successful
+    registrations that carry the method's start pose (what fine-tuning replays; it travels
+    back through the registration service too). ``runs`` 0 when nothing was recorded."""
+    from ltr2_gtsam.route_db import Route
+
+    with Route.open(route_path) as route:
+        runs = route.runs()
+        if not runs:
+            return {"runs": 0}
+        run = runs[-1]
+        frames = route.run_frames(run["id"])
+    start_ok = np.all(np.isfinite(frames.poses["start"]), axis=(1, 2))
+    ok = frames.success
+    return {"runs": len(runs), "id": run["id"], "complete": run["complete"], "frames": len(frames),
+            "meta": run["meta"], "summary": run["summary"],
+            "start_fraction": float(start_ok[ok].mean()) if ok.any() else 0.0}

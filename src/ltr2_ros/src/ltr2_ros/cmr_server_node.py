@@ -14,7 +14,8 @@ Private parameters (``launch/cmr_server.launch``):
 ``~route``             (required)   route database (``ltr2 teach`` output)
 ``~wait_for_route_s``  ``0``        wait this long for the route to appear complete; 0: at once
 ``~method``            ``cmr``      registration method (``ltr2_cmr.registration.ALL_METHODS``)
-``~checkpoint``        ``""``       CMR checkpoint; ``""``: the repeat config's, else shipped
+``~checkpoint``        ``""``       CMR checkpoint; ``""``: the route's active one (``cmr``,
+                                    ``cmr-gicp``), else the repeat config's, else shipped
 ``~config``            ``""``       ``ltr2.yaml`` (or its directory); ``""``: the repository's
 ``~cache_nodes``       ``0``        prepared node targets kept; ``0``: ``repeat.target_cache_nodes``
 ``~prefetch_nodes``    ``-1``       after a request for node n, prepare n+1.. in the background;
@@ -23,6 +24,16 @@ Private parameters (``launch/cmr_server.launch``):
 ``~torch_threads``     ``1``        torch CPU threads (1: no oversubscription on a shared CPU)
 =====================  ===========  ==========================================================
 
+Checkpoint: the repeat node's rule (:func:`ltr2_ros.repeat_node.choose_checkpoint`): an
+explicit ``~checkpoint``, the route's active (fine-tuned) one, the config's, the shipped one.
+The server logs which and why and publishes it on ``~status`` (String, latched JSON:
+``state`` ``ready`` or ``failed``, ``error``, ``method``, ``route``, ``nodes``, ``device``,
+``checkpoint`` {path, source, history_id, sha256}, ``config_hash``); the repeat node records
+it with the run. A route whose active checkpoint is missing or changed on disk is a failed
+load (below). Before opening the route the server gives it the run tables the repeat node
+records into (:func:`ltr2_gtsam.route_db.prepare_run_tables`; a v1 route's schema must not
+change under an open reader); a read-only route is left as it is.
+
 Errors never escape a request: a node out of range, an empty or malformed cloud, a bad
 prior or a server that could not load its route or method give ``success=False`` and a
 one-line ``message``; ``T_l_r`` is then the prior (identity when the prior is unusable).
@@ -30,6 +41,7 @@ one-line ``message``; ``T_l_r`` is then the prior (identity when the prior is un
 
 from __future__ import annotations
 
+import json
 import threading
 import time
 from typing import Any
@@ -49,12 +61,14 @@ class RegistrationServer:
     """
 
     def __init__(self, route: Any, method: Any, cache_nodes: int = 12, prefetch_nodes: int = 0,
-                 error: str = "") -> None:
+                 error: str = "", checkpoint: dict[str, Any] | None = None) -> None:
         from ltr2_ros.repeat import RouteTargets
 
         self.route = route
         self.method = method
         self.error = error
+        #: the network's checkpoint choice (path, source, history_id, sha256); None: no network
+        self.checkpoint = checkpoint
         self.targets = RouteTargets(route, method, cache_nodes) if route is not None and method is not None else None
         self.prefetch_nodes = max(int(prefetch_nodes), 0)
         self._lock = threading.Lock()  # the cache and the method: one request (or prefetch) at a time
@@ -68,6 +82,13 @@ class RegistrationServer:
     @property
     def nodes(self) -> int:
         return len(self.targets) if self.targets is not None else 0
+
+    def status(self, route_path: str = "", device: str = "") -> dict[str, Any]:
+        """The latched ``~status`` JSON (module doc)."""
+        return {"state": "failed" if self.error else "ready", "error": self.error,
+                "method": getattr(self.method, "name", ""), "route": route_path, "nodes": self.nodes,
+                "device": device, "checkpoint": self.checkpoint,
+                "config_hash": str(getattr(self.method, "config_hash", "") or "")}
 
     # -- requests ----------------------------------------------------------------------
 
@@ -132,6 +153,8 @@ class RegistrationServer:
         resp.score = float(res.score) if np.isfinite(res.score) else 0.0
         resp.fitness = float(res.fitness) if np.isfinite(res.fitness) else 0.0
         resp.message = str(res.message)
+        start = getattr(res, "T_start", None)  # recorded with the run (fine-tuning replays from it)
+        resp.T_start = [] if start is None else [float(v) for v in np.asarray(start, dtype=np.float64).reshape(16)]
         self._schedule_prefetch(node)
 
     # -- background prefetch of the next nodes ---------------------------------------------
@@ -198,22 +221,36 @@ def _prior_sigma(value: Any) -> float | None | str:
 def load_server(route_path: str, method_name: str = "cmr", checkpoint: str = "", config: str = "",
                 cache_nodes: int = 0, prefetch_nodes: int = -1, device: str = "cpu") -> RegistrationServer:
     """Open the route and build the method; a failure gives a server that reports it."""
+    from ltr2_cmr.finetune import FinetuneError
     from ltr2_cmr.registration import build_registration, load_registration_config
-    from ltr2_gtsam.route_db import Route
+    from ltr2_gtsam.route_db import Route, prepare_run_tables
     from ltr2_ros.repeat import load_repeat_config
+    from ltr2_ros.repeat_node import choose_checkpoint
 
+    route = None
     try:
         rcfg = load_repeat_config(config or None)
         if not route_path:
             raise ValueError("~route is not set (path of the route database)")
+        try:
+            prepare_run_tables(route_path)
+        except Exception:  # noqa: BLE001 - read-only, or not there yet: Route.open says what matters
+            pass
         route = Route.open(route_path, require_complete=True)
-        method = build_registration(method_name or rcfg.method, load_registration_config(config or None),
-                                    checkpoint=checkpoint or rcfg.checkpoint, device=device)
+        name = method_name or rcfg.method
+        choice = choose_checkpoint(route, name, checkpoint, rcfg.checkpoint)
+        method = build_registration(name, load_registration_config(config or None),
+                                    checkpoint=choice.path if choice is not None else (checkpoint or rcfg.checkpoint),
+                                    device=device)
     except Exception as exc:  # noqa: BLE001 - reported to every client, and logged once
-        return RegistrationServer(None, None, error=" ".join(f"{type(exc).__name__}: {exc}".split()))
+        if route is not None:
+            route.close()
+        why = f"checkpoint: {exc}" if isinstance(exc, FinetuneError) else f"{type(exc).__name__}: {exc}"
+        return RegistrationServer(None, None, error=" ".join(why.split()))
     cache = cache_nodes if cache_nodes > 0 else rcfg.target_cache_nodes
     prefetch = prefetch_nodes if prefetch_nodes >= 0 else rcfg.prefetch_nodes
-    return RegistrationServer(route, method, cache, prefetch)
+    return RegistrationServer(route, method, cache, prefetch,
+                              checkpoint=choice.as_dict() if choice is not None else None)
 
 
 def main() -> None:
@@ -221,7 +258,12 @@ def main() -> None:
     import rospy
 
     rospy.init_node("cmr_server")
+    from std_msgs.msg import String
+
+    from ltr2_ros.repeat_node import describe_checkpoint
     from ltr2_ros.srv import Register, RegisterResponse
+
+    status_pub = rospy.Publisher("~status", String, queue_size=1, latch=True)
 
     threads = int(rospy.get_param("~torch_threads", 1))
     if threads > 0:
@@ -230,12 +272,13 @@ def main() -> None:
         torch.set_num_threads(threads)
     route = str(rospy.get_param("~route", ""))
     method = str(rospy.get_param("~method", "cmr"))
+    device = str(rospy.get_param("~device", "cpu"))
     wait_s = float(rospy.get_param("~wait_for_route_s", 0.0))
     t0 = time.monotonic()
     while True:
         server = load_server(route, method, str(rospy.get_param("~checkpoint", "") or ""),
                              str(rospy.get_param("~config", "") or ""), int(rospy.get_param("~cache_nodes", 0)),
-                             int(rospy.get_param("~prefetch_nodes", -1)), str(rospy.get_param("~device", "cpu")))
+                             int(rospy.get_param("~prefetch_nodes", -1)), device)
         # a route still being built (or copied) appears later: only a missing/incomplete one is waited for
         waiting = "RouteError" in server.error and ("not found" in server.error or "incomplete" in server.error)
         if not waiting or time.monotonic() - t0 >= wait_s or rospy.is_shutdown():
@@ -244,9 +287,10 @@ def main() -> None:
     if server.error:
         rospy.logerr("ltr2 cmr_server: %s (answering every request with this error)", server.error)
     else:
-        rospy.loginfo("ltr2 cmr_server: %s on %s (%d nodes), cache %d, prefetch %d; ready in %.1f s",
-                      server.method.name, route, server.nodes, server.targets.cache_nodes, server.prefetch_nodes,
-                      time.monotonic() - t0)
+        rospy.loginfo("ltr2 cmr_server: %s on %s (%d nodes), %s, cache %d, prefetch %d; ready in %.1f s",
+                      server.method.name, route, server.nodes, describe_checkpoint(server.checkpoint),
+                      server.targets.cache_nodes, server.prefetch_nodes, time.monotonic() - t0)
+    status_pub.publish(String(data=json.dumps(server.status(route, device))))
 
     def handle(req: Any) -> Any:
         return server.serve(req, RegisterResponse())

@@ -265,6 +265,12 @@ class ServiceRegistration:
             return
         res.T_l_r = T
         res.success = bool(resp.success)
+        start = list(getattr(resp, "T_start", None) or [])  # an older server sends none
+        if len(start) == 16:
+            try:
+                res.T_start = matrix_from_row_major(start)
+            except ValueError:
+                pass
         try:
             from ltr2_cmr.registration.base import pose_delta
 

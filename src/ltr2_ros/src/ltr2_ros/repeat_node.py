@@ -7,6 +7,21 @@ instead of lagging) and its command published. The registration runs in process,
 ``cmr_server_node`` through the ``ltr2_ros/Register`` service
 (:class:`ltr2_ros.registration_client.ServiceRegistration`).
 
+Checkpoint. The methods that run the default network (``cmr``, ``cmr-gicp``) use, in order,
+``~checkpoint``, the route's active (fine-tuned) checkpoint, the config's, the shipped one
+(:func:`ltr2_cmr.finetune.checkpoints.resolve_checkpoint`); the node logs which and why, and
+``~status`` and the recorded run carry it. With ``~registration: service`` the server
+chooses (the same rule) and reports it on its latched ``~status``, which this node waits for
+up to ``~server_wait_s``. A route whose active checkpoint is missing or changed
+on disk is a failed start.
+
+Recording. With ``~record`` (default) every processed radar frame is streamed into the route
+(:class:`ltr2_gtsam.route_db.RunRecorder`, filled by :func:`ltr2_ros.run_recording.record_frame`
+from the pipeline's FrameResult, as ``ltr2 repeat`` does), which is what ``finetune.launch``
+learns from afterwards. The run is finished (marked complete) at the route's end or when the
+node shuts down. A recording failure (route read-only, disk full) is logged once and turns
+recording off; the repeat goes on (:class:`RunRecording`).
+
 Private parameters (``launch/repeat.launch``):
 
 =======================  ======================  ==================================================
@@ -39,16 +54,20 @@ Private parameters (``launch/repeat.launch``):
 ``~frame_log``           ``""``                  JSON-lines per-frame log file; ``""``: none
 ``~idle_rate_hz``        ``2``                   zero ``/cmd_vel`` rate after a failed start
 ``~torch_threads``       ``1``                   torch CPU threads (1: no oversubscription)
+``~record``              ``true``                record the run into the route (fine-tuning)
+``~server_wait_s``       ``30``                  wall seconds to wait for the server's report
+                                                 of its checkpoint (``service`` only)
 =======================  ======================  ==================================================
 
 Topics. In: the radar, ``/odom``, ``/tf_static``. Out: ``/cmd_vel`` (Twist; zero whenever the
 health forbids driving, on a stale radar, at the route's end, after a fault and after a
 failed start), ``~pose`` (Odometry in ``route``, child ``base_link``), ``~target_node`` (Int32),
 ``~status`` (String, JSON: ``state`` one of ``starting``, ``waiting_for_route``,
-``waiting_for_extrinsics``, ``ready`` (no frame yet), ``ok``, ``degraded``, ``lost``,
-``stopped``, ``done`` (route end), ``fault`` (an exception while processing; latched: the
-robot stays stopped until the node restarts), ``failed`` (could not start); plus reason,
-target node, registration ok/score, latency), ``~teach_path`` (Path, latched),
+``waiting_for_server``, ``waiting_for_extrinsics``, ``ready`` (no frame yet), ``ok``,
+``degraded``, ``lost``, ``stopped``, ``done`` (route end), ``fault`` (an exception while
+processing; latched: the robot stays stopped until the node restarts), ``failed`` (could not
+start); plus reason, target node, registration ok/score, latency, the checkpoint and the id
+of the run recorded into the route), ``~teach_path`` (Path, latched),
 ``~graph`` (MarkerArray, latched: node spheres and the edge line strip) and
 ``/ltr2/frame_ack`` (Header with the radar frame's stamp, after its ``/cmd_vel``).
 
@@ -70,7 +89,7 @@ import json
 import math
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -134,6 +153,8 @@ class RepeatNodeParams:
     frame_log: str = ""
     idle_rate_hz: float = 2.0
     torch_threads: int = 1
+    record: bool = True
+    server_wait_s: float = 30.0
 
     def __post_init__(self) -> None:
         checks = (("registration", REGISTRATIONS), ("radar_form", RADAR_FORMS), ("tf_mode", TF_MODES),
@@ -204,12 +225,18 @@ def _finite(x: Any, nd: int = 4) -> float | None:
 
 def status_dict(state: str, reason: str, *, result: Any = None, target_node: int | None = None,
                 nodes: int | None = None, latency_ms: float | None = None, frames: int = 0,
-                method: str = "", registration: str = "", may_drive: bool = False) -> dict[str, Any]:
-    """The ``~status`` JSON: the node's state, and the last frame's result when there is one."""
+                method: str = "", registration: str = "", may_drive: bool = False,
+                checkpoint: dict[str, Any] | None = None, run_id: int | None = None) -> dict[str, Any]:
+    """The ``~status`` JSON: the node's state, and the last frame's result when there is one.
+    ``checkpoint``: the network's path, source and history id (None: no network);
+    ``run_id``: the run being recorded into the route (None: not recording)."""
     d: dict[str, Any] = {"state": state, "reason": reason, "may_drive": bool(may_drive),
                          "target_node": target_node, "nodes": nodes, "frames": frames,
                          "method": method, "registration": registration,
-                         "latency_ms": _finite(latency_ms, 2)}
+                         "latency_ms": _finite(latency_ms, 2),
+                         "checkpoint": None if checkpoint is None else
+                         {k: checkpoint.get(k) for k in ("path", "source", "history_id")},
+                         "run_id": run_id}
     if result is not None:
         T = result.T_route_base
         d.update({
@@ -269,6 +296,159 @@ class OdomBuffer:
         st = np.array([s for s, _ in sel])
         Ts = np.stack([T for _, T in sel])
         return interpolate_pose(st, Ts, float(t), clamp_s=self.max_extrapolation_s)
+
+
+def route_pending(exc: BaseException) -> bool:
+    """True when a route error means the route is not there yet (or still being written):
+    the only case worth waiting for."""
+    text = str(exc)
+    return "not found" in text or "incomplete" in text
+
+
+def choose_checkpoint(route: Any, method: str, explicit: str = "", configured: str | None = None) -> Any:
+    """The :class:`~ltr2_cmr.finetune.checkpoints.CheckpointChoice` of a method that runs the
+    default network (``ROUTE_CHECKPOINT_METHODS``): ``explicit`` > the route's active one >
+    ``configured`` > shipped. None for the other methods (they keep their own checkpoint).
+    Raises :class:`ltr2_cmr.finetune.FinetuneError` when the route's active file is missing
+    or changed."""
+    from ltr2_ros.closed_loop import ROUTE_CHECKPOINT_METHODS
+
+    if method not in ROUTE_CHECKPOINT_METHODS:
+        return None
+    from ltr2_cmr.finetune.checkpoints import resolve_checkpoint
+
+    return resolve_checkpoint(route, explicit or None, configured or None)
+
+
+def describe_checkpoint(info: dict[str, Any] | None) -> str:
+    """One line for the log: which checkpoint and why."""
+    if not info:
+        return "no network checkpoint"
+    why = {"explicit": "~checkpoint", "route": "the route's active checkpoint", "config": "the config's",
+           "shipped": "the shipped default"}.get(str(info.get("source")), str(info.get("source")))
+    hist = f", history id {info['history_id']}" if info.get("history_id") is not None else ""
+    return f"checkpoint {info.get('path')} ({why}{hist})"
+
+
+def server_status_topic(service_name: str) -> str:
+    """The registration server's ``~status`` topic from its ``~register`` service name."""
+    ns = service_name.rstrip("/").rsplit("/", 1)[0]
+    return f"{ns}/status"
+
+
+class RunRecording:
+    """The node's recording of its run into the route (module doc, "Recording").
+
+    Wraps one :class:`ltr2_gtsam.route_db.RunRecorder`. Nothing here raises past the route's
+    own "not there yet" (:meth:`prepare`): the first failure is logged once through
+    ``log_error``, the recorder is closed (its committed frames stay in the route, the run
+    incomplete) and recording stays off, so a full disk or a read-only route never stops the
+    robot. Not thread-safe: the node calls it under its frame lock.
+    """
+
+    def __init__(self, route_path: str | Path, enabled: bool = True, commit_every: int = 14,
+                 log_error: Any = print, log_info: Any = print) -> None:
+        self.route_path = str(route_path)
+        self.enabled = bool(enabled)
+        self.commit_every = int(commit_every)
+        self.log_error = log_error
+        self.log_info = log_info
+        self.recorder: Any = None
+        self.run_id: int | None = None
+        self.error = ""
+        self.frames = 0
+        self.finished = False
+
+    @property
+    def active(self) -> bool:
+        return self.recorder is not None
+
+    def prepare(self) -> None:
+        """Give the route its run tables before the node opens it for reading. Re-raises a
+        :func:`route_pending` RouteError (the caller waits for the route); any other problem
+        turns recording off (reported by :meth:`start`: a damaged route fails the node's own
+        open anyway)."""
+        if not self.enabled or self.error:
+            return
+        from ltr2_gtsam.route_db import RouteError, prepare_run_tables
+
+        try:
+            prepare_run_tables(self.route_path)
+        except RouteError as exc:
+            if route_pending(exc):
+                raise
+            self.error = _one_line(exc)
+        except Exception as exc:  # noqa: BLE001 - recording must not stop the repeat
+            self.error = _one_line(f"{type(exc).__name__}: {exc}")
+
+    def start(self, metadata: dict[str, Any]) -> bool:
+        """Add the run to the route; False (logged) when recording is off or cannot start."""
+        if not self.enabled:
+            self.log_info("ltr2 repeat: not recording the run (~record: false)")
+            return False
+        if self.error:
+            self._report()
+            return False
+        from ltr2_gtsam.route_db import RunRecorder
+
+        try:
+            self.recorder = RunRecorder.start(self.route_path, metadata, commit_every=self.commit_every)
+        except Exception as exc:  # noqa: BLE001 - recording must not stop the repeat
+            self._fail(exc)
+            return False
+        self.run_id = int(self.recorder.run_id)
+        self.log_info(f"ltr2 repeat: recording this run into {self.route_path} as run {self.run_id}")
+        return True
+
+    def frame(self, frame: Any, result: Any, truth: np.ndarray | None = None) -> None:
+        """Record one processed radar frame (a no-op when not recording)."""
+        if self.recorder is None:
+            return
+        from ltr2_ros.run_recording import record_frame
+
+        try:
+            record_frame(self.recorder, frame, result, truth)
+        except Exception as exc:  # noqa: BLE001 - recording must not stop the repeat
+            self._fail(exc)
+            return
+        self.frames += 1
+
+    def finish(self, summary: dict[str, Any]) -> None:
+        """Mark the run complete with ``summary`` (the route's end, the node's shutdown)."""
+        rec, self.recorder = self.recorder, None
+        if rec is None:
+            return
+        try:
+            rec.finish({**summary, "frames_recorded": self.frames})
+        except Exception as exc:  # noqa: BLE001 - the run stays incomplete; its frames stay
+            self.recorder = rec
+            self._fail(exc)
+            return
+        self.finished = True
+        self.log_info(f"ltr2 repeat: run {self.run_id} recorded ({self.frames} frames, {summary.get('end', '')})")
+
+    def close(self) -> None:
+        """Close without finishing (the run stays incomplete, its committed frames readable)."""
+        rec, self.recorder = self.recorder, None
+        if rec is not None:
+            try:
+                rec.close()
+            except Exception:  # noqa: BLE001 - closing after a failure
+                pass
+
+    def _fail(self, exc: BaseException) -> None:
+        self.error = _one_line(f"{type(exc).__name__}: {exc}")
+        self.close()
+        self._report()
+
+    def _report(self) -> None:
+        run = f" (run {self.run_id}, {self.frames} frames recorded)" if self.run_id is not None else ""
+        self.log_error(f"ltr2 repeat: recording the run into {self.route_path} failed{run}: {self.error}; "
+                       f"recording is off for the rest of this run, the repeat goes on")
+
+
+def _one_line(text: Any) -> str:
+    return " ".join(str(text).split())
 
 
 # ----------------------------------------------------------------------------- ROS messages
@@ -410,6 +590,13 @@ class RepeatNode:
         self._stale_timer: Any = None
         self._ack_pub: Any = None
         self._T_bs: np.ndarray | None = None
+        #: the network's checkpoint (path, source, history_id, sha256; the server's with
+        #: ``service``), None for a method without one
+        self.checkpoint_info: dict[str, Any] | None = None
+        self._config_hash = ""
+        self._server_status: dict[str, Any] = {}
+        self._server_sub: Any = None
+        self.recording = RunRecording(p.route, p.record, log_error=rospy.logerr, log_info=rospy.loginfo)
         self._status_pub = rospy.Publisher("~status", String, queue_size=10, latch=True)
         self._cmd_pub = rospy.Publisher(p.cmd_vel_topic, Twist, queue_size=10, tcp_nodelay=True)
         self._pose_pub = rospy.Publisher("~pose", Odometry, queue_size=10)
@@ -417,8 +604,7 @@ class RepeatNode:
         self._path_pub = rospy.Publisher("~teach_path", Path, queue_size=1, latch=True)
         self._graph_pub = rospy.Publisher("~graph", MarkerArray, queue_size=1, latch=True)
         self._tf_pub = rospy.Publisher("/tf", TFMessage, queue_size=100) if p.tf_mode != "none" else None
-        self._publish_status(status_dict("starting", "loading the route and the registration method",
-                                         registration=p.registration))
+        self._publish_status(self._status("starting", "loading the route and the registration method"))
 
     # -- start -------------------------------------------------------------------------
 
@@ -469,6 +655,7 @@ class RepeatNode:
                                        node_frames=node_frames)
         self._T_bs = self.pipeline.T_bs
         self._process_takes_wheel = "wheel" in inspect.signature(self.pipeline.process).parameters
+        self._start_recording(cfg, T_bl, T_br)
         if p.frame_log:
             Path(p.frame_log).parent.mkdir(parents=True, exist_ok=True)
             self._log = open(p.frame_log, "w", buffering=1)  # noqa: SIM115 - closed on shutdown
@@ -489,34 +676,127 @@ class RepeatNode:
         announced = False
         while True:
             try:
+                self.recording.prepare()  # the run tables before the route is opened for reading
                 return Route.open(self.p.route, require_complete=True)
             except RouteError as exc:
                 # only a route not there yet (or still being written) is worth waiting for
-                pending = "not found" in str(exc) or "incomplete" in str(exc)
-                if not pending or time.monotonic() >= deadline or rospy.is_shutdown():
+                if not route_pending(exc) or time.monotonic() >= deadline or rospy.is_shutdown():
                     raise SetupError(f"route: {exc}") from None
                 if not announced:
                     rospy.loginfo("ltr2 repeat: waiting up to %.0f s for the route %s (%s)",
                                   self.p.wait_for_route_s, self.p.route, exc)
-                    self._publish_status(status_dict("waiting_for_route", str(exc), registration=self.p.registration))
+                    self._publish_status(self._status("waiting_for_route", str(exc)))
                     announced = True
                 time.sleep(0.5)
 
     def _build_method(self, cfg: Any) -> Any:
+        import rospy
+
+        from ltr2_cmr.finetune import FinetuneError
+
         p = self.p
         if p.registration == "service":
             from ltr2_ros.registration_client import ServiceRegistration
 
-            return ServiceRegistration(p.service_name, p.service_timeout_s, name=self.method_name)
+            method = ServiceRegistration(p.service_name, p.service_timeout_s, name=self.method_name)
+            self._wait_for_server()
+            return method
         from ltr2_cmr.registration import build_registration, load_registration_config
 
         try:
-            return build_registration(self.method_name, load_registration_config(p.config or None),
-                                      checkpoint=p.checkpoint or cfg.checkpoint)
+            choice = choose_checkpoint(self.route, self.method_name, p.checkpoint, cfg.checkpoint)
+        except FinetuneError as exc:
+            raise SetupError(f"checkpoint: {exc}") from None
+        try:
+            method = build_registration(self.method_name, load_registration_config(p.config or None),
+                                        checkpoint=choice.path if choice is not None else
+                                        (p.checkpoint or cfg.checkpoint))
         except FileNotFoundError as exc:
             raise SetupError(str(exc)) from None
         except ValueError as exc:
             raise SetupError(f"~method: {exc}") from None
+        self._config_hash = str(getattr(method, "config_hash", "") or "")
+        if choice is not None:
+            self.checkpoint_info = choice.as_dict()
+        elif getattr(method, "checkpoint", None) is not None:  # a learned method outside the route's rule
+            self.checkpoint_info = {"path": str(method.checkpoint), "source": "explicit" if p.checkpoint else "method",
+                                    "history_id": None, "sha256": ""}
+        if self.checkpoint_info is not None:
+            rospy.loginfo("ltr2 repeat: %s uses %s", self.method_name, describe_checkpoint(self.checkpoint_info))
+        return method
+
+    def _wait_for_server(self) -> None:
+        """``service``: the server's latched ``~status`` says which checkpoint it runs (recorded
+        with the run). Waits up to ``~server_wait_s`` wall seconds; without it the repeat
+        goes on (the registrations then say what is wrong) and the run records no checkpoint."""
+        import rospy
+        from std_msgs.msg import String
+
+        topic = server_status_topic(self.p.service_name)
+        got = threading.Event()
+
+        def on_status(msg: Any) -> None:
+            try:
+                d = json.loads(msg.data)
+            except ValueError:
+                return
+            if isinstance(d, dict) and d.get("state") in ("ready", "failed"):
+                self._server_status = d
+                got.set()
+
+        self._server_sub = rospy.Subscriber(topic, String, on_status, queue_size=1)
+        if self.p.server_wait_s > 0:
+            self._publish_status(self._status("waiting_for_server", f"waiting for the registration server's "
+                                                                    f"report on {topic}"))
+        deadline = time.monotonic() + max(self.p.server_wait_s, 0.0)
+        while not got.wait(0.1):
+            if time.monotonic() >= deadline or rospy.is_shutdown():
+                rospy.logwarn("ltr2 repeat: no report from the registration server on %s within %.0f s; its "
+                              "checkpoint is not recorded", topic, self.p.server_wait_s)
+                return
+        d = self._server_status
+        if d.get("state") == "failed":
+            rospy.logerr("ltr2 repeat: the registration server failed to start: %s", d.get("error"))
+        self.checkpoint_info = d.get("checkpoint") or None
+        self._config_hash = str(d.get("config_hash") or "")
+        if self.checkpoint_info is not None:
+            rospy.loginfo("ltr2 repeat: the server's %s uses %s", d.get("method"),
+                          describe_checkpoint(self.checkpoint_info))
+
+    def _start_recording(self, cfg: Any, T_bl: np.ndarray, T_br: np.ndarray) -> None:
+        """Add this run to the route (module doc, "Recording"); never raises."""
+        import rospy
+
+        from ltr2_ros.run_recording import run_metadata
+
+        p = self.p
+        if not self.recording.enabled:
+            self.recording.start({})  # logs that it is off
+            return
+        meta: dict[str, Any] = {}
+        try:
+            settings = {"method": self.method_name, "registration": p.registration,
+                        "params": asdict(p), "repeat": json.loads(cfg.model_dump_json())}
+            extra = {"node": rospy.get_name(), "extrinsics_source": self._extrinsics_source}
+            if p.registration == "service":
+                extra["server"] = {k: self._server_status.get(k) for k in ("method", "route", "device", "state")}
+            meta = run_metadata("node", p.route, self.checkpoint_info, settings, T_bl, T_br, self._config_hash,
+                                extra=extra)
+        except Exception as exc:  # noqa: BLE001 - recording must not stop the repeat
+            self.recording.error = _one_line(f"run metadata: {type(exc).__name__}: {exc}")
+        self.recording.start(meta)
+
+    def _run_summary(self, end: str) -> dict[str, Any]:
+        pl = self.pipeline
+        return {"end": end, "finished": bool(pl is not None and pl.finished), "frames": self._frames,
+                "faults": self._faults, "fault": self._fault, "checkpoint": self.checkpoint_info,
+                "target_node": None if pl is None else int(pl.target)}
+
+    def _status(self, state: str, reason: str, **kw: Any) -> dict[str, Any]:
+        """:func:`status_dict` with the node's method, registration, checkpoint and run."""
+        kw.setdefault("method", self.method_name or self.p.method)
+        return status_dict(state, reason, registration=self.p.registration, checkpoint=self.checkpoint_info,
+                           run_id=self.recording.run_id, **kw)
 
     def _extrinsics(self) -> tuple[np.ndarray, np.ndarray]:
         """``T_base_lidar``, ``T_base_radar`` from /tf_static (or the sensor config)."""
@@ -531,8 +811,8 @@ class RepeatNode:
         radar = sensors.get("radar_frame") or sim.radar.frame_id
         self._radar_frame_id = radar
         if self.p.extrinsics != "config":
-            self._publish_status(status_dict("waiting_for_extrinsics", f"waiting for /tf_static {base} -> {lidar}, "
-                                             f"{radar}", registration=self.p.registration))
+            self._publish_status(self._status("waiting_for_extrinsics", f"waiting for /tf_static {base} -> {lidar}, "
+                                                                        f"{radar}"))
             try:
                 T = self._lookup_static(base, [lidar, radar], self.p.tf_timeout_s)
                 self._extrinsics_source = "/tf_static"
@@ -593,17 +873,16 @@ class RepeatNode:
             self._ack_pub = rospy.Publisher(p.ack_topic, Header, queue_size=10, tcp_nodelay=True)
         if p.stale_check_hz > 0:
             self._stale_timer = rospy.Timer(rospy.Duration(1.0 / p.stale_check_hz), self._on_timer)
-        self._publish_status(status_dict("ready", f"waiting for radar frames on {p.radar_topic}",
-                                         nodes=len(self.pipeline.targets), method=self.method_name,
-                                         registration=p.registration, target_node=self.pipeline.target))
+        self._publish_status(self._status("ready", f"waiting for radar frames on {p.radar_topic}",
+                                          nodes=len(self.pipeline.targets), target_node=self.pipeline.target))
 
     def _fail(self, msg: str) -> None:
         import rospy
 
         self._failed = msg
         rospy.logerr("ltr2 repeat: %s", msg)
-        self._publish_status(status_dict("failed", msg, method=self.method_name or self.p.method,
-                                         registration=self.p.registration))
+        self.recording.close()
+        self._publish_status(self._status("failed", msg))
         threading.Thread(target=self._idle_loop, name="ltr2-repeat-idle", daemon=True).start()
 
     def _idle_loop(self) -> None:
@@ -613,8 +892,7 @@ class RepeatNode:
         period = 1.0 / max(self.p.idle_rate_hz, 0.1)
         while not rospy.is_shutdown():
             self._cmd_pub.publish(twist_msg())
-            self._publish_status(status_dict("failed", self._failed, method=self.method_name or self.p.method,
-                                             registration=self.p.registration))
+            self._publish_status(self._status("failed", self._failed))
             time.sleep(period)
 
     # -- callbacks ---------------------------------------------------------------------
@@ -689,21 +967,24 @@ class RepeatNode:
                 self._publish_frame(msg, res, transient, latency)
             except Exception as exc:  # noqa: BLE001 - display problems never stop the loop
                 rospy.logwarn_throttle(10.0, f"ltr2 repeat: publishing the frame's outputs failed: {exc}")
+            if res is not None:  # after the frame's outputs: recording is off the control path
+                self.recording.frame(frame, res)
+                if self.pipeline.finished:
+                    self.recording.finish(self._run_summary("route end"))
 
     def _publish_frame(self, msg: Any, res: Any, transient: str, latency_ms: float) -> None:
         from std_msgs.msg import Int32
 
         pl = self.pipeline
-        common = {"nodes": len(pl.targets), "frames": self._frames, "method": self.method_name,
-                  "registration": self.p.registration, "latency_ms": latency_ms}
+        common = {"nodes": len(pl.targets), "frames": self._frames, "latency_ms": latency_ms}
         if res is None:
             state, reason = ("fault", self._fault) if self._fault else ("fault", transient)
-            self._publish_status(status_dict(state, reason, target_node=pl.target, **common))
+            self._publish_status(self._status(state, reason, target_node=pl.target, **common))
             return
         state, reason = node_state(res, pl.finished, self._fault)
         may_drive = bool(res.status.may_drive and not self._fault and not pl.finished)
-        self._publish_status(status_dict(state, reason, result=res, target_node=res.target_node,
-                                         may_drive=may_drive, **common))
+        self._publish_status(self._status(state, reason, result=res, target_node=res.target_node,
+                                          may_drive=may_drive, **common))
         self._target_pub.publish(Int32(data=int(res.target_node)))
         if res.T_route_base is not None and pl.initialized:
             cov = None
@@ -743,9 +1024,8 @@ class RepeatNode:
             status = self.pipeline.check_stale(now)
             if status.state == "stopped" and "stale" in status.reason:
                 self._cmd_pub.publish(twist_msg())
-                self._publish_status(status_dict("stopped", status.reason, target_node=self.pipeline.target,
-                                                 nodes=len(self.pipeline.targets), frames=self._frames,
-                                                 method=self.method_name, registration=self.p.registration))
+                self._publish_status(self._status("stopped", status.reason, target_node=self.pipeline.target,
+                                                  nodes=len(self.pipeline.targets), frames=self._frames))
 
     def _publish_status(self, d: dict[str, Any]) -> None:
         from std_msgs.msg import String
@@ -753,6 +1033,9 @@ class RepeatNode:
         self._status_pub.publish(String(data=json.dumps(d)))
 
     def shutdown(self) -> None:
+        """Zero ``/cmd_vel``, close the frame log, finish the recorded run, close the pipeline."""
+        import rospy
+
         try:
             self._cmd_pub.publish(twist_msg())
         except Exception:  # noqa: BLE001 - shutting down
@@ -760,6 +1043,16 @@ class RepeatNode:
         if self._log is not None:
             self._log.close()
             self._log = None
+        # a frame in progress finishes first (the recorder is not thread-safe); a stuck one
+        # leaves the run incomplete, its committed frames readable
+        if self._lock.acquire(timeout=5.0):
+            try:
+                self.recording.finish(self._run_summary("shutdown"))
+            finally:
+                self._lock.release()
+        elif self.recording.active:
+            rospy.logwarn("ltr2 repeat: a frame is still being processed; run %s is left incomplete",
+                          self.recording.run_id)
         if self.pipeline is not None:
             self.pipeline.close()
 

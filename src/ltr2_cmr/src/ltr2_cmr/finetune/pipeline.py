@@ -274,9 +274,15 @@ class FinetunePipeline:
         config_hash = load_checkpoint(dst)["config_hash"]
         with RouteWriter.append(self.route_path) as w:
             previous = active["id"] if active is not None else base_id
-            if previous is None:  # the route's first fine-tune: its pre-trained network opens the history
-                previous = w.add_checkpoint(stored_path(self.route_path, base), config_hash, file_sha256(base),
-                                            json.dumps({"role": "pre-trained"}), active=True)
+            if previous is None:  # the route's first fine-tune: its pre-trained network opens the history,
+                # copied beside the route so the route's folder holds every network its history names
+                base_sha = file_sha256(base)
+                kept = folder / f"pretrained-{base_sha[:8]}.pt"
+                if not kept.exists():
+                    shutil.copyfile(base, kept.with_suffix(".pt.tmp"))
+                    kept.with_suffix(".pt.tmp").replace(kept)
+                previous = w.add_checkpoint(stored_path(self.route_path, kept), config_hash, base_sha,
+                                            json.dumps({"role": "pre-trained", "source": str(base)}), active=True)
             note = {"role": "fine-tuned", "previous": previous, "gate": verdict["reason"],
                     "passed": verdict["passed"], "runs": info["runs"], "samples": info["samples"]}
             cid = w.add_checkpoint(stored_path(self.route_path, dst), config_hash, sha, json.dumps(note),
