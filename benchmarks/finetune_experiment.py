@@ -191,6 +191,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--max-rounds", type=int, default=2)
     ap.add_argument("--epochs", type=int, default=None)
     ap.add_argument("--supervised", action="store_true", help="add a supervised drive before the first evaluation")
+    ap.add_argument("--doc", type=Path, default=None, help="also write the tables here (e.g. docs/finetune_results.md)")
     ns = ap.parse_args(argv)
     if not ns.case and not ns.control:
         ap.error("give at least one --case or --control")
@@ -201,8 +202,12 @@ def main(argv: list[str] | None = None) -> int:
     doc = {"benchmark": "finetune_experiment", "args": {k: str(v) for k, v in vars(ns).items()},
            "git_revision": git_revision(), "results": results}
     (ns.out / "results.json").write_text(json.dumps(doc, indent=2, default=str))
-    (ns.out / "tables.md").write_text(tables(results, ns.configs))
-    print((ns.out / "tables.md").read_text())
+    text = tables(results, ns.configs)
+    (ns.out / "tables.md").write_text(text)
+    if ns.doc is not None:
+        cmd = " ".join(["python3", "benchmarks/finetune_experiment.py", *(argv if argv is not None else sys.argv[1:])])
+        ns.doc.write_text(text.replace("\n\n", f"\n\nWritten by `{cmd}` at {doc['git_revision']}.\n\n", 1))
+    print(text)
     return 0
 
 

@@ -524,6 +524,7 @@ class _Logs:
     def recording(self, path, **kw):
         from ltr2_ros.repeat_node import RunRecording
 
+        kw.setdefault("background", False)
         return RunRecording(path, log_error=self.errors.append, log_info=self.infos.append, **kw)
 
 
@@ -535,7 +536,7 @@ def test_the_node_records_its_run_into_the_route(tmp_path, tiny_route) -> None:
     logs = _Logs()
     rec = logs.recording(path, commit_every=3)
     rec.prepare()
-    assert rec.start({"kind": "node", "checkpoint": {"source": "shipped"}}) and rec.active and rec.run_id == 1
+    assert rec.arm({"kind": "node", "checkpoint": {"source": "shipped"}}) and rec.active and rec.run_id is None
     for k in range(7):
         rec.frame(_frame(), _frame_result(k, registered=k != 3))
     rec.finish({"end": "route end"})
@@ -561,7 +562,7 @@ def test_a_recording_failure_is_logged_once_and_turns_recording_off(tmp_path, ti
     tiny_route(path)
     logs = _Logs()
     rec = logs.recording(path, commit_every=2)
-    assert rec.start({"kind": "node"})
+    assert rec.arm({"kind": "node"})
     rec.frame(_frame(), _frame_result(0))
     rec.frame(_frame(), _frame_result(1))  # committed
 
@@ -596,21 +597,63 @@ def test_a_route_that_cannot_be_recorded_into_still_repeats(tmp_path, monkeypatc
     monkeypatch.setattr(route_db, "prepare_run_tables", read_only)
     rec = logs.recording(path)
     rec.prepare()  # does not raise: the node opens the route for reading all the same
-    assert not rec.start({"kind": "node"}) and not rec.active
+    assert not rec.arm({"kind": "node"}) and not rec.active
     assert len(logs.errors) == 1 and "readonly" in logs.errors[0]
 
     def no_run(*a, **kw):
         raise RouteError(f"{path}: cannot add a run (disk I/O error)")
 
     monkeypatch.setattr(route_db.RunRecorder, "start", no_run)
-    rec = logs.recording(path)
-    assert not rec.start({}) and "disk I/O error" in logs.errors[-1]
-    rec.frame(_frame(), _frame_result(0))
-    rec.finish({})
+    for background in (False, True):
+        rec = logs.recording(path, background=background)
+        assert rec.arm({})
+        for _ in range(3):
+            rec.frame(_frame(), _frame_result(0))
+            time.sleep(0.05)
+        rec.finish({})
+        assert not rec.active and "disk I/O error" in logs.errors[-1]
     off = logs.recording(path, enabled=False)
     off.prepare()
-    assert not off.start({}) and "~record: false" in logs.infos[-1]
-    assert len(logs.errors) == 2
+    assert not off.arm({}) and "~record: false" in logs.infos[-1]
+    assert len(logs.errors) == 3
+
+
+def test_no_frame_no_run_and_the_first_frames_wait_for_a_slow_start(tmp_path, monkeypatch, tiny_route) -> None:
+    """A node started and stopped without driving leaves no (empty) run; frames that come
+    while the run is being added in the background are recorded in order once it is."""
+    import ltr2_gtsam.route_db as route_db
+    from ltr2_gtsam.route_db import Route
+
+    path = tiny_route(tmp_path / "r.db")
+    logs = _Logs()
+    idle = logs.recording(path)
+    assert idle.arm({"kind": "node"})
+    idle.finish({"end": "shutdown"})
+    with Route.open(path) as route:
+        assert route.runs() == []
+    gate = threading.Event()
+    real_start = route_db.RunRecorder.start
+
+    def slow_start(*a, **kw):
+        gate.wait(5.0)
+        return real_start(*a, **kw)
+
+    monkeypatch.setattr(route_db.RunRecorder, "start", slow_start)
+    rec = logs.recording(path, background=True)
+    assert rec.arm({"kind": "node"})
+    for k in range(4):
+        rec.frame(_frame(), _frame_result(k))  # returns at once: the start waits on the gate
+    assert rec.recorder is None and len(rec._pending) == 4
+    gate.set()
+    rec._starter.join(5.0)
+    rec.frame(_frame(), _frame_result(4))
+    rec.finish({"end": "route end"})
+    assert rec.finished and not logs.errors
+    with Route.open(path) as route:
+        (run,) = route.runs()
+        frames = route.run_frames(run["id"])
+    assert run["complete"] and run["frames"] == 5
+    np.testing.assert_allclose(frames.stamp, [_frame_result(k).stamp for k in range(5)])
 
 
 # ----------------------------------------------------------------------------- the checkpoint

@@ -16,7 +16,10 @@ with ``~wait_for_route_s``:
    in the route frame. Asserts: the median position error is below ``~max_median_error_m``
    and the median cross-track error below ``~max_median_lateral_m``; at least
    ``~min_pose_fraction`` of the played radar frames gave a pose; /cmd_vel was published
-   and commanded motion; the pose covariance is symmetric with a non-negative diagonal.
+   and commanded motion; the pose covariance is symmetric with a non-negative diagonal; the
+   node records its run into the route (``~record``): frames for at least half the poses,
+   its registration mode, the shipped checkpoint for the CMR (the server's report with
+   ``registration:=service``) and the method's start pose on the successful registrations.
 
 The tolerances (see repeat_bag.test for the measurement behind them) are about the shipped
 CMR's accuracy, not the node: the same check with ``method:=icp`` passes with 0.3 m.

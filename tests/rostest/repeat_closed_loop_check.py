@@ -16,7 +16,9 @@ Run by ``repeat_closed_loop.test``: the sim node (repeat phase, ``driver: cmd_ve
 Asserts (``~`` parameters): the repeat reports ``done`` within ``~timeout_s`` wall seconds;
 the base's final distance to the route's end (the teach drive's last base position) is
 below ``~max_end_distance_m``; it never left the teach path by more than
-``~max_deviation_m`` once localized; it never reported ``fault`` or ``failed``. Logged: the
+``~max_deviation_m`` once localized; it never reported ``fault`` or ``failed``; its run was
+recorded into the route and finished at the route's end, every processed frame in it, with
+the checkpoint the node reported and the method's start poses. Logged: the
 sim's own end flag (/sim/status ``finished``: progress within the sim's end tolerance of its
 path, not of the taught route), the localization error of ~pose against ground truth, and
 the timings.

@@ -18,9 +18,10 @@ on disk is a failed start.
 Recording. With ``~record`` (default) every processed radar frame is streamed into the route
 (:class:`ltr2_gtsam.route_db.RunRecorder`, filled by :func:`ltr2_ros.run_recording.record_frame`
 from the pipeline's FrameResult, as ``ltr2 repeat`` does), which is what ``finetune.launch``
-learns from afterwards. The run is finished (marked complete) at the route's end or when the
-node shuts down. A recording failure (route read-only, disk full) is logged once and turns
-recording off; the repeat goes on (:class:`RunRecording`).
+learns from afterwards. The run is added at the first processed frame (a node started and
+stopped without driving leaves no empty run) and finished (marked complete) at the route's
+end or when the node shuts down. A recording failure (route read-only, disk full) is logged
+once and turns recording off; the repeat goes on (:class:`RunRecording`).
 
 Private parameters (``launch/repeat.launch``):
 
@@ -339,34 +340,50 @@ def server_status_topic(service_name: str) -> str:
 class RunRecording:
     """The node's recording of its run into the route (module doc, "Recording").
 
-    Wraps one :class:`ltr2_gtsam.route_db.RunRecorder`. Nothing here raises past the route's
-    own "not there yet" (:meth:`prepare`): the first failure is logged once through
-    ``log_error``, the recorder is closed (its committed frames stay in the route, the run
-    incomplete) and recording stays off, so a full disk or a read-only route never stops the
-    robot. Not thread-safe: the node calls it under its frame lock.
+    Wraps one :class:`ltr2_gtsam.route_db.RunRecorder`. :meth:`arm` takes the run's metadata
+    at start-up; the run is added to the route at the first processed frame, so a node
+    started and stopped without driving leaves no empty run behind (``finetune.launch``
+    evaluates the newest one). Adding it opens and checks the route (SQLite's quick check
+    reads the whole file: seconds on a long route), so with ``background`` that happens on a
+    thread while the first frames wait in memory (at most ``max_pending``).
+
+    Nothing here raises past the route's own "not there yet" (:meth:`prepare`): the first
+    failure is logged once through ``log_error``, the recorder is closed (its committed
+    frames stay in the route, the run incomplete) and recording stays off, so a full disk
+    or a read-only route never stops the robot. Frames are handed in under the node's frame
+    lock; only the start runs beside them.
     """
 
     def __init__(self, route_path: str | Path, enabled: bool = True, commit_every: int = 14,
-                 log_error: Any = print, log_info: Any = print) -> None:
+                 log_error: Any = print, log_info: Any = print, background: bool = True,
+                 max_pending: int = 3000) -> None:
         self.route_path = str(route_path)
         self.enabled = bool(enabled)
         self.commit_every = int(commit_every)
         self.log_error = log_error
         self.log_info = log_info
+        self.background = bool(background)
+        self.max_pending = int(max_pending)
+        self.metadata: dict[str, Any] | None = None
         self.recorder: Any = None
         self.run_id: int | None = None
         self.error = ""
         self.frames = 0
         self.finished = False
+        self._pending: list[tuple[Any, Any, Any]] = []
+        self._starter: threading.Thread | None = None
+        self._started: Any = None  #: the recorder the start thread made, handed over by the frame thread
+        self._start_error: BaseException | None = None
 
     @property
     def active(self) -> bool:
-        return self.recorder is not None
+        """Armed and not failed or finished: frames are (or will be) recorded."""
+        return self.metadata is not None and not self.error and not self.finished
 
     def prepare(self) -> None:
         """Give the route its run tables before the node opens it for reading. Re-raises a
         :func:`route_pending` RouteError (the caller waits for the route); any other problem
-        turns recording off (reported by :meth:`start`: a damaged route fails the node's own
+        turns recording off (reported by :meth:`arm`: a damaged route fails the node's own
         open anyway)."""
         if not self.enabled or self.error:
             return
@@ -381,43 +398,38 @@ class RunRecording:
         except Exception as exc:  # noqa: BLE001 - recording must not stop the repeat
             self.error = _one_line(f"{type(exc).__name__}: {exc}")
 
-    def start(self, metadata: dict[str, Any]) -> bool:
-        """Add the run to the route; False (logged) when recording is off or cannot start."""
+    def arm(self, metadata: dict[str, Any]) -> bool:
+        """Record the run with ``metadata`` from the first frame on; False (logged) when off."""
         if not self.enabled:
             self.log_info("ltr2 repeat: not recording the run (~record: false)")
             return False
         if self.error:
             self._report()
             return False
-        from ltr2_gtsam.route_db import RunRecorder
-
-        try:
-            self.recorder = RunRecorder.start(self.route_path, metadata, commit_every=self.commit_every)
-        except Exception as exc:  # noqa: BLE001 - recording must not stop the repeat
-            self._fail(exc)
-            return False
-        self.run_id = int(self.recorder.run_id)
-        self.log_info(f"ltr2 repeat: recording this run into {self.route_path} as run {self.run_id}")
+        self.metadata = dict(metadata)
         return True
 
     def frame(self, frame: Any, result: Any, truth: np.ndarray | None = None) -> None:
         """Record one processed radar frame (a no-op when not recording)."""
-        if self.recorder is None:
+        if not self.active:
             return
-        from ltr2_ros.run_recording import record_frame
-
-        try:
-            record_frame(self.recorder, frame, result, truth)
-        except Exception as exc:  # noqa: BLE001 - recording must not stop the repeat
-            self._fail(exc)
+        if self.recorder is None and not self._take_recorder(wait_s=0.0):
+            if self.active and len(self._pending) < self.max_pending:
+                self._pending.append((frame, result, truth))
             return
-        self.frames += 1
+        self._write(frame, result, truth)
 
     def finish(self, summary: dict[str, Any]) -> None:
         """Mark the run complete with ``summary`` (the route's end, the node's shutdown)."""
-        rec, self.recorder = self.recorder, None
-        if rec is None:
+        if not self.active:
             return
+        if self._starter is None and self.recorder is None:  # no frame came: no run
+            self.metadata = None
+            self.log_info(f"ltr2 repeat: no radar frame was processed: no run recorded ({summary.get('end', '')})")
+            return
+        if self.recorder is None and not self._take_recorder(wait_s=10.0):
+            return
+        rec, self.recorder = self.recorder, None
         try:
             rec.finish({**summary, "frames_recorded": self.frames})
         except Exception as exc:  # noqa: BLE001 - the run stays incomplete; its frames stay
@@ -429,12 +441,64 @@ class RunRecording:
 
     def close(self) -> None:
         """Close without finishing (the run stays incomplete, its committed frames readable)."""
+        self._pending.clear()
         rec, self.recorder = self.recorder, None
+        if rec is None and self._starter is not None:  # a start under way: close what it makes
+            if self._starter.is_alive():
+                self._starter.join(5.0)
+            rec, self._started = self._started, None
         if rec is not None:
             try:
                 rec.close()
             except Exception:  # noqa: BLE001 - closing after a failure
                 pass
+
+    # -- internals -----------------------------------------------------------------------
+
+    def _start(self) -> None:
+        from ltr2_gtsam.route_db import RunRecorder
+
+        try:
+            self._started = RunRecorder.start(self.route_path, self.metadata or {}, commit_every=self.commit_every)
+        except Exception as exc:  # noqa: BLE001 - reported by the frame thread
+            self._start_error = exc
+
+    def _take_recorder(self, wait_s: float) -> bool:
+        """Start the run (first call), and take the recorder once it exists; True when taken."""
+        if self._starter is None:
+            self._starter = threading.Thread(target=self._start, name="ltr2-run-recorder", daemon=True)
+            if self.background:
+                self._starter.start()
+            else:
+                self._starter.run()
+        if self._starter.is_alive():
+            self._starter.join(wait_s)
+            if self._starter.is_alive():
+                if wait_s > 0:
+                    self._fail(TimeoutError(f"adding the run to the route took more than {wait_s:.0f} s"))
+                return False
+        if self._start_error is not None:
+            self._fail(self._start_error)
+            return False
+        self.recorder, self._started = self._started, None
+        self.run_id = int(self.recorder.run_id)
+        self.log_info(f"ltr2 repeat: recording this run into {self.route_path} as run {self.run_id}")
+        pending, self._pending = self._pending, []
+        for item in pending:
+            self._write(*item)
+        return self.recorder is not None
+
+    def _write(self, frame: Any, result: Any, truth: Any) -> None:
+        if self.recorder is None:
+            return
+        from ltr2_ros.run_recording import record_frame
+
+        try:
+            record_frame(self.recorder, frame, result, truth)
+        except Exception as exc:  # noqa: BLE001 - recording must not stop the repeat
+            self._fail(exc)
+            return
+        self.frames += 1
 
     def _fail(self, exc: BaseException) -> None:
         self.error = _one_line(f"{type(exc).__name__}: {exc}")
@@ -771,7 +835,7 @@ class RepeatNode:
 
         p = self.p
         if not self.recording.enabled:
-            self.recording.start({})  # logs that it is off
+            self.recording.arm({})  # logs that it is off
             return
         meta: dict[str, Any] = {}
         try:
@@ -784,7 +848,7 @@ class RepeatNode:
                                 extra=extra)
         except Exception as exc:  # noqa: BLE001 - recording must not stop the repeat
             self.recording.error = _one_line(f"run metadata: {type(exc).__name__}: {exc}")
-        self.recording.start(meta)
+        self.recording.arm(meta)
 
     def _run_summary(self, end: str) -> dict[str, Any]:
         pl = self.pipeline

@@ -93,8 +93,12 @@ class FinetunePipeline:
         if not runs:
             raise FinetuneError(f"{self.route_path}: no repeat run recorded in this route (repeat it first: "
                                 f"`ltr2 repeat` or repeat.launch record it)")
-        if run_id is None:
-            return runs[-1]
+        if run_id is None:  # the newest complete run with frames; else the newest with frames (a killed one)
+            with_frames = [r for r in runs if r["frames"] > 0]
+            complete = [r for r in with_frames if r["complete"]]
+            if complete or with_frames:
+                return (complete or with_frames)[-1]
+            raise FinetuneError(f"{self.route_path}: none of the {len(runs)} recorded run(s) has a frame")
         for r in runs:
             if r["id"] == int(run_id):
                 return r
