@@ -244,8 +244,9 @@ class FinetunePipeline:
                     "git_revision": _git_revision(), "train_seconds": round(train_s, 1)}
             candidate = tuner.save(self.out / f"candidate_{k}.pt", info)
             self.progress("gate", 0.9)
-            verdict = gate(route, self.cfg, tuner.__class__(route, self.cfg, base, self.device, self.log),
-                           candidate, heldout, negatives, teach, T_br, self.prior_sigma_m, self.device)
+            before = Finetuner(route, self.cfg, base, self.device, self.log)  # the network it started from
+            verdict = gate(route, self.cfg, before, candidate, heldout, negatives, teach, T_br, self.prior_sigma_m,
+                           self.device)
             self.log(f"gate: {'passed' if verdict['passed'] else 'refused'}: {verdict['reason']}")
             active = active_entry(route)
         entry = self._promote(candidate, base, base_id, active, verdict, info)

@@ -304,15 +304,15 @@ def gate(route: Any, cfg: FinetuneConfig, old: Finetuner, candidate: Path, heldo
     held = spread([s for s in heldout if s.label is not None], g.max_frames)
     if held:
         labels = np.stack([s.label for s in held])
-        e_old = translation_errors(old.predict(held), labels)
-        e_new = translation_errors(new.predict(held), labels)
+        T_old, T_new = old.predict(held), new.predict(held)
+        e_old, e_new = translation_errors(T_old, labels), translation_errors(T_new, labels)
         result["heldout"] = {"frames": len(held), "old_m": round(float(e_old.mean()), 4),
                              "new_m": round(float(e_new.mean()), 4)}
         truths = [s.truth for s in held]
         if all(t is not None for t in truths):  # simulator: the same against the truth, for the report
             tt = np.stack(truths)
-            result["heldout"]["old_true_m"] = round(float(translation_errors(old.predict(held), tt).mean()), 4)
-            result["heldout"]["new_true_m"] = round(float(translation_errors(new.predict(held), tt).mean()), 4)
+            result["heldout"]["old_true_m"] = round(float(translation_errors(T_old, tt).mean()), 4)
+            result["heldout"]["new_true_m"] = round(float(translation_errors(T_new, tt).mean()), 4)
         held_ok = bool(e_new.mean() <= e_old.mean() + g.positive_tolerance_m)
     else:
         result["heldout"] = {"frames": 0}
