@@ -11,7 +11,7 @@ from ltr2_ros.cli_tools import ToolError, parse_set
 
 DESCRIPTION = """Fine-tune the CMR network to a route's static changes (paper Sec. III-E, Alg. 2).
 
-  ltr2 finetune --route R.db [--run ID]      evaluate the run (default: the latest), then train when the rule fires
+  ltr2 finetune --route R.db [--run ID]      evaluate a run (default: the newest complete one), train if the rule fires
   ltr2 finetune evaluate --route R.db [--run ID]   drift windows, decision, library update (no ground truth)
   ltr2 finetune train --route R.db           fine-tune on the route's library, gate, promote
   ltr2 finetune rollback --route R.db        the checkpoint active before the current one becomes active again
@@ -43,7 +43,7 @@ def add_finetune_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("finetune", help="evaluate a repeat and fine-tune the CMR network to the route",
                        description=DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--route", type=Path, default=None)
-    p.add_argument("--run", type=int, default=None, help="recorded run id (default: the latest)")
+    p.add_argument("--run", type=int, default=None, help="recorded run id (default: the newest complete one)")
     p.add_argument("--force", action="store_true", help="train even when the rule does not fire")
     p.add_argument("--config", type=Path, default=None)
     p.add_argument("--out", type=Path, default=None)
