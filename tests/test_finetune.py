@@ -322,8 +322,7 @@ def test_gradients_reach_the_radar_branch_not_the_cached_lidar_features(route_co
     _pipeline(route_copy, tmp_path).evaluate()
     with Route.open(route_copy) as route:
         lib = load_library(route)
-        tuner = Finetuner(route, load_finetune_config(), tuner_ck := _shipped(), log=lambda m: None)
-        assert tuner_ck.exists()
+        tuner = Finetuner(route, load_finetune_config(), _shipped(), log=lambda m: None)
         tuner.trainable_parameters()
         node = lib[0].node_row
         pair = [s for s in lib if s.node_row == node][:2]

@@ -260,7 +260,10 @@ class Finetuner:
 
 
 def translation_errors(T: np.ndarray, T_ref: np.ndarray) -> np.ndarray:
-    return np.linalg.norm(np.asarray(T)[:, :3, 3] - np.asarray(T_ref)[:, :3, 3], axis=1)
+    """Per-frame translation error (the project's RTE, ``ltr2_gtsam.metrics``) of ``T`` against ``T_ref``."""
+    from ltr2_gtsam.metrics import relative_pose_error
+
+    return np.array([relative_pose_error(R, E)[0] for R, E in zip(T_ref, T, strict=True)])
 
 
 def spread(items: list[Any], k: int) -> list[Any]:
