@@ -20,7 +20,7 @@ cd "$ROOT"
 PY_BASE="${LTR2_PYTHON:-/usr/bin/python3}"
 VENV="$ROOT/.venv"
 STAMPS="$ROOT/.stamps"
-PKGS=(ltr2_cmr ltr2_gtsam ltr2_sim ltr2_ros)
+PKGS=(ltr2_core ltr2_cmr ltr2_gtsam ltr2_sim ltr2_ros)
 
 # Debian 12 packages: ROS 1 core (rospy, roslaunch, rosbag, message packages, catkin),
 # rostest, message generation, tf2_ros (the repeat node reads the extrinsics from /tf_static),

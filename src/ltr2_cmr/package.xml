@@ -7,5 +7,6 @@
   <license>BSD-3-Clause</license>
 
   <buildtool_depend>catkin</buildtool_depend>
+  <exec_depend>ltr2_core</exec_depend>
   <test_depend>rostest</test_depend>
 </package>

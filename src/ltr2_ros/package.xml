@@ -7,6 +7,7 @@
   <license>BSD-3-Clause</license>
 
   <buildtool_depend>catkin</buildtool_depend>
+  <exec_depend>ltr2_core</exec_depend>
   <!-- message_generation is used only when msg/ or srv/ exists -->
   <build_depend>message_generation</build_depend>
   <build_depend>std_msgs</build_depend>
