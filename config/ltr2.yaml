@@ -74,7 +74,7 @@ registration:          # classical baselines; every method shares the interface
     max_correction_deg: 3.0
   cmr_plane:                    # methods cmr, cmr-no-intensity (beyond the paper): point-to-plane Gauss-Newton
     # steps on the network's pose in x, y, yaw, weighted by its own point weights (ltr2_cmr/cmr/plane.py).
-    # Stop 25, v4 from the nominal prior on the held-out routes: RTE 0.214 -> 0.111 m (campus-long);
+    # v4 from the nominal prior on the held-out routes: RTE 0.214 -> 0.111 m (campus-long);
     # closed loop on smoke: localization error 0.084 -> 0.021 m (README, "The CMR network"). 0: off.
     iterations: 3
     huber_m: 0.05               # point-to-plane residuals beyond are down-weighted (IRLS)
@@ -90,8 +90,8 @@ registration:          # classical baselines; every method shares the interface
   yaw_search:                   # every method (beyond the paper): correlative heading search in front of the
     # registration (ltr2_cmr/registration/yaw_search.py). Headings +-range_deg about the prior, each at its
     # best offset within +-shift_m, scored in a 2-D likelihood field of the teach scan; the best replaces the
-    # prior's heading when it scores min_gain + gain_per_deg * |turn| more. Stop 26: see
-    # README ("Correlative yaw search"); ~1.6 ms a frame, 2.5 ms with the fine stage below (alone, stop 27).
+    # prior's heading when it scores min_gain + gain_per_deg * |turn| more (docs/cmr.md,
+    # "Correlative yaw search"); ~1.6 ms a frame, 2.5 ms with the fine stage below.
     enabled: true
     range_deg: 45.0
     step_deg: 1.0
@@ -106,7 +106,7 @@ registration:          # classical baselines; every method shares the interface
     max_points: 100
     min_gain: 0.05
     gain_per_deg: 0.005         # an aliased heading at the search's edge must be clearly better (pedestrians)
-    # the fine stage (stop 27): the start moves to the posterior mean of offsets +-fine_shift_m and headings
+    # the fine stage: the start moves to the posterior mean of offsets +-fine_shift_m and headings
     # +-fine_yaw_deg about the heading stage's start, in a sharper field; 0: off. Held-out open loop, cmr at the
     # nominal prior: RTE 0.112 -> 0.099 m (campus-long), 0.140 -> 0.126 m (pedestrians); README.
     fine_shift_m: 0.8

@@ -159,7 +159,7 @@ def _synthetic_pair():
 
 
 # forward_radar of the shipped networks on cmr_timing's synthetic pair (M = 300, seed 3), as the
-# code of stop 21 (3332b88) computed it, before the fast paths: rows 0-2 of T and the residual
+# code of commit 3332b88 computed it, before the fast paths: rows 0-2 of T and the residual
 GOLDEN = {
     ("small_v4", "cmr_small_v4.pt"): (
         [[0.9998059272766113, -0.003349310252815485, -0.01941419392824173, -0.05988078564405441],

@@ -384,7 +384,7 @@ def test_bench_nodes_with_closed_loop_rows(tiny_bag, tmp_path):
     for r in rows.values():
         assert r["cl_success"], r["cl_failure"]
         assert 0.0 < r["cl_ate_m"] < 0.3 and r["cl_ewa_ate"] > 0
-        # the fields come from the closed loop; the open-loop ones stay beside them
+        # the headline fields come from the closed loop; the open-loop ones stay beside them
         assert r["accuracy_from"] == "closed_loop" and r["ate_m"] == r["cl_ate_m"] and r["ewa_yae"] == r["cl_ewa_yae"]
         assert r["openloop_ate_m"] > 0 and r["openloop_ewa_ate"] > 0
     assert (tmp_path / "out" / "closed_loop" / "fixed_1_10" / "results.json").exists()

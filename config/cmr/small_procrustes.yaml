@@ -1,5 +1,5 @@
 # The small CMR network with the differentiable weighted-Procrustes pose head instead of
-# the RegFormer-style regression head (issue 4: measure both heads, ship the better).
+# the RegFormer-style regression head (both heads were measured and the better shipped).
 # Everything else equals small.yaml (base:).
 name: small-procrustes
 base: small

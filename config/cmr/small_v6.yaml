@@ -4,7 +4,7 @@
 # (-0.02 m at 1-4 m ahead, -0.04 m at 0-1 m, -0.09 / -0.15 m at 1-2 / 2-3 m behind on the
 # validation pairs). v6 shifts that bias by about +0.03 m everywhere: held-out open loop 3 %
 # better than v4 at the nominal prior, worse at 15 deg; closed loop better on smoke, worse on
-# campus-long and pedestrians (README, "The CMR network", stop 25). Only what differs from
+# campus-long and pedestrians (docs/cmr_trials.md). Only what differs from
 # small_v4.yaml is here.
 name: small_v6
 base: small_v4

@@ -1,12 +1,12 @@
 # v7 (trial): v4 fine-tuned through the point-to-plane steps the `cmr` method runs on its pose
 # (train.plane_steps, registration.cmr_plane's settings as shipped in config/ltr2.yaml): the
 # steps' pose is one more loss level, the finest, so the network learns a pose and point
-# weights the steps finish well from, rather than a pose good on its own. Stop 26, 4 epochs
+# weights the steps finish well from, rather than a pose good on its own. 4 epochs
 # (lr 1e-4 -> 1e-5, 1200 pairs an epoch; 86-480 s an epoch, sharing the machine): training
 # validation RTE with the steps 0.265 -> 0.211 m; on the validation route's open loop
 # (campus-long seed 2, 80 m, stride 2, 502 pairs, yaw search off) 0.138 m against v4's
 # 0.137 m at the nominal prior, 0.322 against 0.350 m at 15 deg. Not better where it counts,
-# so not shipped (README, "The CMR network", stop 26). Only what differs from small_v4.yaml is here.
+# so not shipped (docs/cmr_trials.md). Only what differs from small_v4.yaml is here.
 name: small_v7
 base: small_v4
 train:

@@ -1,4 +1,4 @@
-# v8 (stop 28, a trial; not shipped, README "Twice the training drives"): v4 fine-tuned on
+# v8 (a trial; not shipped, docs/cmr_trials.md "Twice the training drives"): v4 fine-tuned on
 # twice the training drives, seeds 1 and 3 of the same six scenarios (the benchmarks hold
 # out seed 100, validation is seed 2), to see whether the held-out error is limited by the
 # 480 m of training data. The training loss of v4 sat below its validation loss through its

@@ -3,7 +3,7 @@
 Why: the network's refinement levels move the pose by a weighted mean of soft-correspondence
 offsets. A radar point on a wall has its correspondence on the wall, so its offset is the
 point-to-plane residual; where most of the scene's surfaces run along the road (walls,
-kerbs, parked cars), the mean offset recovers only a fraction of a forward error (stop 24:
+kerbs, parked cars), the mean offset recovers only a fraction of a forward error (measured:
 a forward correction gain of 0.22 from the nominal prior, 0.76 sideways). A least-squares
 step on the same residuals weights each direction by how many surfaces constrain it, so a
 direction with few constraints is corrected in full by those few (and one with none is

@@ -2,7 +2,7 @@
 off (beyond the paper).
 
 Why: every method here, the CMR network included, converges only from a prior within about
-10° of the true heading (stop 25, held-out open loop: with 15° of extra yaw noise 41 % of the
+10° of the true heading (held-out open loop: with 15° of extra yaw noise 41 % of the
 CMR's pairs keep a yaw error over 2°, almost all of them those whose prior was more than 10°
 off). A heading that far off happens after a dropped sensor, a wheel slip in place or a
 relocalisation from place recognition. The search scores a grid of headings and small shifts
@@ -21,11 +21,11 @@ matching, Olson 2009) and hands the best one to the method as its start.
   it scores ``min_gain + gain_per_deg * |turn|`` higher (a flat field, as in a featureless
   corridor, keeps the prior; an aliased heading far off must be clearly better). The offsets
   only score the headings unless ``apply_shift``: the start keeps the prior's position.
-- The fine stage (``fine_shift_m`` > 0, stop 27) then corrects the start's position: offsets
+- The fine stage (``fine_shift_m`` > 0) then corrects the start's position: offsets
   within +-0.8 m at 0.1 m and headings within +-2 deg about the heading stage's start are
   scored in a sharper field (sigma 0.2 m on 0.1 m cells), and the start moves to their
   posterior mean under a Gaussian prior of the prior's own position error. Why: the CMR
-  network keeps much of a prior's position error (stop 26: 0.28 m left from priors over
+  network keeps much of a prior's position error (0.28 m left from priors over
   0.6 m off), so its result is only as good as its start.
 
 Both fields are stored as uint8 (1/255 steps): 0.1 MB and 0.64 MB per teach node, which a
@@ -63,7 +63,7 @@ class YawSearchConfig(BaseModel):
     max_points: int = Field(100, ge=1)  #: more: every n-th of them (the cost is linear in points)
     min_gain: float = Field(0.05, ge=0.0)  #: a heading must beat the prior's by this ...
     #: ... plus this per degree away from it: an aliased heading at the edge of the search
-    #: scores a little above a poor prior in a crowd (stop 26, pedestrians: two 45° flips)
+    #: scores a little above a poor prior in a crowd (pedestrians: two 45° flips)
     gain_per_deg: float = Field(0.005, ge=0.0)
     #: hand the best hypothesis' offset on with its heading (false: the offsets only score the
     #: headings, each at its best offset, and the start keeps the prior's position)
@@ -272,7 +272,7 @@ def _fine_stage(fine: LikelihoodField, pts: np.ndarray, found: YawSearchResult,
     mean stays near the start along such a direction and goes to the peak across it (Olson's
     correlative matching reads its covariance off the same grid). The Gaussian prior stands for
     the start's own error: a lone peak far out must score much better to pull the start there.
-    Measured on held-out open-loop pairs (stop 27, README): the start's position error falls
+    Measured on held-out open-loop pairs (docs/cmr.md): the start's position error falls
     from 0.311 to 0.134 m mean, where the best cell with a fixed gain reached 0.160 m."""
     yaw_grid = _grid(cfg.fine_yaw_deg, cfg.fine_yaw_step_deg)
     step = int(round(cfg.fine_step_m / fine.cell))  # whole cells (the config's check): integer index shifts
