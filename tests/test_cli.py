@@ -12,6 +12,7 @@ from pathlib import Path
 
 import pytest
 
+from ltr2_core.atomic import partial_path
 from ltr2_sim.scenarios import SCENARIOS
 
 LTR2 = [sys.executable, "-m", "ltr2_ros.cli"]
@@ -55,7 +56,7 @@ def test_unknown_scenario_is_one_line(tmp_path):
 
 def test_negative_length_is_one_line(tmp_path):
     _one_line_error(run("sim", "record", "--scenario", "smoke", "--length", "-5", "--out",
-                        str(tmp_path / "x.bag")), "length must be positive")
+                        str(tmp_path / "x.bag")), "argument --length: -5 must be >=")
 
 
 def test_unwritable_output_is_one_line(tmp_path):
@@ -72,11 +73,13 @@ def test_bad_override_is_one_line(tmp_path):
 
 
 def _start_recording(bag: Path) -> subprocess.Popen:
+    """Start a long recording to ``bag``; returns once its staging file holds a few chunks."""
+    staged = partial_path(bag)
     proc = subprocess.Popen([*LTR2, "sim", "record", "--scenario", "smoke", "--length", "100", "--quiet",
                              "--out", str(bag)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 120
     while time.time() < deadline:  # wait until a few chunks have reached the disk
-        if bag.exists() and bag.stat().st_size > 20e6:
+        if staged.exists() and staged.stat().st_size > 20e6:
             return proc
         if proc.poll() is not None:
             raise AssertionError(f"recording ended early: {proc.stderr.read()}")
@@ -86,6 +89,7 @@ def _start_recording(bag: Path) -> subprocess.Popen:
 
 
 def test_sigint_closes_the_bag_cleanly(tmp_path):
+    """Ctrl-C closes the bag with its index under its staging name; the destination stays free."""
     rosbag = pytest.importorskip("rosbag")
     bag = tmp_path / "int.bag"
     proc = _start_recording(bag)
@@ -93,11 +97,13 @@ def test_sigint_closes_the_bag_cleanly(tmp_path):
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130
     assert "interrupted" in err and len(err.strip().splitlines()) == 1
-    with rosbag.Bag(str(bag)) as b:  # indexed: opens without reindex
+    assert not bag.exists()
+    staged = partial_path(bag)
+    with rosbag.Bag(str(staged)) as b:  # indexed: opens without reindex
         assert b.get_message_count("/rslidar_points") > 0
         assert b.get_message_count("/radar_enhanced_pcl") > 0
-    meta = json.loads((tmp_path / "int.bag.meta.json").read_text())
-    assert meta["interrupted"] is True
+    meta = json.loads(staged.with_name(staged.name + ".meta.json").read_text())
+    assert meta["interrupted"] is True and meta["complete"] is False
 
 
 def test_sigkill_leaves_a_bag_rosbag_reindex_repairs(tmp_path):
@@ -106,12 +112,14 @@ def test_sigkill_leaves_a_bag_rosbag_reindex_repairs(tmp_path):
     proc = _start_recording(bag)
     os.kill(proc.pid, signal.SIGKILL)
     proc.communicate(timeout=30)
+    assert not bag.exists()
+    staged = partial_path(bag)
     with pytest.raises(rosbag.ROSBagUnindexedException):
-        rosbag.Bag(str(bag))
+        rosbag.Bag(str(staged))
     (tmp_path / "fixed").mkdir()
-    fix = subprocess.run(["rosbag", "reindex", "--output-dir", str(tmp_path / "fixed"), str(bag)],
+    fix = subprocess.run(["rosbag", "reindex", "--output-dir", str(tmp_path / "fixed"), str(staged)],
                          capture_output=True, text=True, timeout=120)
     assert fix.returncode == 0, fix.stderr
-    with rosbag.Bag(str(tmp_path / "fixed" / "kill.bag")) as b:
+    with rosbag.Bag(str(tmp_path / "fixed" / staged.name)) as b:
         assert b.get_message_count("/rslidar_points") > 0
         assert b.get_message_count("/ground_truth/odom") > 0

@@ -27,10 +27,10 @@ def _bad(mon: HealthMonitor, stamp: float, **kw):
     return mon.update_frame(stamp, **args)
 
 
-def _localized(cfg: HealthConfig = CFG) -> tuple[HealthMonitor, float]:
+def _localized(cfg: HealthConfig = CFG, t0: float = 0.0) -> tuple[HealthMonitor, float]:
     """A monitor brought to OK the way the repeat does it: relocalization, then good frames."""
     mon = HealthMonitor(cfg)
-    t = 0.0
+    t = t0
     mon.relocalized(True, t)
     for _ in range(cfg.recover_after_successes):
         t += PERIOD
@@ -152,25 +152,30 @@ def test_stale_before_any_frame_and_gap_does_not_clear_lost():
     assert st.state is HealthState.LOST and st.request_relocalization  # the gap is no way out of LOST
 
 
-def test_time_jump_backwards_stops_until_reset():
-    mon, t = _localized()
-    st = _good(mon, t - 0.02)  # reordering within max_time_jump_back_s: tolerated
-    assert st.state is HealthState.OK
-    st = _good(mon, t - 1.0)
-    assert st.state is HealthState.STOPPED and st.reset_required and not st.may_drive
-    assert "time jump backwards" in st.reason and "reset required" in st.reason
-    assert _good(mon, t + 1.0).state is HealthState.STOPPED  # frames are ignored while latched
-    assert mon.relocalized(True).state is HealthState.STOPPED
-    assert mon.check_stale(t + 5.0).state is HealthState.STOPPED
-    st = mon.reset(t + 5.0)
-    assert st.state is HealthState.LOST and st.request_relocalization and not st.reset_required
-    assert _good(mon, 0.5).state is HealthState.LOST  # new clock accepted after the reset
+def test_stamps_going_back_are_rejected_frames_not_a_latched_stop():
+    mon, t = _localized(t0=100.0)
+    verdict = mon.screen_frame(t - 0.02)  # before the last accepted frame: out of order
+    assert not verdict.ok and verdict.reason == "out_of_order" and not verdict.reset
+    verdict = mon.screen_frame(t - 1.0)
+    assert not verdict.ok and verdict.reason == "out_of_order"
+    st = mon.status()
+    assert st.state is HealthState.OK and st.may_drive and not st.reset_required  # nothing latched
+    assert mon.screen_frame(t + PERIOD).ok  # the next good frame goes on
+    assert _good(mon, t + PERIOD).state is HealthState.OK
+    assert mon.resets == 0
 
 
-def test_clock_jump_back_in_the_timer_stops():
-    mon, t = _localized()
+def test_a_clock_jump_back_in_the_timer_resets_by_itself():
+    mon, t = _localized(HealthConfig(stale_sensor_s=50.0), t0=100.0)
+    assert mon.check_stale(t).state is HealthState.OK
     st = mon.check_stale(t - 3.0)
-    assert st.state is HealthState.STOPPED and st.reset_required and "clock" in st.reason
+    assert st.state is HealthState.LOST and st.request_relocalization and not st.reset_required
+    assert "clock jumped back 3.000 s" in st.reason and "reset" in st.reason
+    assert mon.resets == 1 and "clock jumped back" in mon.last_reset
+    assert mon.transitions[-1].to_state is HealthState.LOST and "clock jumped back" in mon.transitions[-1].reason
+    # the new clock's frames are accepted and relocalize as at the start
+    assert mon.screen_frame(t - 2.9, now=t - 2.9).ok
+    assert mon.relocalized(True, t - 2.9).state is HealthState.DEGRADED
 
 
 def test_latched_stop_for_route_end():

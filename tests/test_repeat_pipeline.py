@@ -383,16 +383,16 @@ def test_sparse_frames_without_wheels_or_with_nan_points_are_failures(tmp_path):
     assert bad[-1].status.state == HealthState.LOST and bad[-1].command.v == 0.0
 
 
-def test_time_jump_backwards_stops_the_robot(tmp_path):
+def test_a_frame_back_in_time_is_rejected_and_the_next_one_drives_on(tmp_path):
     pipe, world, _, _ = _pipeline(tmp_path)
     rng = np.random.default_rng(4)
     _drive(pipe, world, rng, steps=30)
     res = pipe.process(_radar_frame(0.5, 1.0, 0.0, rng))  # 1.6 s back in time
-    assert res.status.state == HealthState.STOPPED and "back" in res.status.reason
-    assert res.command.v == 0.0 and res.command.omega == 0.0
-    # and it stays stopped (latched) on the next normal frame
-    res = pipe.process(_radar_frame(30 / RATE + 0.1, 1.0, 0.0, rng))
-    assert not res.status.may_drive
+    assert res.rejected == "out_of_order" and res.command is None and "not after" in res.message
+    assert res.status.may_drive and not res.status.reset_required  # nothing latched
+    res = pipe.process(_radar_frame(30 / RATE, 1.0, 0.0, rng))  # the next frame
+    assert not res.rejected and res.status.may_drive and res.command.v > 0.0
+    assert pipe.rejected == {"out_of_order": 1} and pipe.resets == 0
 
 
 def test_stale_radar_stops(tmp_path):

@@ -215,11 +215,14 @@ def test_route_info_errors_are_one_line(tmp_path):
 
 
 def test_route_killed_half_way_reads_as_incomplete(tiny_bag, tmp_path):
-    """A build killed between transactions (SIGKILL, WAL not folded in) stays readable,
-    says complete False, and ``ltr2 teach --overwrite`` replaces it."""
+    """A build killed between transactions (SIGKILL, WAL not folded in) leaves its partial
+    route readable at the staging path (complete False) and the destination free, so the
+    next ``ltr2 teach`` needs no ``--overwrite``."""
+    from ltr2_core.atomic import partial_path
     from ltr2_gtsam.route_db import Route, RouteError
 
     path = tmp_path / "half.db"
+    staged = partial_path(path)
     script = textwrap.dedent(f"""
         import os, signal
         import numpy as np
@@ -234,22 +237,23 @@ def test_route_killed_half_way_reads_as_incomplete(tiny_bag, tmp_path):
     """)
     killed = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
     assert killed.returncode == -9, killed.stderr
-    out = run("route", "info", str(path))
+    assert not path.exists()
+    out = run("route", "info", str(staged))
     assert out.returncode == 0, out.stderr
     assert "complete      False" in out.stdout
-    info = json.loads(run("route", "info", "--json", str(path)).stdout)
+    info = json.loads(run("route", "info", "--json", str(staged)).stdout)
     assert info["complete"] is False and info["nodes"] == 2 and info["odometry_samples"] == 3
     with pytest.raises(RouteError, match="incomplete"):
-        Route.open(path, require_complete=True)
+        Route.open(staged, require_complete=True)
 
     bag, _ = tiny_bag
-    one_line_error(run("teach", "--bag", str(bag), "--out", str(path), "--selection", FIXED, "--odometry", GT_ODOM,
-                       "--quiet"), "already exists")
     rebuilt = run("teach", "--bag", str(bag), "--out", str(path), "--selection", FIXED, "--odometry", GT_ODOM,
-                  "--quiet", "--overwrite")
+                  "--quiet")
     assert rebuilt.returncode == 0, rebuilt.stderr
     with Route.open(path, require_complete=True) as route:
         assert route.complete and len(route.node_ids) > 2
+    one_line_error(run("teach", "--bag", str(bag), "--out", str(path), "--selection", FIXED, "--odometry", GT_ODOM,
+                       "--quiet"), "already exists")
 
 
 # ----------------------------------------------------------------------------- teach, adaptive

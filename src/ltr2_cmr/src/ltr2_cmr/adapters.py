@@ -45,13 +45,26 @@ Dataset files (no header: ``stamp`` and ``frame_id`` are arguments):
 
 Every failure raises :class:`~ltr2_cmr.frames.FrameError` with a one-line message;
 empty or all-NaN clouds are not failures: they give 0-point frames.
+
+Faulty values. A header stamp that is no time (missing, not finite, negative) raises
+:class:`StampError` (a ``FrameError``; ``reason`` ``"invalid_stamp"``); a stamp of 0 is read
+as 0 (ROS's "unset": the repeat node refuses it, an internal transport such as the
+registration service may carry it). Points with a
+non-finite per-point LiDAR time, and radar points with a non-finite power among points with a
+finite one, are dropped (they cannot be deskewed / weighted); a radar frame whose power is
+non-finite throughout (a layout without power, or a relay of one) keeps its points with power
+NaN: the CMR then runs without intensity (``ltr2_cmr.preprocess.radar_has_power``). The
+message readers take a ``counts`` mapping (e.g. a ``collections.Counter``) to which they add
+the points dropped, by reason: ``nonfinite_time``, ``nonfinite_power``, and the frames whose
+configured power field held no finite value, ``frames_without_power``.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping, MutableMapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -86,22 +99,41 @@ TJ4D_RADAR_COLUMNS: dict[str, int] = {
 }
 
 
+#: what a message reader counts in ``counts`` (module doc, "Faulty values")
+DROP_REASONS = ("nonfinite_time", "nonfinite_power", "frames_without_power")
+
+
+class StampError(FrameError):
+    """A message whose header stamp is no time: missing, not finite or negative."""
+
+    reason = "invalid_stamp"
+
+
 # ----------------------------------------------------------------------------- helpers
 def stamp_to_sec(stamp: Any) -> float:
     """Seconds of a ROS time: rosbags (``sec``/``nanosec``), rospy (``secs``/``nsecs``,
-    ``to_sec()``) or a plain number."""
+    ``to_sec()``) or a plain number. A stamp that is not finite raises :class:`StampError`."""
     if stamp is None:
-        raise FrameError("message has no header stamp")
-    if hasattr(stamp, "sec") and hasattr(stamp, "nanosec"):
-        return int(stamp.sec) + int(stamp.nanosec) * 1e-9
-    if hasattr(stamp, "secs") and hasattr(stamp, "nsecs"):
-        return int(stamp.secs) + int(stamp.nsecs) * 1e-9
-    if hasattr(stamp, "to_sec"):
-        return float(stamp.to_sec())
+        raise StampError("message has no header stamp")
     try:
-        return float(stamp)
-    except (TypeError, ValueError):
-        raise FrameError(f"cannot read a time from {type(stamp).__name__}") from None
+        if hasattr(stamp, "sec") and hasattr(stamp, "nanosec"):
+            t = int(stamp.sec) + int(stamp.nanosec) * 1e-9
+        elif hasattr(stamp, "secs") and hasattr(stamp, "nsecs"):
+            t = int(stamp.secs) + int(stamp.nsecs) * 1e-9
+        elif hasattr(stamp, "to_sec"):
+            t = float(stamp.to_sec())
+        else:
+            t = float(stamp)
+    except (TypeError, ValueError, OverflowError):  # int(nan), float("abc")
+        raise StampError(f"cannot read a time from {type(stamp).__name__} {stamp!r}") from None
+    if not math.isfinite(t):
+        raise StampError(f"header stamp {t} is not finite")
+    return t
+
+
+def _count(counts: MutableMapping[str, int] | None, key: str, n: int) -> None:
+    if counts is not None and n:
+        counts[key] = counts.get(key, 0) + int(n)
 
 
 def _cfg(cfg: Any, key: str, default: Any) -> Any:
@@ -126,11 +158,18 @@ def _names(cfg: Any, defaults: Mapping[str, str | None]) -> dict[str, str | None
     return out
 
 
-def _header(msg: Any) -> tuple[float, str]:
+def _header(msg: Any, what: str) -> tuple[float, str]:
+    """Stamp (s) and frame id of a message; :class:`StampError` for a stamp that is no time."""
     header = getattr(msg, "header", None)
     if header is None:
-        raise FrameError(f"{type(msg).__name__} has no header")
-    return stamp_to_sec(getattr(header, "stamp", None)), str(getattr(header, "frame_id", ""))
+        raise FrameError(f"{what}: {type(msg).__name__} has no header")
+    try:
+        stamp = stamp_to_sec(getattr(header, "stamp", None))
+    except StampError as exc:
+        raise StampError(f"{what}: {exc}") from None
+    if stamp < 0.0:
+        raise StampError(f"{what}: header stamp {stamp:g} is negative")
+    return stamp, str(getattr(header, "frame_id", ""))
 
 
 def _check_frame(what: str, frame_id: str, cfg: Any, default_frame: str) -> None:
@@ -212,7 +251,8 @@ def ring_from_elevation(points: np.ndarray, ring_elevations_deg: Sequence[float]
 
 
 # ----------------------------------------------------------------------------- LiDAR
-def lidar_from_pointcloud2(msg: Any, cfg: Any = None, *, topic: str | None = None) -> LidarFrame:
+def lidar_from_pointcloud2(msg: Any, cfg: Any = None, *, topic: str | None = None,
+                           counts: MutableMapping[str, int] | None = None) -> LidarFrame:
     """One LiDAR PointCloud2 (rslidar_sdk XYZIRT / XYZI, or generic) -> ``LidarFrame``.
 
     ``cfg`` gives ``layout``, ``frame_id`` (checked when ``check_frame_id``),
@@ -220,7 +260,8 @@ def lidar_from_pointcloud2(msg: Any, cfg: Any = None, *, topic: str | None = Non
     ``timestamp_mode`` (``absolute``: the field is UNIX seconds, as rslidar_sdk writes;
     ``relative``: seconds after the header stamp; ``auto``: absolute when the values lie
     within an hour of the header stamp) and ``timestamp_scale`` (field units -> s).
-    ``topic`` (default ``cfg.topic``) only names the cloud in error messages.
+    ``topic`` (default ``cfg.topic``) only names the cloud in error messages. Points with a
+    non-finite time are dropped, counted in ``counts["nonfinite_time"]``.
     """
     topic = topic or _cfg(cfg, "topic", "?")
     what = f"PointCloud2 on {topic}"
@@ -229,7 +270,7 @@ def lidar_from_pointcloud2(msg: Any, cfg: Any = None, *, topic: str | None = Non
         raise FrameError(f"{what}: unknown lidar layout {layout!r}; use one of {list(LIDAR_LAYOUTS)}")
     required, point_step = LIDAR_LAYOUTS[layout]
     names = _names(cfg, DEFAULT_LIDAR_FIELDS)
-    stamp, frame_id = _header(msg)
+    stamp, frame_id = _header(msg, what)
     _check_frame(what, frame_id, cfg, "rslidar")
     present = _field_names_of(msg)
     _require(present, names, required, what)
@@ -238,6 +279,11 @@ def lidar_from_pointcloud2(msg: Any, cfg: Any = None, *, topic: str | None = Non
     arr = structured_from_pointcloud2(msg, what)
 
     xyz, keep = _finite_xyz(arr, names)
+    ts_name = names.get("timestamp")
+    if ts_name is not None and ts_name in present:  # a point without a time cannot be deskewed
+        timed = np.isfinite(np.asarray(arr[ts_name], dtype=np.float64).reshape(-1))
+        _count(counts, "nonfinite_time", int(np.count_nonzero(keep & ~timed)))
+        keep &= timed
     pts = xyz[keep]
 
     def column(key: str) -> np.ndarray | None:
@@ -276,8 +322,21 @@ def lidar_from_pointcloud2(msg: Any, cfg: Any = None, *, topic: str | None = Non
 
 
 # ----------------------------------------------------------------------------- radar
+def _power_keep(power: np.ndarray, keep: np.ndarray, counts: MutableMapping[str, int] | None) -> np.ndarray:
+    """``keep`` without the points whose power is not finite, when some kept point has a finite
+    one; all of them non-finite: a frame without power readings (module doc), kept whole."""
+    finite = np.isfinite(power)
+    if not keep.any():
+        return keep
+    if not finite[keep].any():
+        _count(counts, "frames_without_power", 1)
+        return keep
+    _count(counts, "nonfinite_power", int(np.count_nonzero(keep & ~finite)))
+    return keep & finite
+
+
 def _radar_frame(arr: np.ndarray, present: Sequence[str], names: Mapping[str, str | None], cfg: Any,
-                 stamp: float, frame_id: str, what: str) -> RadarFrame:
+                 stamp: float, frame_id: str, what: str, counts: MutableMapping[str, int] | None) -> RadarFrame:
     xyz, keep = _finite_xyz(arr, names)
     doppler = np.asarray(arr[names["doppler"]], dtype=np.float64).reshape(-1)
     keep &= np.isfinite(doppler)
@@ -288,8 +347,12 @@ def _radar_frame(arr: np.ndarray, present: Sequence[str], names: Mapping[str, st
     if power_kind not in POWER_KINDS:
         raise FrameError(f"{what}: unknown power_kind {power_kind!r}; use one of {list(POWER_KINDS)}")
     power_name = names.get("power")
-    power = (np.full(int(keep.sum()), np.nan) if power_name is None
-             else np.asarray(arr[power_name], dtype=np.float64)[keep])
+    if power_name is None:  # a layout without power: the CMR runs without intensity
+        power = np.full(int(keep.sum()), np.nan)
+    else:
+        raw_power = np.asarray(arr[power_name], dtype=np.float64).reshape(-1)
+        keep = _power_keep(raw_power, keep, counts)
+        power = raw_power[keep]
     used = {names[k] for k in ("x", "y", "z", "doppler", "power") if names.get(k) is not None}
     extras = {n: np.asarray(arr[n], dtype=np.float64)[keep] for n in present if n not in used}
     return RadarFrame(stamp=stamp, points=xyz[keep], doppler=sign * doppler[keep], power_db=power,
@@ -301,16 +364,17 @@ def _radar_required(names: Mapping[str, str | None]) -> list[str]:
     return ["doppler"] + (["power"] if names.get("power") is not None else [])
 
 
-def radar_from_pointcloud(msg: Any, cfg: Any = None, *, topic: str | None = None) -> RadarFrame:
+def radar_from_pointcloud(msg: Any, cfg: Any = None, *, topic: str | None = None,
+                          counts: MutableMapping[str, int] | None = None) -> RadarFrame:
     """Oculii ``sensor_msgs/PointCloud`` (points + channels Doppler Range Power Alpha Beta).
 
     Channel names come from ``cfg.field_names`` (``doppler``, ``power``; x y z are the
     points); every other channel lands in ``extras``. ``topic`` (default ``cfg.topic``)
-    names the message in errors.
+    names the message in errors; ``counts`` gets the dropped points (module doc).
     """
     topic = topic or _cfg(cfg, "topic", "?")
     what = f"PointCloud on {topic}"
-    stamp, frame_id = _header(msg)
+    stamp, frame_id = _header(msg, what)
     _check_frame(what, frame_id, cfg, "oculii")
     points = getattr(msg, "points", None)
     channels = getattr(msg, "channels", None)
@@ -325,23 +389,25 @@ def radar_from_pointcloud(msg: Any, cfg: Any = None, *, topic: str | None = None
         arr = channels_to_structured(xyz, chans)
     except ValueError as exc:
         raise FrameError(f"{what}: {exc}") from None
-    return _radar_frame(arr, present, names, cfg, stamp, frame_id, what)
+    return _radar_frame(arr, present, names, cfg, stamp, frame_id, what, counts)
 
 
-def radar_from_pointcloud2(msg: Any, cfg: Any = None, *, topic: str | None = None) -> RadarFrame:
+def radar_from_pointcloud2(msg: Any, cfg: Any = None, *, topic: str | None = None,
+                           counts: MutableMapping[str, int] | None = None) -> RadarFrame:
     """Oculii 17-field PointCloud2 (or any PointCloud2 radar named by ``cfg.field_names``).
 
-    ``topic`` defaults to ``cfg.topic_pcl2`` and only names the message in errors.
+    ``topic`` defaults to ``cfg.topic_pcl2`` and only names the message in errors; ``counts``
+    gets the dropped points (module doc).
     """
     topic = topic or _cfg(cfg, "topic_pcl2", None) or _cfg(cfg, "topic", "?")
     what = f"PointCloud2 on {topic}"
-    stamp, frame_id = _header(msg)
+    stamp, frame_id = _header(msg, what)
     _check_frame(what, frame_id, cfg, "oculii")
     names = _names(cfg, DEFAULT_RADAR_FIELDS)
     present = _field_names_of(msg)
     _require(present, names, ["x", "y", "z", *_radar_required(names)], what)
     arr = structured_from_pointcloud2(msg, what)
-    return _radar_frame(arr, present, names, cfg, stamp, frame_id, what)
+    return _radar_frame(arr, present, names, cfg, stamp, frame_id, what, counts)
 
 
 # ----------------------------------------------------------------------------- datasets
@@ -371,7 +437,7 @@ def read_vod_radar(path: str | os.PathLike[str], *, doppler_sign: float = 1.0, v
     a = _read_bin(path, len(VOD_RADAR_COLUMNS), "VoD radar file")
     col = {n: a[:, i] for i, n in enumerate(VOD_RADAR_COLUMNS)}
     other = "v_r_compensated" if velocity == "v_r" else "v_r"
-    keep = np.isfinite(a[:, :3]).all(axis=1) & np.isfinite(col[velocity])
+    keep = _power_keep(col["rcs"], np.isfinite(a[:, :3]).all(axis=1) & np.isfinite(col[velocity]), None)
     return RadarFrame(
         stamp=float(stamp), points=a[keep, :3], doppler=float(doppler_sign) * col[velocity][keep],
         power_db=col["rcs"][keep], frame_id=frame_id, power_kind="rcs_dbsm",
@@ -416,7 +482,7 @@ def read_tj4d_radar(path: str | os.PathLike[str], *, columns: Mapping[str, int] 
     a = _read_bin(path, num_columns, "TJ4D radar file")
     xyz = a[:, [cols["x"], cols["y"], cols["z"]]]
     doppler = a[:, cols["doppler"]]
-    keep = np.isfinite(xyz).all(axis=1) & np.isfinite(doppler)
+    keep = _power_keep(a[:, cols["power"]], np.isfinite(xyz).all(axis=1) & np.isfinite(doppler), None)
     extras = {k: a[keep, int(v)] for k, v in cols.items() if k not in ("x", "y", "z", "doppler", "power")}
     return RadarFrame(stamp=float(stamp), points=xyz[keep], doppler=float(doppler_sign) * doppler[keep],
                       power_db=a[keep, cols["power"]], frame_id=frame_id, power_kind=power_kind, extras=extras)

@@ -8,11 +8,12 @@ odometry (kiss-icp deskews the same way internally); benchmarks use ground truth
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 
 import numpy as np
 
-from ltr2_cmr.frames import LidarFrame
+from ltr2_cmr.frames import FrameError, LidarFrame
 from ltr2_gtsam.se3 import invert
 
 
@@ -22,11 +23,26 @@ def deskew(frame: LidarFrame, pose_at: Callable[[np.ndarray], np.ndarray], t_ref
 
     ``pose_at(times) -> (K, 4, 4)`` gives T_world_lidar. Points are grouped into
     ``time_bins`` bins of firing time (a column group) so only K poses are evaluated.
+    Points whose time is not finite cannot be placed in time and are left out of the
+    result (the driver adapter drops them already, counted); a reference time that is not
+    finite raises :class:`~ltr2_cmr.frames.FrameError`, before any pose is asked for.
     """
     if frame.timestamps is None or len(frame) == 0:
         return frame
     t_ref = frame.stamp if t_ref is None else t_ref
-    ts = frame.timestamps
+    if t_ref is None or not math.isfinite(float(t_ref)):
+        raise FrameError(f"deskew: reference time {t_ref} is not finite (the frame's stamp)")
+    if int(time_bins) < 1:
+        raise FrameError(f"deskew: time_bins must be >= 1, got {time_bins}")
+    ts = np.asarray(frame.timestamps, dtype=np.float64).reshape(-1)
+    if ts.shape[0] != len(frame):
+        raise FrameError(f"deskew: {ts.shape[0]} timestamps for {len(frame)} points")
+    timed = np.isfinite(ts)
+    if not timed.all():
+        frame = _subset(frame, timed)
+        ts = ts[timed]
+        if len(frame) == 0:
+            return frame
     edges = np.linspace(ts.min(), ts.max() + 1e-9, time_bins + 1)
     bins = np.clip(np.digitize(ts, edges) - 1, 0, time_bins - 1)
     centres = 0.5 * (edges[:-1] + edges[1:])
@@ -38,3 +54,13 @@ def deskew(frame: LidarFrame, pose_at: Callable[[np.ndarray], np.ndarray], t_ref
     pts = np.einsum("nij,nj->ni", R, frame.points) + t
     return LidarFrame(stamp=t_ref, points=pts, intensity=frame.intensity, frame_id=frame.frame_id,
                       ring=frame.ring, timestamps=np.full(len(pts), t_ref), num_rings=frame.num_rings)
+
+
+def _subset(frame: LidarFrame, keep: np.ndarray) -> LidarFrame:
+    """The frame's points where ``keep`` (every per-point array cut the same way)."""
+    def cut(a: np.ndarray | None) -> np.ndarray | None:
+        return None if a is None else np.asarray(a)[keep]
+
+    return LidarFrame(stamp=frame.stamp, points=np.asarray(frame.points)[keep], intensity=cut(frame.intensity),
+                      frame_id=frame.frame_id, ring=cut(frame.ring), timestamps=cut(frame.timestamps),
+                      num_rings=frame.num_rings)

@@ -64,6 +64,7 @@ __all__ = [
     "crop_lidar_fov",
     "fov_mask",
     "radar_power_db",
+    "radar_has_power",
     "pseudo_radar_intensity",
     "normalize_intensity",
     "Projection",
@@ -78,7 +79,7 @@ __all__ = [
 
 
 class _Model(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
 
 class NormalizationConfig(_Model):
@@ -220,6 +221,17 @@ def radar_power_db(radar: RadarFrame) -> np.ndarray:
     if radar.power_kind != "snr_db":
         raise ValueError(f"unknown radar power_kind '{radar.power_kind}' (snr_db or rcs_dbsm)")
     return p
+
+
+def radar_has_power(radar: RadarFrame) -> bool:
+    """Whether the frame carries power readings: some point has a finite power.
+
+    A radar configured without a power field gives NaN throughout (``ltr2_cmr.adapters``, and
+    the runs recorded from it); its points are kept with intensity 0, so the network runs
+    without the intensity input instead of losing the whole frame.
+    """
+    p = np.asarray(radar.power_db, dtype=float).reshape(-1)
+    return bool(np.isfinite(p).any()) or len(radar) == 0
 
 
 def pseudo_radar_intensity(power_db: np.ndarray, range_m: np.ndarray, alpha_per_km: float = 0.03) -> np.ndarray:
@@ -538,7 +550,9 @@ def preprocess_pair(lidar: LidarFrame, radar: RadarFrame, T_l_r_prior: np.ndarra
     if not (len(power_db) == len(doppler) == len(r_pts)):
         raise ValueError(f"radar frame: {len(r_pts)} points, {len(power_db)} powers, {len(doppler)} Dopplers")
     rng = np.linalg.norm(r_pts, axis=1)
-    keep = (np.all(np.isfinite(r_pts), axis=1) & np.isfinite(power_db)
+    # a frame without power readings keeps its points (intensity 0, see radar_has_power)
+    power_ok = np.isfinite(power_db) if radar_has_power(radar) else np.ones(len(r_pts), dtype=bool)
+    keep = (np.all(np.isfinite(r_pts), axis=1) & power_ok
             & (rng >= cfg.min_range_m) & (rng <= cfg.max_range_m) & (rng > 0.0))
     r_pts, power_db, doppler, rng = r_pts[keep], power_db[keep], doppler[keep], rng[keep]
     pseudo = pseudo_radar_intensity(power_db, rng, cfg.atmospheric_alpha_per_km)

@@ -17,7 +17,9 @@ Methods (``--method``):
 
 Outputs under ``--out``: ``results.json`` (the issue's fields, the config, the git
 revision), ``frames.jsonl`` (per-frame log), ``repeat.png`` (the repeat path coloured by
-its error over the teach path, like the paper's Fig. 1b).
+its error over the teach path, like the paper's Fig. 1b), each written to a temporary file
+and renamed into place. The teach ground truth is cached beside the route, keyed on the
+route's content digest (:func:`teach_ground_truth`).
 """
 
 from __future__ import annotations
@@ -33,6 +35,7 @@ from typing import Any
 import numpy as np
 
 from ltr2_cmr.frames import LidarFrame, RadarFrame
+from ltr2_core.atomic import atomic_path, write_json
 from ltr2_gtsam.se3 import invert
 
 LIDAR_METHODS = {"lidar-gicp": "gicp"}
@@ -87,20 +90,53 @@ def _meta_of_bag(bag: Path) -> dict:
     return json.loads(meta.read_text()) if meta.exists() else {}
 
 
-def teach_ground_truth(route_path: Path, source_bag: Path) -> tuple[np.ndarray, np.ndarray]:
-    """Teach ground-truth base poses (world) for the evaluation; cached beside the route."""
+def teach_ground_truth(route_path: Path, source_bag: Path,
+                       route_digest: str | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Teach ground-truth base poses (world) for the evaluation, from the route's teach bag.
+
+    Cached beside the route (``ROUTE.teach_gt.npz``) together with the route's content digest
+    (:attr:`ltr2_gtsam.route_db.Route.content_digest`, read from the route unless given): a
+    route rebuilt since (``ltr2 teach --overwrite``, from this bag or another) has another
+    digest, and its truth is read from the bag again instead of judging the repeat against
+    the old drive. The cache is written to a temporary file and renamed into place.
+    """
+    route_path, source_bag = Path(route_path), Path(source_bag)
+    if route_digest is None:
+        from ltr2_gtsam.route_db import Route
+
+        with Route.open(route_path, require_complete=True) as route:
+            route_digest = route.content_digest
     cache = route_path.with_name(route_path.name + ".teach_gt.npz")
-    if cache.exists():
-        d = np.load(cache)
-        return d["stamps"], d["T_world_base"]
+    cached = _cached_ground_truth(cache, route_digest)
+    if cached is not None:
+        return cached
     if not source_bag.exists():
+        why = "holds another build of the route" if cache.exists() else "does not exist"
         raise ClosedLoopError(f"the evaluation needs the teach ground truth: {source_bag} is missing "
-                              f"and there is no {cache.name}")
+                              f"and {cache.name} {why}")
     from ltr2_cmr import bagio
 
     t, T, _ = bagio.read_odometry(source_bag, "/ground_truth/odom")
-    np.savez_compressed(cache, stamps=t, T_world_base=T)
+    if route_digest is not None:  # an incomplete route has no digest: nothing to key a cache on
+        with atomic_path(cache, overwrite=True) as tmp, open(tmp, "wb") as f:  # a file object: no ".npz" added
+            np.savez_compressed(f, stamps=t, T_world_base=T, route_digest=np.array(route_digest))
     return t, T
+
+
+def _cached_ground_truth(cache: Path, route_digest: str | None) -> tuple[np.ndarray, np.ndarray] | None:
+    """The cached teach truth when ``cache`` was made for the route with ``route_digest``, else None
+    (no cache, one of another build or from before digests were recorded, or a damaged file)."""
+    import zipfile
+
+    if route_digest is None or not cache.is_file():
+        return None
+    try:
+        with np.load(cache, allow_pickle=False) as d:
+            if "route_digest" not in d.files or str(d["route_digest"]) != route_digest:
+                return None
+            return d["stamps"], d["T_world_base"]
+    except (OSError, ValueError, KeyError, zipfile.BadZipFile):
+        return None
 
 
 def _lidar_frame_from_scan(scan: Any, v: float, w: float, T_base_lidar: np.ndarray) -> LidarFrame:
@@ -228,7 +264,7 @@ def run_closed_loop(cfg: ClosedLoopConfig, out: Path, progress: bool = True) -> 
     node_frames = _radar_node_frames(route, source_bag, invert(T_bl) @ T_br) if mode == "radar-teach" else None
     pipeline = RepeatPipeline(route, rcfg, method, T_bl, T_br, load_doppler_config(), node_frames=node_frames,
                               T_base_sensor=T_bl if mode == "lidar" else None)
-    gt_t, gt_T = teach_ground_truth(route_path, source_bag)
+    gt_t, gt_T = teach_ground_truth(route_path, source_bag, route.content_digest)
     recorder = None
     if cfg.record:
         settings = {"repeat": json.loads(rcfg.model_dump_json()), "registration": method.cfg.model_dump(mode="json"),
@@ -389,13 +425,16 @@ def run_closed_loop(cfg: ClosedLoopConfig, out: Path, progress: bool = True) -> 
         "latency_ms_max": _stat(lat_tracking, np.max),
         "frames": frames, "sim_seconds": round(sim.time, 2), "wall_seconds": round(wall, 1),
         "states": {s: sum(1 for r in rows if r["state"] == s) for s in sorted({r["state"] for r in rows})},
+        #: input faults: frames rejected unprocessed and points dropped, by reason; automatic resets
+        "rejected_frames": dict(pipeline.rejected), "dropped_points": dict(pipeline.dropped_points),
+        "resets": pipeline.resets,
         "checkpoint": None if choice is None else choice.as_dict(),
         "recorded_run": None if recorder is None else recorder.run_id,
         "config": json.loads(rcfg.model_dump_json()), "registration": method.cfg.model_dump(mode="json"),
         "closed_loop": cfg.__dict__, "git_revision": revision,
     }
-    (out / "results.json").write_text(json.dumps(result, indent=2, default=str))
-    with open(out / "frames.jsonl", "w") as f:
+    write_json(out / "results.json", result, default=str)
+    with atomic_path(out / "frames.jsonl", overwrite=True) as tmp, open(tmp, "w") as f:
         for r in frame_log:
             f.write(r + "\n")
     plot_repeat(out / "repeat.png", teach_xy, np.asarray(xy_rep).reshape(-1, 2), np.asarray(ate),
@@ -444,5 +483,6 @@ def plot_repeat(path: Path, teach_xy: np.ndarray, repeat_xy: np.ndarray, err: np
     ax.set_title(title, fontsize=9)
     ax.legend(loc="best", fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    with atomic_path(path, overwrite=True) as tmp:
+        fig.savefig(tmp, dpi=120, format="png")
     plt.close(fig)

@@ -18,10 +18,26 @@ beyond ``max_weak_axis_dead_reckoning_m`` since the last accepted registration t
 its node's weakest direction (a corridor's axis: the registrations there hold the cross-track
 position and the heading, the along-track position is the Doppler's and the wheels').
 
-``STOPPED`` is the safe state above localization: stale radar (cleared by the next frame,
-which also drops OK to DEGRADED), a time jump backwards, a fault or the route end (both
+``STOPPED`` is the safe state above localization: stale radar or an unreadable clock
+(cleared by the next frame, which also drops OK to DEGRADED), a fault or the route end (both
 latched until :meth:`HealthMonitor.reset`). The localization state is kept underneath, so a
-stale gap cannot get the robot out of LOST. Pure Python; no ROS types.
+stale gap cannot get the robot out of LOST.
+
+Sensor faults are frame faults, not mission faults. :meth:`HealthMonitor.screen_frame` screens
+every frame's stamp before it is processed and rejects it, with a reason (:data:`REJECT_REASONS`),
+when the stamp is no time (not finite, negative), lies more than ``max_future_stamp_s`` ahead
+of the clock (ROS time) or more than ``max_past_stamp_s`` behind it, or does not come after the
+last accepted frame (out of order, a duplicate). Without a clock reading the last accepted
+frame is the reference: a frame more than ``max_future_stamp_s`` after it is rejected unless
+``restart_after_frames`` frames in a row agree on the new time (a gap in the data, accepted
+then). A rejected frame changes nothing; the next good one is processed as usual, and the
+stale check stops the robot when nothing but rejected frames arrive. The one stamp fault that
+resets is a real backward jump of the whole clock (``rosbag play --loop``, a restarted
+simulator): the clock read back by more than ``clock_jump_back_s``, or, without a clock,
+``restart_after_frames`` frames in a row consistently before the last accepted one. The
+monitor then resets itself (LOST, not localized, relocalization requested; counted in
+``resets``, the transition logged with the reason) and the frame that showed it starts the
+new run. Pure Python; no ROS types.
 """
 
 from __future__ import annotations
@@ -35,9 +51,13 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 
 class HealthConfig(BaseModel):
-    """Parameters of the health monitor (``health:`` in ``config/ltr2.yaml``)."""
+    """Parameters of the health monitor (``health:`` in ``config/ltr2.yaml``).
 
-    model_config = ConfigDict(extra="forbid")
+    Every bound is a finite number (``inf`` / ``nan`` are refused: they would switch a safety
+    check off silently) inside the range its field gives; none has a value that means "off".
+    """
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     min_score_ok: float = Field(0.5, ge=0.0, le=1.0)  #: registration score for OK (higher is better)
     min_score_degraded: float = Field(0.3, ge=0.0, le=1.0)  #: below: a failed frame
@@ -50,8 +70,22 @@ class HealthConfig(BaseModel):
     #: distance since the last accepted registration whose node observed its weak direction
     #: (``ltr2_cmr.degeneracy``): along a corridor only the motion carries the along-track position
     max_weak_axis_dead_reckoning_m: float = Field(350.0, gt=0.0)
-    stale_sensor_s: float = Field(0.5, gt=0.0)  #: no radar frame for this long → STOPPED
-    max_time_jump_back_s: float = Field(0.05, ge=0.0)  #: stamps older than the last by more → STOPPED
+    stale_sensor_s: float = Field(0.5, gt=0.0)  #: no accepted radar frame for this long → STOPPED
+    #: a frame before the last accepted one is rejected (out of order); one more than this before
+    #: it also counts toward a restarted clock when no clock reading comes with the frames
+    max_time_jump_back_s: float = Field(0.05, ge=0.0)
+    #: a frame stamped more than this ahead of the clock (ROS time; without one, of the last
+    #: accepted frame) is rejected: a glitch, or a sensor clock that is not synchronised
+    max_future_stamp_s: float = Field(0.5, gt=0.0)
+    #: a frame stamped more than this behind the clock is rejected: too old to steer by (a
+    #: bag played without ``--clock`` / ``/use_sim_time`` gives nothing but these)
+    max_past_stamp_s: float = Field(2.0, gt=0.0)
+    #: the clock read back by more than this (``rosbag play --loop``, a restarted simulator):
+    #: an automatic reset (LOST, not localized, relocalization requested)
+    clock_jump_back_s: float = Field(1.0, gt=0.0)
+    #: without a clock: this many frames in a row agreeing on a new time, far from the last
+    #: accepted frame, are the clock itself (before it: a reset; after it: a gap)
+    restart_after_frames: int = Field(3, ge=1)
     degraded_speed_scale: float = Field(0.5, ge=0.0, le=1.0)  #: speed factor in DEGRADED
 
     @model_validator(mode="after")
@@ -67,6 +101,27 @@ class HealthConfig(BaseModel):
         if isinstance(data.get("health"), dict):
             data = dict(data["health"])
         return cls(**data)
+
+
+#: why :meth:`HealthMonitor.screen_frame` rejected a frame (the keys of the repeat's counters)
+REJECT_REASONS: tuple[str, ...] = ("invalid_stamp", "future_stamp", "past_stamp", "out_of_order")
+
+
+class FrameVerdict(NamedTuple):
+    """What :meth:`HealthMonitor.screen_frame` says of one frame's stamp."""
+
+    ok: bool  #: process the frame
+    reason: str = ""  #: rejected: one of :data:`REJECT_REASONS`
+    detail: str = ""  #: rejected: one line for the log
+    reset: str = ""  #: the automatic reset (a clock jumped back) this frame or its clock reading caused
+
+
+class _Candidate(NamedTuple):
+    """Frames in a row that agree on a time far from the last accepted frame (no clock)."""
+
+    direction: str  #: "back" or "ahead"
+    last: float  #: the newest of them
+    count: int
 
 
 class HealthState(StrEnum):
@@ -85,7 +140,7 @@ class HealthStatus:
     may_drive: bool  #: False in LOST and STOPPED: command zero velocity
     speed_scale: float  #: 1 in OK, degraded_speed_scale in DEGRADED, 0 otherwise
     request_relocalization: bool  #: LOST (and not latched stopped): run place recognition
-    reset_required: bool = False  #: latched STOPPED (time jump, fault, route end): call reset()
+    reset_required: bool = False  #: latched STOPPED (a fault, the route end): call reset()
     stamp: float | None = None  #: of the event that produced this status
     consecutive_failures: int = 0
     consecutive_successes: int = 0
@@ -105,11 +160,14 @@ _LATCHED = "latched"
 
 
 class HealthMonitor:
-    """The health state machine; feed it every radar frame and call :meth:`check_stale` from a timer.
+    """The health state machine; screen every radar frame (:meth:`screen_frame`), feed it the
+    frames it accepts (:meth:`update_frame`) and call :meth:`check_stale` from a timer.
 
     Starts (and :meth:`reset` returns) in LOST, "not localized": the initial localization is a
     relocalization (place recognition against all teach nodes), reported by :meth:`relocalized`.
-    ``transitions`` holds the last ``max_transitions`` state changes for the per-frame log.
+    ``transitions`` holds the last ``max_transitions`` state changes for the per-frame log;
+    ``resets`` counts the automatic resets (a clock that jumped back) and ``last_reset`` says why
+    the last one happened.
     """
 
     def __init__(self, config: HealthConfig | None = None, max_transitions: int = 1000) -> None:
@@ -117,13 +175,19 @@ class HealthMonitor:
         self.max_transitions = int(max_transitions)
         self.transitions: list[Transition] = []
         self._reported: HealthState | None = None
+        self.resets = 0
+        self.last_reset = ""
         self.reset()
 
     # ----------------------------------------------------------------- state handling
-    def reset(self, stamp: float | None = None) -> HealthStatus:
-        """Back to "not localized" (LOST, relocalization requested); clears stops, counters, clocks."""
+    def reset(self, stamp: float | None = None, reason: str = "") -> HealthStatus:
+        """Back to "not localized" (LOST, relocalization requested); clears stops, counters, clocks.
+
+        ``reason`` (an automatic reset's cause) goes into the LOST reason and the logged transition.
+        """
         self._loc = HealthState.LOST
-        self._loc_reason = "lost: not localized yet; relocalization requested"
+        self._loc_reason = (f"lost: {reason}; reset, relocalization requested" if reason
+                            else "lost: not localized yet; relocalization requested")
         self._stop_kind: str | None = None
         self._stop_reason = ""
         self._failures = 0
@@ -132,7 +196,18 @@ class HealthMonitor:
         self._last_stamp: float | None = None
         self._last_received: float | None = None
         self._watch_start: float | None = None
+        self._last_clock: float | None = None
+        self._candidate: _Candidate | None = None
+        if reason and self._reported is HealthState.LOST:  # logged even when it was LOST already
+            self._append(Transition(stamp, HealthState.LOST, HealthState.LOST, self._loc_reason))
         return self._sync(stamp)
+
+    def _auto_reset(self, reason: str, stamp: float | None) -> str:
+        """The automatic reset of a clock that jumped back; returns ``reason``."""
+        self.resets += 1
+        self.last_reset = reason
+        self.reset(stamp, reason)
+        return reason
 
     def status(self, stamp: float | None = None) -> HealthStatus:
         """The current status (no update)."""
@@ -155,12 +230,15 @@ class HealthMonitor:
         out, self.transitions = self.transitions, []
         return out
 
+    def _append(self, tr: Transition) -> None:
+        self.transitions.append(tr)
+        if len(self.transitions) > self.max_transitions:
+            del self.transitions[: len(self.transitions) - self.max_transitions]
+
     def _sync(self, stamp: float | None) -> HealthStatus:
         st = self.status(stamp)
         if st.state != self._reported:
-            self.transitions.append(Transition(stamp, self._reported, st.state, st.reason))
-            if len(self.transitions) > self.max_transitions:
-                del self.transitions[: len(self.transitions) - self.max_transitions]
+            self._append(Transition(stamp, self._reported, st.state, st.reason))
             self._reported = st.state
         return st
 
@@ -170,6 +248,92 @@ class HealthMonitor:
 
     def _set_loc(self, state: HealthState, reason: str) -> None:
         self._loc, self._loc_reason = state, reason
+
+    # ----------------------------------------------------------------- stamps and the clock
+    @staticmethod
+    def _clock_value(now: float | None) -> float | None:
+        """A usable clock reading, or None (none given; ROS time 0: /clock not received yet)."""
+        if now is None:
+            return None
+        try:
+            now = float(now)
+        except (TypeError, ValueError):
+            return None
+        return now if math.isfinite(now) and now > 0.0 else None
+
+    def observe_clock(self, now: float | None) -> str:
+        """Note a clock reading; when it went back by more than ``clock_jump_back_s``, reset
+        (automatic, logged) and return why (else "")."""
+        now = self._clock_value(now)
+        if now is None:
+            return ""
+        last = self._last_clock
+        if last is not None and now < last - self.config.clock_jump_back_s:
+            reason = f"clock jumped back {last - now:.3f} s (from {last:.3f} to {now:.3f} s)"
+            self._auto_reset(reason, now)
+            self._last_clock = now
+            return reason
+        self._last_clock = now if last is None else max(last, now)
+        return ""
+
+    def _confirm(self, stamp: float, direction: str) -> int:
+        """Count ``stamp`` among the frames in a row agreeing on a far time; their number."""
+        c = self._candidate
+        if c is not None and c.direction == direction and c.last < stamp <= c.last + self.config.max_future_stamp_s:
+            c = _Candidate(direction, stamp, c.count + 1)
+        else:
+            c = _Candidate(direction, stamp, 1)
+        self._candidate = c
+        return c.count
+
+    def screen_frame(self, stamp: float | None, now: float | None = None) -> FrameVerdict:
+        """Whether a frame stamped ``stamp`` may be processed (module doc: the stamp rules).
+
+        ``now`` is the clock (ROS time) when the frame arrived; None (or 0: no clock yet) makes
+        the last accepted frame the reference. A frame that is accepted becomes the last one; a
+        rejected frame changes nothing else (it never latches a stop). ``reset`` is set when the
+        clock reading, or this frame with the ones before it, showed a clock that jumped back:
+        the monitor has reset itself and the caller resets its own state before processing.
+        """
+        cfg = self.config
+        reset = self.observe_clock(now)
+        clock = self._clock_value(now)
+        try:
+            stamp = float(stamp)  # type: ignore[arg-type]
+        except (TypeError, ValueError):
+            return FrameVerdict(False, "invalid_stamp", f"stamp {stamp!r} is not a time", reset)
+        if not math.isfinite(stamp) or stamp < 0.0:
+            return FrameVerdict(False, "invalid_stamp", f"stamp {stamp} is not a time", reset)
+        if clock is not None:
+            if stamp > clock + cfg.max_future_stamp_s:
+                return FrameVerdict(False, "future_stamp", f"stamp {stamp:.3f} s is {stamp - clock:.3f} s ahead of "
+                                    f"the clock {clock:.3f} s (max_future_stamp_s {cfg.max_future_stamp_s:g})",
+                                    reset)
+            if stamp < clock - cfg.max_past_stamp_s:
+                return FrameVerdict(False, "past_stamp", f"stamp {stamp:.3f} s is {clock - stamp:.3f} s behind "
+                                    f"the clock {clock:.3f} s (max_past_stamp_s {cfg.max_past_stamp_s:g})", reset)
+        last = self._last_stamp
+        if last is not None and stamp <= last:
+            if clock is None and stamp < last - cfg.max_time_jump_back_s:
+                n = self._confirm(stamp, "back")
+                if n >= cfg.restart_after_frames:
+                    reset = self._auto_reset(f"stamps went back {last - stamp:.3f} s ({n} frames in a row from "
+                                             f"{last:.3f} to {stamp:.3f} s)", stamp)
+                    self._last_stamp = stamp
+                    return FrameVerdict(True, reset=reset)
+            else:
+                self._candidate = None
+            return FrameVerdict(False, "out_of_order", f"stamp {stamp:.3f} s is not after the last accepted "
+                                f"frame's {last:.3f} s", reset)
+        if clock is None and last is not None and stamp > last + cfg.max_future_stamp_s:
+            n = self._confirm(stamp, "ahead")
+            if n < cfg.restart_after_frames:
+                return FrameVerdict(False, "future_stamp", f"stamp {stamp:.3f} s is {stamp - last:.3f} s after the "
+                                    f"last accepted frame's {last:.3f} s (max_future_stamp_s "
+                                    f"{cfg.max_future_stamp_s:g}; {n} of {cfg.restart_after_frames} in a row)", reset)
+        self._candidate = None
+        self._last_stamp = stamp
+        return FrameVerdict(True, reset=reset)
 
     # ----------------------------------------------------------------- inputs
     def stop(self, reason: str, stamp: float | None = None) -> HealthStatus:
@@ -192,18 +356,17 @@ class HealthMonitor:
         failure nor a success; ``distance_since_last_accept_m`` still bounds it.
         ``weak_axis_distance_m`` is the distance since the last accepted registration whose node
         observed its weak direction; beyond ``max_weak_axis_dead_reckoning_m`` it is LOST too.
+
+        The stamp is :meth:`screen_frame`'s to judge, before the frame is processed; a stamp
+        that is no time at all is ignored here (the status is returned unchanged).
         """
         cfg = self.config
         if self._stop_kind == _LATCHED:
             return self.status(stamp)
         if stamp is None or not math.isfinite(stamp):
-            return self._latch(f"stopped: invalid frame stamp {stamp}; reset required", stamp)
-        if self._last_stamp is not None and stamp < self._last_stamp - cfg.max_time_jump_back_s:
-            return self._latch(f"stopped: time jump backwards: stamp {stamp:.3f} s is "
-                               f"{self._last_stamp - stamp:.3f} s before the last {self._last_stamp:.3f} s; "
-                               "reset required", stamp)
+            return self.status(stamp)
         self._last_stamp = stamp if self._last_stamp is None else max(self._last_stamp, stamp)
-        now = stamp if received is None else received
+        now = stamp if received is None or not math.isfinite(received) else received
         self._last_received = now if self._last_received is None else max(self._last_received, now)
 
         if self._stop_kind == _STALE:
@@ -289,25 +452,31 @@ class HealthMonitor:
         return "good", f"score {score:.2f}"
 
     def check_stale(self, now: float) -> HealthStatus:
-        """Timer check: no radar frame for ``stale_sensor_s`` → STOPPED (cleared by the next frame).
+        """Timer check: no accepted radar frame for ``stale_sensor_s`` → STOPPED (cleared by the
+        next frame). A clock read back by more than ``clock_jump_back_s`` resets the monitor
+        (automatic; ``resets`` counts it); an unreadable clock stops the robot like a stale radar.
 
         Before the first frame the gap counts from the first call.
         """
         cfg = self.config
+        try:
+            finite = now is not None and math.isfinite(float(now))
+        except (TypeError, ValueError):
+            finite = False
+        if finite:
+            now = float(now)
+            self.observe_clock(now)  # before the latch: a restarted bag replays a finished route
         if self._stop_kind == _LATCHED:
-            return self.status(now)
-        if now is None or not math.isfinite(now):
-            return self._latch(f"stopped: invalid clock {now}; reset required", now)
+            return self.status(now if finite else None)
+        if not finite:
+            self._stop_kind, self._stop_reason = _STALE, f"stopped: unreadable clock {now!r}"
+            return self._sync(None)
         ref = self._last_received if self._last_received is not None else self._watch_start
         if ref is None:
             self._watch_start = now
-            return self.status(now)
+            return self._sync(now)
         # The timer's clock and the frames arrive on different connections: a clock a little
-        # behind the last frame's stamp is a zero gap, not a jump. Only a clock far behind
-        # (a restarted bag or simulator) latches; frame stamps going back latch in update_frame.
-        if now < ref - max(cfg.stale_sensor_s, cfg.max_time_jump_back_s):
-            return self._latch(f"stopped: time jump backwards: clock {now:.3f} s is {ref - now:.3f} s before "
-                               f"the last frame {ref:.3f} s; reset required", now)
+        # behind the last frame's stamp is a zero gap.
         gap = max(now - ref, 0.0)
         if gap > cfg.stale_sensor_s:
             none_yet = " (none received yet)" if self._last_received is None else ""

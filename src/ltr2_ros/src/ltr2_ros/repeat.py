@@ -3,7 +3,13 @@
 Paper Sec. III-D, DESIGN.md section 5 "Repeat". :class:`RepeatPipeline` is shared by the
 repeat node, the closed-loop simulator runner (``ltr2 repeat``) and the tests:
 
-1. Input checks (empty / NaN clouds, time jumps, stale sensors) -> a health status.
+1. Input checks: the frame's stamp is screened first (``HealthMonitor.screen_frame``: not a
+   time, far ahead of or behind the clock, out of order); a frame that fails is rejected, its
+   reason counted in ``rejected``, and changes nothing: a sensor fault is a frame fault, the
+   next good frame is processed as usual. A clock that jumped back (``rosbag play --loop``)
+   resets the repeat by itself (``resets``): it starts over as at its first frame. Non-finite
+   points and non-finite powers among finite ones are dropped (counted in ``dropped_points``);
+   too few points left, a dropout or a stale radar -> a health status.
 2. Doppler ego-velocity (``ltr2_cmr.doppler``) -> the motion ``T_r(m-1)_rm`` between frames,
    with the yaw rate from the radar's lateral velocity at its mount offset.
 3. Place recognition on the first frame (and on relocalization requests): the frame is
@@ -33,7 +39,7 @@ import math
 import multiprocessing
 import threading
 import time
-from collections import OrderedDict
+from collections import Counter, OrderedDict
 from collections.abc import Callable
 from concurrent.futures import Future, ProcessPoolExecutor, ThreadPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
@@ -43,7 +49,7 @@ from typing import Any, Literal, NamedTuple
 
 import gtsam
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, PositiveFloat, field_validator
 
 from ltr2_cmr.degeneracy import Degeneracy, DegeneracyConfig, analyse_scan, registration_covariance, remap_translation
 from ltr2_cmr.doppler import DopplerConfig
@@ -64,30 +70,32 @@ class RepeatError(RuntimeError):
 
 
 class PlaceRecognitionConfig(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    node_stride: int = 1  #: test every k-th node (1: all, as the paper)
-    start_window: int | None = 8  #: first localization: try nodes 0..N first (None: the whole route at once)
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+    node_stride: int = Field(1, ge=1)  #: test every k-th node (1: all, as the paper)
+    #: first localization: try nodes 0..N first (None: the whole route at once)
+    start_window: int | None = Field(8, ge=1)
     #: in the start window, the first node scoring within this of the best wins: in a corridor
     #: every node scores alike and the best score put the start 8 m down the route
-    start_score_margin: float = 0.1
-    local_behind: int = 2  #: local relocalization tries these nodes behind the target ...
-    local_ahead: int = 3  #: ... and these ahead, from the dead-reckoned pose
-    max_local_correction_m: float = 1.0  #: a local relocalization may move the estimate this far
-    max_local_correction_deg: float = 10.0  #: ... and turn it this far (a 40 deg "fix" drove off the path)
+    start_score_margin: float = Field(0.1, ge=0.0)
+    local_behind: int = Field(2, ge=0)  #: local relocalization tries these nodes behind the target ...
+    local_ahead: int = Field(3, ge=0)  #: ... and these ahead, from the dead-reckoned pose
+    max_local_correction_m: float = Field(1.0, gt=0.0)  #: a local relocalization may move the estimate this far
+    #: ... and turn it this far (a 40 deg "fix" drove off the path)
+    max_local_correction_deg: float = Field(10.0, gt=0.0)
     #: successive local relocalizations together may move the estimate this far (and turn it
     #: this far) until the robot has tracked ``relocalization_memory_m`` again: in parked-cars
     #: five relocalizations around one node, each inside the 1 m above, walked the estimate
     #: 6.5 m down the track and the robot off the path
-    relocalization_budget_m: float = 1.0
-    relocalization_budget_deg: float = 10.0
-    relocalization_memory_m: float = 5.0
+    relocalization_budget_m: float = Field(1.0, ge=0.0)
+    relocalization_budget_deg: float = Field(10.0, ge=0.0)
+    relocalization_memory_m: float = Field(5.0, ge=0.0)
     #: after this many failed local attempts in a row (the robot stands still, so neither its
     #: dead reckoning nor its tracked distance grows) the budget is whole again; a search from
     #: the "robot at the node" prior instead put smoke's estimate 9.7 m off (measured)
-    local_attempts_before_reset: int = 28
-    max_dead_reckoning_m: float = 10.0  #: beyond this since the last fix: global place recognition
-    min_score: float = 0.3  #: a candidate needs at least this registration score
-    max_offset_m: float = 3.0  #: and to land within this distance of the node
+    local_attempts_before_reset: int = Field(28, ge=1)
+    max_dead_reckoning_m: float = Field(10.0, gt=0.0)  #: beyond this since the last fix: global place recognition
+    min_score: float = Field(0.3, ge=0.0, le=1.0)  #: a candidate needs at least this registration score
+    max_offset_m: float = Field(3.0, gt=0.0)  #: and to land within this distance of the node
 
 
 #: sigmas of the axes a terrain prior leaves free (information ~1e-6 of a metre / radian)
@@ -105,10 +113,10 @@ class TerrainPriorConfig(BaseModel):
     101 its pitch drifted 7 deg from the truth while the prediction held the terrain's.
     Registrations keep their six axes: taking only their yaw, x and y, or loosening their
     roll, pitch and z, were both measured worse (a corridor's along-track estimate walked
-    1.25-1.40 m away, and ``slopes`` seed 101 failed at 9.6 m; README).
+    1.25-1.40 m away, and ``slopes`` seed 101 failed at 9.6 m; docs/measured.md).
     """
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     enabled: bool = True
     sigma_roll_pitch_deg: float = Field(0.5, gt=0.0)  #: the teach track's tilt error plus a cross slope's
@@ -132,15 +140,16 @@ class WheelNoiseConfig(BaseModel):
     after its registrations drifted 8 deg in heading over the last 15 m, succeeds with it;
     on seed 101 ``slopes`` was lost at 6.5 m (a start that is marginal with either), and
     ``campus-long`` (ATE 0.079 -> 0.090 m), ``corridor`` (localization error 0.22 -> 0.68 m)
-    and ``riverbank`` (0.230 -> 0.253 m) were worse. So ``fixed`` stays the default (README,
+    and ``riverbank`` (0.230 -> 0.253 m) were worse. So ``fixed`` stays the default (docs/measured.md,
     Closed-loop repeat).
     """
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     mode: Literal["fixed", "motion"] = "fixed"
     #: roll pitch yaw (rad), x y z (m) per frame; roll, pitch and z are also ``motion``'s
-    fixed_sigmas: tuple[float, float, float, float, float, float] = (0.02, 0.02, 0.005, 0.01, 0.01, 0.02)
+    fixed_sigmas: tuple[PositiveFloat, PositiveFloat, PositiveFloat, PositiveFloat, PositiveFloat, PositiveFloat] = (
+        0.02, 0.02, 0.005, 0.01, 0.01, 0.02)
     yaw_per_turned: float = Field(0.08, ge=0.0)  #: 1-sigma yaw error per radian turned
     yaw_deg_per_m: float = Field(0.2, ge=0.0)  #: 1-sigma yaw error per metre driven
     #: 1-sigma x and y error per metre driven: the 1 % slip the repeat does not calibrate, skids
@@ -162,52 +171,53 @@ class WheelNoiseConfig(BaseModel):
 class RepeatConfig(BaseModel):
     """``repeat`` section of config/ltr2.yaml."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     method: str = "cmr"  #: registration method (cmr, cmr-gicp, cmr-no-intensity, icp, gicp, ndt, adpgicp, ...)
     checkpoint: str | None = None  #: CMR checkpoint (default models/cmr_small_v4.pt)
-    switch_delta_m: float = 0.12  #: δ (paper Tab. param), between base poses
+    switch_delta_m: float = Field(0.12, ge=0.0)  #: δ (paper Tab. param), between base poses
     switch_when_behind: bool = True  #: also switch once the node lies behind the robot
-    max_switch_per_frame: int = 2  #: nodes the target may advance per radar frame
+    max_switch_per_frame: int = Field(2, ge=1)  #: nodes the target may advance per radar frame
     #: a target node whose scan gives the method no target (no LiDAR point in the radar's field of
     #: view: a ramp's crest) is stood in for by the first usable node up to this many ahead, then
     #: the one behind; 0: register against the target only
     stand_in_nodes: int = Field(2, ge=0)
-    radar_rate_hz: float = 14.0  #: nominal; the motion uses the measured frame interval
-    min_radar_points: int = 20  #: fewer finite points: no registration, no Doppler
+    radar_rate_hz: float = Field(14.0, gt=0.0)  #: nominal; the motion uses the measured frame interval
+    min_radar_points: int = Field(20, ge=1)  #: fewer finite points: no registration, no Doppler
     #: a frame with fewer points, all of them finite (a sparse scene: a ramp's crest pitches the
     #: radar at the sky), is dead-reckoned on the wheel odometry at degraded speed for at most
     #: this far in a row (beyond the paper; 0: such frames count as failures). Without wheel
     #: odometry, or with non-finite points (a faulty sensor), they count as failures as before.
     blind_dead_reckoning_m: float = Field(2.0, ge=0.0)
-    max_frame_gap_s: float = 0.5  #: a longer gap: the motion prior is not trusted (loose between)
-    doppler_yaw_sigma_floor_deg: float = 1.5  #: per frame, the Doppler yaw-rate's floor (see _motion)
+    max_frame_gap_s: float = Field(0.5, gt=0.0)  #: a longer gap: the motion prior is not trusted (loose between)
+    doppler_yaw_sigma_floor_deg: float = Field(1.5, gt=0.0)  #: per frame, the Doppler yaw-rate's floor (see _motion)
     #: per frame, roll and pitch change in the Doppler motion (not observed by the Doppler): the
     #: registrations carry them. Ramps pitch the robot by ~1 deg a frame at 1.2 m/s.
-    doppler_roll_pitch_sigma_deg: float = 0.115
+    doppler_roll_pitch_sigma_deg: float = Field(0.115, gt=0.0)
     #: beyond the paper: the motion prediction takes roll, pitch and height from the teach
     #: track where the robot is (``ltr2_cmr.lidar_attitude.TeachAttitude``), on a route whose
     #: track has them (not a planar one); the Doppler does not measure them and ramps change them
     teach_attitude: bool = True
     terrain_prior: TerrainPriorConfig = Field(default_factory=TerrainPriorConfig)
     wheel_noise: WheelNoiseConfig = Field(default_factory=WheelNoiseConfig)
-    max_correction_m: float = 0.6  #: a registration farther than this from the motion prediction is rejected
-    max_correction_deg: float = 8.0
+    #: a registration farther than this from the motion prediction is rejected
+    max_correction_m: float = Field(0.6, gt=0.0)
+    max_correction_deg: float = Field(8.0, gt=0.0)
     #: the tracking prediction's position error per axis, handed to the registration (its yaw
     #: search's fine stage weighs the start against the scan with it, ``Registration.register``);
     #: place recognition and relocalisation, whose priors are metres off, leave the search's own
-    #: ``fine_prior_sigma_m``. Stop 27, smoke closed loop: README ("The search's fine stage")
+    #: ``fine_prior_sigma_m``. Smoke closed loop: docs/cmr_trials.md (yaw search settings)
     tracking_prior_sigma_m: float = Field(0.05, gt=0.0)
     #: register only the points the Doppler consensus calls static (its outliers are moving
     #: people and cars, and ghosts). Off: with the shipped network, trained on whole frames, it
-    #: made `pedestrians` fail at 41 m instead of succeeding (measured before the wheel gate; README)
+    #: made `pedestrians` fail at 41 m instead of succeeding (measured before the wheel gate; docs/repeat.md)
     drop_moving_points: bool = False
     #: gate the Doppler RANSAC by the velocity the wheel odometry implies (``prior_gate_mps`` of
     #: the Doppler config): people walking beside the robot in a sparse scene outnumber the
     #: static points and inlier count alone picks them (riverbank: 1.2-2.1 m/s fitted at 0.2-1.1 m/s)
     doppler_wheel_gate: bool = True
-    target_cache_nodes: int = 12  #: prepared node targets kept (LRU); CMR features are ~MB each
-    prefetch_nodes: int = 2  #: prepare the next nodes ahead of the switch
+    target_cache_nodes: int = Field(12, ge=1)  #: prepared node targets kept (LRU); CMR features are ~MB each
+    prefetch_nodes: int = Field(2, ge=0)  #: prepare the next nodes ahead of the switch
     prefetch_background: bool = True  #: prepare upcoming nodes in the background, outside the frames' latency
     #: where: "process" for methods whose preparation holds the GIL (the CMR's LiDAR branch: on a
     #: thread it made the frame's own registration 2.5x slower, measured), a thread for the rest
@@ -223,6 +233,15 @@ class RepeatConfig(BaseModel):
     graph: RepeatGraphConfig = Field(default_factory=RepeatGraphConfig)
     health: HealthConfig = Field(default_factory=HealthConfig)
     tracking: TrackingConfig = Field(default_factory=TrackingConfig)
+
+    @field_validator("method")
+    @classmethod
+    def _check_method(cls, v: str) -> str:
+        from ltr2_cmr.registration import ALL_METHODS
+
+        if v not in ALL_METHODS:
+            raise ValueError(f"unknown registration method {v!r} (known: {', '.join(ALL_METHODS)})")
+        return v
 
 
 def load_repeat_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> RepeatConfig:
@@ -372,8 +391,11 @@ class RouteTargets:
                 # Start the process now, not at the first prefetch: a pool spawns on its first
                 # job, and the spawn writes the method (the network) down a pipe that the child
                 # reads only once it has imported torch. At the first target switch that held
-                # one frame's command for 1.1-2.3 s (README, latency).
-                self._ready = self._executor.submit(_worker_ready)
+                # one frame's command for 1.1-2.3 s (docs/measured.md, latency).
+                try:
+                    self._ready = self._executor.submit(_worker_ready)
+                except (BrokenProcessPool, OSError, RuntimeError) as exc:  # the child died at its start
+                    self._fall_back_to_thread(exc)
             else:
                 self._executor = ThreadPoolExecutor(1, thread_name_prefix="ltr2-prefetch")
                 self.worker = "thread"
@@ -551,9 +573,14 @@ class FrameResult:
     T_node_radar_start: np.ndarray | None = None
     #: the method's output whether or not it succeeded (None: the method never ran)
     T_node_radar_output: np.ndarray | None = None
+    #: the input check's reason when the frame was rejected unprocessed (``REJECT_REASONS``; the
+    #: repeat's state is unchanged, ``message`` says why), "" for a processed frame
+    rejected: str = ""
+    #: why the repeat reset itself before this frame (a clock that jumped back), else ""
+    reset: str = ""
 
     def log_row(self) -> dict[str, Any]:
-        row = {"stamp": round(self.stamp, 4), "frame": self.frame_index, "state": str(self.status.state),
+        row = {"stamp": _r(self.stamp), "frame": self.frame_index, "state": str(self.status.state),
                "reason": self.status.reason, "target_node": self.target_node, "switched": self.switched,
                "registration_ok": self.registration_ok, "score": _r(self.registration_score),
                "correction_m": _r(self.correction_m), "correction_deg": _r(self.correction_deg),
@@ -562,7 +589,11 @@ class FrameResult:
                "radar_points": self.radar_points,
                "weak_axis_m": round(self.weak_axis_m, 2),
                "times_ms": {k: round(v, 2) for k, v in self.times_ms.items()}}
-        if self.T_route_base is not None:
+        if self.rejected:
+            row["rejected"] = self.rejected
+        if self.reset:
+            row["reset"] = self.reset
+        if self.T_route_base is not None and not self.rejected:  # a rejected frame has no pose of its own
             T = self.T_route_base
             row["pose"] = [round(float(T[0, 3]), 4), round(float(T[1, 3]), 4), round(float(T[2, 3]), 4),
                            round(math.atan2(T[1, 0], T[0, 0]), 5)]
@@ -633,6 +664,45 @@ class RepeatPipeline:
         self._local_failures = 0  #: failed local relocalizations in a row
         self.finished = False
         self.latencies_ms: list[float] = []
+        #: frames rejected unprocessed, by reason (``ltr2_ros.health.REJECT_REASONS``, and the
+        #: reasons a caller adds through :meth:`reject`, e.g. a message that cannot be decoded)
+        self.rejected: Counter[str] = Counter()
+        #: points dropped from frames that were processed, by reason (``nonfinite_points``: x y z
+        #: or Doppler; ``nonfinite_power``; the driver adapter adds its own here when given it)
+        self.dropped_points: Counter[str] = Counter()
+        self.last_run: dict[str, Any] | None = None  #: how far the run before the last automatic reset got
+
+    @property
+    def resets(self) -> int:
+        """Automatic resets so far (a clock that jumped back); ``last_reset`` says why."""
+        return self.health.resets
+
+    @property
+    def last_reset(self) -> str:
+        return self.health.last_reset
+
+    def _reset_run(self) -> None:
+        """Start over as at the first frame (after the health monitor's automatic reset): a fresh
+        graph, place recognition from the route's start, the route end no longer reached. How far
+        the run before it got is kept in ``last_run`` (its summary)."""
+        self.last_run = {"finished": bool(self.finished), "target_node": int(self.target),
+                         "localized": bool(self.initialized)}
+        self.graph = RepeatGraph(self.cfg.graph)
+        self.target = 0
+        self.initialized = False
+        self.finished = False
+        self.last_stamp = None
+        self.last_T_route_s = None
+        self.last_T_ln_s = None
+        self.last_motion = None
+        self.switched_last = False
+        self.dead_reckoning_m = 0.0
+        self.weak_axis_m = 0.0
+        self.blind_m = 0.0
+        self.relocalization_used = (0.0, 0.0)
+        self._tracked_since_relocalization_m = 0.0
+        self._local_failures = 0
+        self.controller.reset(0)
 
     # -- helpers -------------------------------------------------------------------------
 
@@ -698,13 +768,33 @@ class RepeatPipeline:
                           frame_id=frame.frame_id, power_kind=frame.power_kind, extras=extras), n_out
 
     def _clean(self, frame: RadarFrame) -> RadarFrame:
+        """The frame's points with finite x y z and Doppler, and, when the frame has power readings
+        at all, a finite power (a radar without any keeps its points: the CMR then runs without
+        intensity); the dropped points are counted in ``dropped_points``."""
         pts = np.asarray(frame.points, float).reshape(-1, 3)
-        ok = np.all(np.isfinite(pts), axis=1) & np.isfinite(np.asarray(frame.doppler, float))
+        ok = np.all(np.isfinite(pts), axis=1) & np.isfinite(np.asarray(frame.doppler, float).reshape(-1))
+        if not ok.all():
+            self.dropped_points["nonfinite_points"] += int(np.count_nonzero(~ok))
+        power = np.asarray(frame.power_db, float).reshape(-1)
+        if power.shape == ok.shape:
+            has_power = np.isfinite(power)
+            if has_power[ok].any() and not has_power[ok].all():
+                self.dropped_points["nonfinite_power"] += int(np.count_nonzero(ok & ~has_power))
+                ok &= has_power
         if ok.all():
             return frame
         return RadarFrame(stamp=frame.stamp, points=pts[ok], doppler=np.asarray(frame.doppler)[ok],
                           power_db=np.asarray(frame.power_db)[ok], frame_id=frame.frame_id,
                           power_kind=frame.power_kind)
+
+    def reject(self, reason: str, detail: str = "", stamp: float | None = None) -> FrameResult:
+        """Count a frame rejected unprocessed (``reason``: the counter's key) and say so in a
+        FrameResult: the state unchanged, no command (the frame never happened)."""
+        self.rejected[reason] += 1
+        T_rs = self.last_T_route_s
+        return FrameResult(float("nan") if stamp is None else float(stamp), -1, self.health.status(stamp), None,
+                           None if T_rs is None else T_rs @ invert(self.T_bs), T_rs, self.target,
+                           message=detail or reason, weak_axis_m=self.weak_axis_m, rejected=reason)
 
     # -- place recognition ------------------------------------------------------------------
 
@@ -815,22 +905,37 @@ class RepeatPipeline:
     # -- one frame ---------------------------------------------------------------------------
 
     def process(self, frame: RadarFrame, motion: tuple[np.ndarray, np.ndarray | None] | None = None,
-                wheel: tuple[np.ndarray, np.ndarray | None] | None = None) -> FrameResult:
+                wheel: tuple[np.ndarray, np.ndarray | None] | None = None, now: float | None = None) -> FrameResult:
         """Localize one frame and command the base.
 
         ``frame`` is a radar frame; for the LiDAR-repeat baseline a LiDAR cloud in the same
         container, with ``motion = (T_s(m-1)_sm, cov)`` from wheel odometry instead of the
         Doppler (which a LiDAR does not measure). ``wheel = (T_b(m-1)_bm, cov)`` is the wheel
         odometry's base motion since the previous frame: one more between factor (``cov`` None:
-        ``wheel_noise``'s model).
+        ``wheel_noise``'s model). ``now`` is the clock (ROS time) at the frame's arrival; None:
+        the stamps are checked against the last accepted frame only (module doc, step 1).
+
+        A frame whose stamp fails the input check comes back with ``rejected`` set, no command
+        and the state unchanged (:meth:`reject`).
         """
         t_in = time.perf_counter()
+        try:
+            stamp = float(frame.stamp)
+        except (TypeError, ValueError):
+            stamp = float("nan")
+        verdict = self.health.screen_frame(stamp, now)
+        if verdict.reset:
+            self._reset_run()
+            _LOG.warning("repeat: automatic reset: %s; localizing again from the route's start", verdict.reset)
+        if not verdict.ok:
+            res = self.reject(verdict.reason, verdict.detail, stamp if math.isfinite(stamp) else None)
+            res.reset = verdict.reset
+            return res
         if wheel is not None and wheel[1] is None:
             wheel = (wheel[0], self.cfg.wheel_noise.covariance(wheel[0]))
         times: dict[str, float] = {}
         moving = 0  # Doppler outliers in this frame (counted once the Doppler has run)
         points = 0  # finite points (counted once the frame is cleaned)
-        stamp = float(frame.stamp)
         self.m += 1
         m = self.m
 
@@ -841,13 +946,8 @@ class RepeatPipeline:
             T_rs = self.last_T_route_s
             return FrameResult(stamp, m, status, command, None if T_rs is None else T_rs @ invert(self.T_bs), T_rs,
                                self.target, times_ms=times, moving_points=moving, radar_points=points,
-                               weak_axis_m=self.weak_axis_m, **kw)
+                               weak_axis_m=self.weak_axis_m, reset=verdict.reset, **kw)
 
-        # time checks
-        if self.last_stamp is not None and stamp < self.last_stamp - self.cfg.health.max_time_jump_back_s:
-            status = self.health.update_frame(stamp, False, None)
-            return done(status, self.controller.stop("time jump backwards"),
-                        message=f"time jumped back {self.last_stamp - stamp:.3f} s")
         dt = None if self.last_stamp is None else stamp - self.last_stamp
         n_raw = len(frame)
         frame = self._clean(frame)
@@ -1064,7 +1164,7 @@ class RepeatPipeline:
 
         On `slopes` a node on a ramp's crest kept no LiDAR point in the radar's field of view;
         with it as the target every registration failed and the robot stood lost for 28 s of
-        simulated time before a relocalization got it past (README, stop 22)."""
+        simulated time before a relocalization got it past (docs/measured.md, latency)."""
         if getattr(self.targets.target(n), "ok", True):
             return n
         K = len(self.targets)
@@ -1118,8 +1218,15 @@ class RepeatPipeline:
         self.targets.close()
 
     def check_stale(self, now: float) -> HealthStatus:
-        """Call from a timer: a stale radar stops the robot."""
-        return self.health.check_stale(now)
+        """Call from a timer: a stale radar stops the robot; a clock that jumped back resets the
+        repeat (``resets`` counts it)."""
+        before = self.health.resets
+        status = self.health.check_stale(now)
+        if self.health.resets != before:
+            self._reset_run()
+            _LOG.warning("repeat: automatic reset: %s; localizing again from the route's start",
+                         self.health.last_reset)
+        return status
 
 
 @dataclass

@@ -23,7 +23,23 @@ stopped without driving leaves no empty run) and finished (marked complete) at t
 end or when the node shuts down. A recording failure (route read-only, disk full) is logged
 once and turns recording off; the repeat goes on (:class:`RunRecording`).
 
-Private parameters (``launch/repeat.launch``):
+Input faults. A sensor fault is a frame fault, not a mission fault: a radar message that
+cannot be decoded (``bad_message``; a header stamp that is no time, ``invalid_stamp``) or whose
+stamp the pipeline's input check refuses (``future_stamp``, ``past_stamp``: beyond
+``health.max_future_stamp_s`` / ``max_past_stamp_s`` of the node's ROS time; ``out_of_order``)
+is rejected and counted by reason; the node logs each reason (at once, then at most every
+5 s with the count since), publishes no ``/cmd_vel`` for it (a rejected frame is a dropped
+frame: the stale check stops the robot when only rejected frames arrive), no pose, and goes on
+with the next good frame. Points with a non-finite power or time are dropped and counted. A
+backward jump of ROS time itself (``rosbag play --loop``, a restarted simulator) resets the
+repeat by itself: it is logged, the recorded run is finished and the next pass is recorded as
+a new run, and the robot localizes again from the route's start. The counts are in every
+``~status`` under ``inputs``. A radar layout without a power field runs the CMR with its
+intensity input zeroed (logged at start; ``~method: cmr-no-intensity`` is the network trained
+without it).
+
+Private parameters (``launch/repeat.launch``; each is checked at start, a bad one is a fatal
+one-line error naming it):
 
 =======================  ======================  ==================================================
 ``~route``               (required)              route database (``ltr2 teach`` output)
@@ -49,12 +65,12 @@ Private parameters (``launch/repeat.launch``):
 ``~extrinsics``          ``tf``                  ``tf`` (``/tf_static``), ``config`` (config/sensors)
                                                  or ``tf_or_config`` (config when tf times out)
 ``~tf_timeout_s``        ``30``                  wall seconds to wait for the extrinsics
-``~stale_check_hz``      ``10``                  timer calling ``pipeline.check_stale`` (ROS time)
+``~stale_check_hz``      ``10``                  timer calling ``pipeline.check_stale`` (ROS time); > 0
 ``~lockstep_ack``        ``true``                ack each frame on ``/ltr2/frame_ack`` (sim lockstep)
 ``~publish_covariance``  ``true``                pose covariance from the repeat graph's marginals
 ``~frame_log``           ``""``                  JSON-lines per-frame log file; ``""``: none
 ``~idle_rate_hz``        ``2``                   zero ``/cmd_vel`` rate after a failed start
-``~torch_threads``       ``1``                   torch CPU threads (1: no oversubscription)
+``~torch_threads``       ``1``                   torch CPU threads (1: no oversubscription; 0: torch's)
 ``~record``              ``true``                record the run into the route (fine-tuning)
 ``~server_wait_s``       ``30``                  wall seconds to wait for the server's report
                                                  of its checkpoint (``service`` only)
@@ -67,8 +83,9 @@ failed start), ``~pose`` (Odometry in ``route``, child ``base_link``), ``~target
 ``waiting_for_server``, ``waiting_for_extrinsics``, ``ready`` (no frame yet), ``ok``,
 ``degraded``, ``lost``, ``stopped``, ``done`` (route end), ``fault`` (an exception while
 processing; latched: the robot stays stopped until the node restarts), ``failed`` (could not
-start); plus reason, target node, registration ok/score, latency, the checkpoint and the id
-of the run recorded into the route), ``~teach_path`` (Path, latched),
+start); plus reason, target node, registration ok/score, latency, the checkpoint, the id
+of the run recorded into the route and ``inputs``: the rejected frames and dropped points by
+reason, the automatic resets and the last rejection), ``~teach_path`` (Path, latched),
 ``~graph`` (MarkerArray, latched: node spheres and the edge line strip) and
 ``/ltr2/frame_ack`` (Header with the radar frame's stamp, after its ``/cmd_vel``).
 
@@ -96,6 +113,8 @@ from typing import Any
 
 import numpy as np
 
+from ltr2_core.validate import as_bool, param_number
+
 TF_MODES = ("base_to_route", "route_to_odom", "route_to_base", "none")
 EXTRINSICS_SOURCES = ("tf", "config", "tf_or_config")
 REGISTRATIONS = ("inprocess", "service")
@@ -103,17 +122,6 @@ RADAR_FORMS = ("pcl", "pcl2")
 
 
 # ----------------------------------------------------------------------------- parameters
-
-
-def _as_bool(v: Any) -> bool:
-    if isinstance(v, str):
-        s = v.strip().lower()
-        if s in ("1", "true", "yes", "on"):
-            return True
-        if s in ("0", "false", "no", "off", ""):
-            return False
-        raise ValueError(f"not a boolean: {v!r}")
-    return bool(v)
 
 
 def flatten_overrides(value: Any, prefix: str = "") -> dict[str, Any]:
@@ -158,13 +166,20 @@ class RepeatNodeParams:
     server_wait_s: float = 30.0
 
     def __post_init__(self) -> None:
+        """Every parameter checked (type, finite, range); a ValueError of one line names it."""
         checks = (("registration", REGISTRATIONS), ("radar_form", RADAR_FORMS), ("tf_mode", TF_MODES),
                   ("extrinsics", EXTRINSICS_SOURCES))
         for name, allowed in checks:
             if getattr(self, name) not in allowed:
                 raise ValueError(f"~{name} must be one of {', '.join(allowed)} (got {getattr(self, name)!r})")
-        if not self.service_timeout_s > 0:
-            raise ValueError(f"~service_timeout_s must be > 0 (got {self.service_timeout_s})")
+        for name, kind, bounds in _NUMERIC_PARAMS:
+            setattr(self, name, param_number(f"~{name}", getattr(self, name), kind, **bounds))
+        for name in _BOOL_PARAMS:
+            setattr(self, name, as_bool(getattr(self, name), f"~{name}"))
+        for name in _NAMED_PARAMS:
+            value = getattr(self, name)
+            if not isinstance(value, str) or not value.strip():
+                raise ValueError(f"~{name} must be a non-empty topic or frame name (got {value!r})")
         self.overrides = flatten_overrides(self.overrides)
 
     @classmethod
@@ -176,15 +191,28 @@ class RepeatNodeParams:
         for name, default in vars(d).items():
             v = rospy.get_param(f"~{name}", default)
             if isinstance(default, bool):
-                v = _as_bool(v)
-            elif isinstance(default, float):
-                v = float(v)
-            elif isinstance(default, int):
-                v = int(v)
+                v = as_bool(v, f"~{name}")
+            elif isinstance(default, int | float):
+                v = param_number(f"~{name}", v, type(default))
             elif isinstance(default, str):
                 v = "" if v is None else str(v)
             kw[name] = v
         return cls(**kw)
+
+
+#: (name, type, bounds) of the numeric parameters; none has a value that switches a check off
+_NUMERIC_PARAMS: tuple[tuple[str, type, dict[str, float]], ...] = (
+    ("wait_for_route_s", float, {"ge": 0.0}),
+    ("service_timeout_s", float, {"gt": 0.0}),
+    ("tf_timeout_s", float, {"ge": 0.0}),
+    ("stale_check_hz", float, {"gt": 0.0}),  # the stale radar check is a safety check: no "off"
+    ("idle_rate_hz", float, {"gt": 0.0}),
+    ("torch_threads", int, {"ge": 0}),  # 0: torch's own default
+    ("server_wait_s", float, {"ge": 0.0}),
+)
+_BOOL_PARAMS = ("use_wheel_odometry", "lockstep_ack", "publish_covariance", "record")
+_NAMED_PARAMS = ("service_name", "radar_topic", "odom_topic", "cmd_vel_topic", "ack_topic", "base_frame",
+                 "route_frame", "odom_frame")
 
 
 # ----------------------------------------------------------------------------- pure helpers
@@ -224,20 +252,56 @@ def _finite(x: Any, nd: int = 4) -> float | None:
     return round(v, nd) if math.isfinite(v) else None
 
 
+def input_counts(pipeline: Any, last_rejected: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The ``inputs`` of ``~status``: rejected frames and dropped points by reason, the automatic
+    resets (and why the last one happened) and the last rejected frame."""
+    return {"rejected": dict(sorted(getattr(pipeline, "rejected", {}).items())),
+            "rejected_total": int(sum(getattr(pipeline, "rejected", {}).values())),
+            "dropped_points": dict(sorted(getattr(pipeline, "dropped_points", {}).items())),
+            "resets": int(getattr(pipeline, "resets", 0)), "last_reset": getattr(pipeline, "last_reset", ""),
+            "last_rejected": last_rejected}
+
+
+class ReasonLog:
+    """Log lines throttled per reason: the first of a reason at once, then at most one every
+    ``period_s`` (wall seconds) saying how many came since. rospy's own throttle is per call
+    site, so one reason would hide every other."""
+
+    def __init__(self, period_s: float = 5.0, clock: Any = time.monotonic) -> None:
+        self.period_s = float(period_s)
+        self.clock = clock
+        self._last: dict[str, float] = {}
+        self._since: collections.Counter[str] = collections.Counter()
+
+    def line(self, reason: str, text: str) -> str | None:
+        """The line to log for this occurrence of ``reason`` now, or None (throttled)."""
+        now = self.clock()
+        self._since[reason] += 1
+        last = self._last.get(reason)
+        if last is not None and now - last < self.period_s:
+            return None
+        n, self._since[reason] = self._since[reason], 0
+        self._last[reason] = now
+        more = f" ({n} since the last report)" if last is not None and n > 1 else ""
+        return f"{text}{more}"
+
+
 def status_dict(state: str, reason: str, *, result: Any = None, target_node: int | None = None,
                 nodes: int | None = None, latency_ms: float | None = None, frames: int = 0,
                 method: str = "", registration: str = "", may_drive: bool = False,
-                checkpoint: dict[str, Any] | None = None, run_id: int | None = None) -> dict[str, Any]:
+                checkpoint: dict[str, Any] | None = None, run_id: int | None = None,
+                inputs: dict[str, Any] | None = None) -> dict[str, Any]:
     """The ``~status`` JSON: the node's state, and the last frame's result when there is one.
     ``checkpoint``: the network's path, source and history id (None: no network);
-    ``run_id``: the run being recorded into the route (None: not recording)."""
+    ``run_id``: the run being recorded into the route (None: not recording); ``inputs``: the
+    input counts (:func:`input_counts`; None before the pipeline exists)."""
     d: dict[str, Any] = {"state": state, "reason": reason, "may_drive": bool(may_drive),
                          "target_node": target_node, "nodes": nodes, "frames": frames,
                          "method": method, "registration": registration,
                          "latency_ms": _finite(latency_ms, 2),
                          "checkpoint": None if checkpoint is None else
                          {k: checkpoint.get(k) for k in ("path", "source", "history_id")},
-                         "run_id": run_id}
+                         "run_id": run_id, "inputs": inputs}
     if result is not None:
         T = result.T_route_base
         d.update({
@@ -647,8 +711,11 @@ class RepeatNode:
         self._frames = 0
         self._faults = 0
         self._last_odom_T: np.ndarray | None = None
-        self._last_stamp: float | None = None  #: newest radar stamp processed
         self._odom = OdomBuffer()
+        self._reason_log = ReasonLog(5.0)  #: the rejected frames' log lines, per reason
+        self._last_rejected: dict[str, Any] | None = None  #: reason, message, stamp of the last one
+        self._dropped_logged: dict[str, int] = {}  #: dropped-point counts already logged
+        self._run_meta: dict[str, Any] | None = None  #: the recorded run's metadata (a reset records anew)
         self._wheel_ok = False
         self._log: Any = None
         self._stale_timer: Any = None
@@ -694,20 +761,23 @@ class RepeatNode:
 
     def _setup(self) -> None:
         from ltr2_cmr.doppler import load_doppler_config
+        from ltr2_core.validate import ConfigError, check_config
         from ltr2_gtsam.route_db import Route, RouteError
         from ltr2_gtsam.se3 import invert
-        from ltr2_ros.repeat import RepeatPipeline, check_route_sensors, load_repeat_config
+        from ltr2_ros.repeat import RepeatConfig, RepeatPipeline, check_route_sensors, load_repeat_config
 
         p = self.p
         try:
-            cfg = load_repeat_config(p.config or None, p.overrides)
-        except KeyError as exc:
-            raise SetupError(f"~overrides: {exc.args[0] if exc.args else exc}") from None
+            cfg = check_config(lambda ov: load_repeat_config(p.config or None, ov), p.overrides, model=RepeatConfig,
+                               section="repeat", source=p.config or "config/ltr2.yaml", flag="~overrides")
+        except ConfigError as exc:
+            raise SetupError(str(exc)) from None
         self.method_name = p.method or cfg.method
         if not p.route:
             raise SetupError("~route is not set (path of the route database built by ltr2 teach)")
         self.route = self._open_route(Route, RouteError)
         method = self._build_method(cfg)
+        self._check_radar_layout(method)
         T_bl, T_br = self._extrinsics()
         check_route_sensors(self.route, T_bl, T_br)
         node_frames = None
@@ -789,6 +859,28 @@ class RepeatNode:
             rospy.loginfo("ltr2 repeat: %s uses %s", self.method_name, describe_checkpoint(self.checkpoint_info))
         return method
 
+    def _check_radar_layout(self, method: Any) -> None:
+        """A radar configured without a power field: the CMR runs with its intensity input zeroed
+        (every point kept, ``ltr2_cmr.registration.cmr``); said once, at start, naming the layout."""
+        import rospy
+
+        from ltr2_sim.config import load_sim_config
+
+        self._radar_cfg = radar = load_sim_config().radar
+        fields = radar.field_names
+        if getattr(fields, "power", None) is not None:
+            return
+        uses = getattr(method, "uses_intensity", None)
+        if uses is None:  # the service's network: judge by the method's name
+            uses = self.method_name in ("cmr", "cmr-gicp")
+        layout = (f"radar '{radar.name}' ({self.p.radar_form} on {self.p.radar_topic}, fields x y z "
+                  f"{fields.doppler}, no power: field_names.power is null)")
+        if uses:
+            rospy.logwarn("ltr2 repeat: %s: %s runs with its intensity input zeroed, outside its training; "
+                          "~method: cmr-no-intensity is the network trained without it", layout, self.method_name)
+        else:
+            rospy.loginfo("ltr2 repeat: %s: %s does not use the intensity", layout, self.method_name)
+
     def _wait_for_server(self) -> None:
         """``service``: the server's latched ``~status`` says which checkpoint it runs (recorded
         with the run). Waits up to ``~server_wait_s`` wall seconds; without it the repeat
@@ -848,7 +940,22 @@ class RepeatNode:
                                 extra=extra)
         except Exception as exc:  # noqa: BLE001 - recording must not stop the repeat
             self.recording.error = _one_line(f"run metadata: {type(exc).__name__}: {exc}")
+        self._run_meta = meta
         self.recording.arm(meta)
+
+    def _record_anew(self, reason: str) -> None:
+        """After an automatic reset: finish the run recorded so far and record the next pass over
+        the route (a restarted clock) as a run of its own."""
+        import rospy
+
+        if not self.recording.enabled or self.recording.error or self._run_meta is None:
+            return  # not recording, or recording failed earlier: it stays off
+        if self.recording.active:  # the summary of the run as it was before the reset
+            summary = {**self._run_summary(f"automatic reset: {reason}"), **(self.pipeline.last_run or {})}
+            self.recording.finish(summary)
+        self.recording = RunRecording(self.p.route, self.p.record, log_error=rospy.logerr, log_info=rospy.loginfo)
+        if self._run_meta is not None:
+            self.recording.arm(self._run_meta)
 
     def _run_summary(self, end: str) -> dict[str, Any]:
         pl = self.pipeline
@@ -859,6 +966,8 @@ class RepeatNode:
     def _status(self, state: str, reason: str, **kw: Any) -> dict[str, Any]:
         """:func:`status_dict` with the node's method, registration, checkpoint and run."""
         kw.setdefault("method", self.method_name or self.p.method)
+        if self.pipeline is not None:
+            kw.setdefault("inputs", input_counts(self.pipeline, self._last_rejected))
         return status_dict(state, reason, registration=self.p.registration, checkpoint=self.checkpoint_info,
                            run_id=self.recording.run_id, **kw)
 
@@ -935,8 +1044,9 @@ class RepeatNode:
                          tcp_nodelay=True)
         if p.lockstep_ack:
             self._ack_pub = rospy.Publisher(p.ack_topic, Header, queue_size=10, tcp_nodelay=True)
-        if p.stale_check_hz > 0:
-            self._stale_timer = rospy.Timer(rospy.Duration(1.0 / p.stale_check_hz), self._on_timer)
+        # reset=True: a timer on a ROS time that jumps back (rosbag play --loop) sleeps on instead of
+        # dying with ROSTimeMovedBackwardsException, which would end the stale check for good
+        self._stale_timer = rospy.Timer(rospy.Duration(1.0 / p.stale_check_hz), self._on_timer, reset=True)
         self._publish_status(self._status("ready", f"waiting for radar frames on {p.radar_topic}",
                                           nodes=len(self.pipeline.targets), target_node=self.pipeline.target))
 
@@ -966,25 +1076,30 @@ class RepeatNode:
         self._odom.add(msg.header.stamp.to_sec(), T)
 
     def _decode(self, msg: Any) -> Any:
+        """The radar message as a RadarFrame; the points it drops are counted in the pipeline's
+        ``dropped_points``. Raises ``FrameError`` (``StampError`` for a stamp that is no time)."""
         from ltr2_cmr.adapters import radar_from_pointcloud, radar_from_pointcloud2
         from ltr2_sim.config import load_sim_config
 
         if not hasattr(self, "_radar_cfg"):
             self._radar_cfg = load_sim_config().radar
+        counts = self.pipeline.dropped_points
         if self.p.radar_form == "pcl":
-            return radar_from_pointcloud(msg, self._radar_cfg, topic=self.p.radar_topic)
-        return radar_from_pointcloud2(msg, self._radar_cfg, topic=self.p.radar_topic)
+            return radar_from_pointcloud(msg, self._radar_cfg, topic=self.p.radar_topic, counts=counts)
+        return radar_from_pointcloud2(msg, self._radar_cfg, topic=self.p.radar_topic, counts=counts)
 
-    def _wheel(self, stamp: float) -> tuple[np.ndarray, None] | None:
+    def _wheel(self, stamp: float) -> tuple[tuple[np.ndarray, None] | None, np.ndarray | None]:
+        """The wheel motion since the last processed frame (None: none), and the odometry pose at
+        ``stamp``, which becomes the last one only when the frame is processed (not rejected)."""
         if not self.p.use_wheel_odometry:
-            return None
+            return None, None
         T_now = self._odom.at(stamp)
-        prev, self._last_odom_T = self._last_odom_T, T_now
+        prev = self._last_odom_T
         if T_now is None or prev is None:
-            return None
+            return None, T_now
         from ltr2_gtsam.se3 import invert
 
-        return invert(prev) @ T_now, None  # the pipeline's repeat.wheel_noise model, as ltr2 repeat
+        return (invert(prev) @ T_now, None), T_now  # the pipeline's repeat.wheel_noise model, as ltr2 repeat
 
     def _on_radar(self, msg: Any) -> None:
         import rospy
@@ -993,59 +1108,128 @@ class RepeatNode:
 
         t_in = time.perf_counter()
         with self._lock:
-            if self.pipeline is None:
+            pl = self.pipeline
+            if pl is None:
                 return
-            res = None
-            transient = ""
+            now = rospy.get_time()  # ROS time: the bag's or the simulator's clock with /use_sim_time
+            resets = pl.resets
+            res = frame = None
             try:
                 frame = self._decode(msg)
-            except FrameError as exc:
-                transient = f"bad radar message: {exc}"
-                rospy.logwarn_throttle(5.0, f"ltr2 repeat: {transient}")
-            if not transient:
-                stamp = float(frame.stamp)
-                self._last_stamp = stamp if self._last_stamp is None else max(self._last_stamp, stamp)
+            except FrameError as exc:  # an input fault of this frame: rejected, counted, the repeat goes on
+                res = pl.reject(str(getattr(exc, "reason", "bad_message")), _one_line(exc))
+            if frame is not None and float(frame.stamp) == 0.0:
+                res, frame = pl.reject("invalid_stamp", f"radar message on {self.p.radar_topic} has header "
+                                       "stamp 0 (ROS's unset stamp)"), None
+            if frame is not None:
                 try:
-                    wheel = self._wheel(float(frame.stamp))
+                    wheel, T_odom = self._wheel(float(frame.stamp))
                     kw = {"wheel": wheel} if self._process_takes_wheel else {}
-                    res = self.pipeline.process(frame, **kw)
+                    res = pl.process(frame, now=now, **kw)
+                    if pl.resets != resets:  # this frame's clock had jumped back: it starts the new run
+                        resets = pl.resets
+                        self._after_reset()
+                    if not res.rejected:
+                        self._last_odom_T = T_odom
                 except Exception as exc:  # noqa: BLE001 - a bug must stop the robot, not the node
                     self._faults += 1
                     self._fault = self._fault or " ".join(f"fault: {type(exc).__name__}: {exc}".split())
                     rospy.logerr("ltr2 repeat: exception while processing the frame at %.3f s: %s: %s; stopping",
                                  msg.header.stamp.to_sec(), type(exc).__name__, exc)
                     try:
-                        self.pipeline.health.stop(self._fault, float(frame.stamp))
+                        pl.health.stop(self._fault, float(frame.stamp))
                     except Exception:  # noqa: BLE001
                         pass
+            if pl.resets != resets:
+                self._after_reset()
             self._frames += 1
-            cmd = res.command if res is not None else None
-            drive = cmd is not None and not self._fault and not transient
-            self._cmd_pub.publish(twist_msg(cmd.v, cmd.omega) if drive else twist_msg())
-            if self._ack_pub is not None:  # after its /cmd_vel (the lockstep contract)
+            rejected = res is not None and bool(res.rejected)
+            if rejected:
+                self._log_rejected(res)
+            else:  # a rejected frame is a dropped frame: no command (the stale check bounds a run of them)
+                cmd = res.command if res is not None else None
+                drive = cmd is not None and not self._fault
+                self._cmd_pub.publish(twist_msg(cmd.v, cmd.omega) if drive else twist_msg())
+            self._log_dropped()
+            if self._ack_pub is not None and self._may_ack(msg, res, now):  # after its /cmd_vel (lockstep)
                 from std_msgs.msg import Header
 
                 self._ack_pub.publish(Header(stamp=msg.header.stamp, frame_id=msg.header.frame_id))
             latency = (time.perf_counter() - t_in) * 1e3
             try:
-                self._publish_frame(msg, res, transient, latency)
+                self._publish_frame(msg, res, latency)
             except Exception as exc:  # noqa: BLE001 - display problems never stop the loop
                 rospy.logwarn_throttle(10.0, f"ltr2 repeat: publishing the frame's outputs failed: {exc}")
-            if res is not None:  # after the frame's outputs: recording is off the control path
+            if res is not None and not rejected:  # after the frame's outputs: recording is off the control path
                 self.recording.frame(frame, res)
-                if self.pipeline.finished:
+                if pl.finished:
                     self.recording.finish(self._run_summary("route end"))
 
-    def _publish_frame(self, msg: Any, res: Any, transient: str, latency_ms: float) -> None:
+    def _may_ack(self, msg: Any, res: Any, now: float) -> bool:
+        """Whether the frame is acked for the simulator's lockstep. Acks are monotone there (a later
+        stamp releases every earlier frame), so a rejected frame is acked only when its stamp lies
+        in the past: one stamped ahead (a glitch) would release frames the node never saw."""
+        if res is None or not res.rejected:
+            return True
+        if res.rejected in ("past_stamp", "out_of_order"):
+            return True
+        try:
+            stamp = float(msg.header.stamp.to_sec())
+        except Exception:  # noqa: BLE001 - no readable stamp: nothing to ack
+            return False
+        ref = now if now > 0.0 else (self.pipeline.last_stamp or 0.0)
+        return math.isfinite(stamp) and 0.0 < stamp <= ref
+
+    def _log_rejected(self, res: Any) -> None:
+        import rospy
+
+        self._last_rejected = {"reason": res.rejected, "message": res.message, "stamp": _finite(res.stamp, 4)}
+        total = self.pipeline.rejected[res.rejected]
+        line = self._reason_log.line(res.rejected, f"ltr2 repeat: rejected a radar frame ({res.rejected}, "
+                                                   f"{total} in all): {res.message}; going on with the next")
+        if line is not None:
+            rospy.logwarn(line)
+
+    def _log_dropped(self) -> None:
+        """Points dropped from frames (non-finite power or time): logged per reason, throttled."""
+        import rospy
+
+        for reason, n in self.pipeline.dropped_points.items():
+            if n != self._dropped_logged.get(reason, 0):
+                line = self._reason_log.line(f"dropped:{reason}", f"ltr2 repeat: dropped radar points "
+                                             f"({reason}): {n} in all")
+                if line is not None:
+                    self._dropped_logged[reason] = n
+                    rospy.logwarn(line)
+
+    def _after_reset(self) -> None:
+        """The pipeline reset itself (a clock that jumped back): log it, restart the odometry pairing
+        and record the next pass as a new run."""
+        import rospy
+
+        reason = self.pipeline.last_reset
+        rospy.logwarn("ltr2 repeat: automatic reset (%d so far): %s; localizing again from the route's start",
+                      self.pipeline.resets, reason)
+        self._last_odom_T = None
+        self._record_anew(reason)
+
+    def _publish_frame(self, msg: Any, res: Any, latency_ms: float) -> None:
         from std_msgs.msg import Int32
 
         pl = self.pipeline
         common = {"nodes": len(pl.targets), "frames": self._frames, "latency_ms": latency_ms}
         if res is None:
-            state, reason = ("fault", self._fault) if self._fault else ("fault", transient)
-            self._publish_status(self._status(state, reason, target_node=pl.target, **common))
+            self._publish_status(self._status("fault", self._fault, target_node=pl.target, **common))
             return
         state, reason = node_state(res, pl.finished, self._fault)
+        if res.rejected:  # the state as it was; the input counts say what came
+            may_drive = bool(res.status.may_drive and not self._fault and not pl.finished)
+            self._publish_status(self._status(state, reason, target_node=pl.target, may_drive=may_drive, **common))
+            if self._log is not None:
+                row = res.log_row()
+                row.update({"node_latency_ms": round(latency_ms, 2), "node_state": state})
+                self._log.write(json.dumps(row) + "\n")
+            return
         may_drive = bool(res.status.may_drive and not self._fault and not pl.finished)
         self._publish_status(self._status(state, reason, result=res, target_node=res.target_node,
                                           may_drive=may_drive, **common))
@@ -1075,18 +1259,19 @@ class RepeatNode:
         import rospy
 
         now = rospy.get_time()
-        if now <= 0.0:
+        if now <= 0.0:  # /use_sim_time and no /clock yet
             return
         with self._lock:
             if self.pipeline is None:
                 return
-            # /clock and the radar come over different connections: a frame can be processed
-            # before this node's clock has reached its stamp. That frame is fresh, not a jump
-            # back in time (which the health monitor would latch as a stop).
-            if self._last_stamp is not None:
-                now = max(now, self._last_stamp)
+            resets = self.pipeline.resets
             status = self.pipeline.check_stale(now)
-            if status.state == "stopped" and "stale" in status.reason:
+            if self.pipeline.resets != resets:  # ROS time jumped back: the pipeline reset itself
+                self._after_reset()
+                self._cmd_pub.publish(twist_msg())
+                self._publish_status(self._status(str(status.state), status.reason, target_node=self.pipeline.target,
+                                                  nodes=len(self.pipeline.targets), frames=self._frames))
+            elif status.state == "stopped" and ("stale" in status.reason or "clock" in status.reason):
                 self._cmd_pub.publish(twist_msg())
                 self._publish_status(self._status("stopped", status.reason, target_node=self.pipeline.target,
                                                   nodes=len(self.pipeline.targets), frames=self._frames))

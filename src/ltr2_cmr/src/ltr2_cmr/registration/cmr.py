@@ -9,11 +9,17 @@ projects it and runs ``forward_radar`` (with ``registration.cmr_plane``'s point-
 on the network's pose when they are on); the estimate is ``T = ΔT @ T_prior``. The same
 geometric score as the classical methods (kernel-weighted inlier fraction against the
 LiDAR points) makes the methods comparable.
+
+A radar without power readings (a layout configured without a power field: its frames carry
+NaN power throughout, ``ltr2_cmr.preprocess.radar_has_power``) is registered with the radar
+intensity input zeroed, every point kept; ``cmr-no-intensity`` (``uses_intensity`` False) is
+the network trained without that input, the others see it out of their training range.
 """
 
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -23,7 +29,7 @@ import torch
 from ltr2_cmr.frames import LidarFrame, RadarFrame
 from ltr2_cmr.registration.base import PreparedTarget, Registration, RegistrationConfig, pose_delta
 
-#: The default checkpoint shipped in the repository (v4, trained on simulator data; see README).
+#: The default checkpoint shipped in the repository (v4, trained on simulator data; see docs/cmr.md).
 SHIPPED_CHECKPOINT = Path(__file__).resolve().parents[5] / "models" / "cmr_small_v4.pt"
 
 
@@ -99,6 +105,11 @@ class CMRRegistration(Registration):
         target.prepare_ms = (time.perf_counter() - t0) * 1e3
         return target
 
+    @property
+    def uses_intensity(self) -> bool:
+        """Whether the network takes the radar's intensity (power) as an input."""
+        return bool(getattr(self.model.cfg, "use_intensity", True))
+
     def lidar_batch(self, lidar: LidarFrame) -> dict[str, torch.Tensor]:
         """The network's LiDAR input of one frame (batch of 1, on the method's device): the frame
         cropped to the radar's widened field of view and projected."""
@@ -120,12 +131,20 @@ class CMRRegistration(Registration):
     def radar_batch(self, radar_frame: RadarFrame, T_init: np.ndarray) -> tuple[dict[str, torch.Tensor], np.ndarray]:
         """The network's radar input of one frame mapped by ``T_init`` (batch of 1, on the method's
         device), and the range-gated radar points (radar frame) it holds. Raises ValueError when
-        no point is inside the range gate."""
+        no point is inside the range gate. A frame without power readings keeps its points, with
+        the intensity input zeroed (module doc)."""
         from ltr2_cmr.cmr.data import radar_record
+        from ltr2_cmr.preprocess import radar_has_power
 
+        has_power = radar_has_power(radar_frame)
+        if not has_power:  # the range gate alone decides; the intensity is zeroed below
+            radar_frame = replace(radar_frame, power_db=np.zeros(len(radar_frame)), power_kind="snr_db")
         pts, vals, dop = radar_record(radar_frame, self.pre)
+        if not has_power:
+            vals = np.zeros_like(vals)
         if len(pts) == 0:
-            raise ValueError("no radar points inside the range gate")
+            raise ValueError(f"no radar points inside the range gate ({self.pre.min_range_m:g}-"
+                             f"{self.pre.max_range_m:g} m; {len(radar_frame)} points in the frame)")
         pts_l = pts @ T_init[:3, :3].T + T_init[:3, 3]
         proj, idx = self.projector.project_with_index(pts_l, vals)
         H, W = self.projector.shape
