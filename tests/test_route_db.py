@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from ltr2_core.atomic import partial_path
 from ltr2_gtsam import route_db
 from ltr2_gtsam.route_db import (
     APPLICATION_ID,
@@ -354,11 +355,13 @@ _KILLED_WRITER = textwrap.dedent("""
 
 
 def test_killed_writer_leaves_an_incomplete_route_with_every_committed_node(tmp_path):
-    path = tmp_path / "killed.ltr2"
+    target = tmp_path / "killed.ltr2"
     src = str(Path(route_db.__file__).resolve().parents[1])
-    proc = subprocess.run([sys.executable, "-c", _KILLED_WRITER, str(path), src], capture_output=True, text=True,
+    proc = subprocess.run([sys.executable, "-c", _KILLED_WRITER, str(target), src], capture_output=True, text=True,
                           timeout=60)
     assert proc.returncode == 1, proc.stderr
+    assert not target.exists()  # never finalized: nothing at the destination
+    path = partial_path(target)  # the interrupted route stays at the staging path
     wal = path.with_name(path.name + "-wal")
     assert wal.exists() and wal.stat().st_size > 0  # the committed nodes live in the WAL only
     before = _digest(path, wal)
@@ -381,11 +384,13 @@ def test_killed_writer_leaves_an_incomplete_route_with_every_committed_node(tmp_
 def test_route_can_be_inspected_while_the_teach_is_written(tmp_path):
     path = tmp_path / "live.ltr2"
     with RouteWriter.create(path, {}) as w:
+        assert w.path == partial_path(path) and w.target == path
         w.add_node(0, 0, 0.0, np.eye(4), None, "start")
-        with Route.open(path) as route:  # the writer holds the WAL: read through it
+        with Route.open(w.path) as route:  # the writer holds the WAL: read through it
             assert not route.complete and list(route.node_ids) == [0]
         w.add_node(1, 1, 0.1, np.eye(4), None, "end")
         w.finalize()
+        assert w.path == path and not partial_path(path).exists()
         with Route.open(path, require_complete=True) as route:
             assert list(route.node_ids) == [0, 1]
     with Route.open(path, require_complete=True) as route:
@@ -393,11 +398,13 @@ def test_route_can_be_inspected_while_the_teach_is_written(tmp_path):
 
 
 def test_closed_without_finalize_is_incomplete(tmp_path):
-    path = tmp_path / "aborted.ltr2"
-    with pytest.raises(RuntimeError, match="operator"), RouteWriter.create(path, {}) as w:
+    target = tmp_path / "aborted.ltr2"
+    with pytest.raises(RuntimeError, match="operator"), RouteWriter.create(target, {}) as w:
         w.add_node(0, 0, 0.0, np.eye(4), None, "start")
         w.add_node(1, 1, 0.1, np.eye(4), None, "stage1")
         raise RuntimeError("operator stopped the teach")
+    assert not target.exists()
+    path = partial_path(target)
     assert not path.with_name(path.name + "-wal").exists()  # clean close: WAL folded in, no sidecars
     with Route.open(path) as route:
         assert not route.complete and len(route.node_ids) == 2
@@ -510,8 +517,10 @@ def test_garbage_in_the_middle_is_caught(tmp_path):
 
 def test_overwrite_rules(tmp_path):
     path = _finalized(tmp_path)
-    with pytest.raises(RouteError, match="already exists"):
+    with pytest.raises(RouteError, match=r"already exists \(--overwrite replaces it\)"):
         RouteWriter.create(path, {})
+    with pytest.raises(RouteError, match="is a folder"):
+        RouteWriter.create(tmp_path, {}, overwrite=True)
     with RouteWriter.create(path, {"run": 2}, overwrite=True) as w:
         w.finalize()
     with Route.open(path) as route:
@@ -561,7 +570,7 @@ def test_non_rigid_pose_is_refused(tmp_path, pose, message):
             odom[3] = pose
             with pytest.raises(RouteError, match=f"odometry sample 3: .*{message}"):
                 w.set_odometry(np.arange(5.0), odom)
-    with Route.open(tmp_path / "r.ltr2") as route:
+    with Route.open(partial_path(tmp_path / "r.ltr2")) as route:  # closed unfinished: at the staging path
         assert list(route.node_ids) == [0, 1] and route.edges == [] and len(route.odometry()[0]) == 0
 
 

@@ -13,6 +13,15 @@ Why SQLite: one self-contained file, transactional writes (a teach killed at any
 leaves a file that opens and says ``complete = False``, never a silently half-written one),
 and lazy reads (a scan is one blob, read when asked for).
 
+Where a teach writes (``ltr2_core.atomic``): :meth:`RouteWriter.create` refuses an existing
+destination at once unless ``overwrite`` (the ``--overwrite`` flag), and even then replaces
+only an LTR2 route or an empty file. The route is written into the staging file
+``.NAME.partial`` beside the destination (its SQLite -wal/-shm beside it), and
+:meth:`RouteWriter.finalize` folds the WAL in and renames it onto the destination. So a
+teach killed at any point, or one that fails, leaves the earlier route at the destination
+untouched, and what it wrote readable at the staging path (``Route.open`` on it works and
+says ``complete = False``); the next teach replaces the staging file.
+
 Conventions: ``T_a_b`` is a 4x4 float64 array mapping points in frame b into frame a; SI
 units; MB means 10^6 bytes.
 
@@ -38,12 +47,12 @@ the repeat reads node scans from the same file, and the main file's pages do not
 
 Usage::
 
-    with RouteWriter.create("route.ltr2", {"source_bag": "teach.bag"}) as w:
+    with RouteWriter.create("route.ltr2", {"source_bag": "teach.bag"}) as w:  # writes .route.ltr2.partial
         w.add_node(0, frame_index=12, stamp=t0, T_route_node=T0, scan=scan0, kind="start")
         ...
         w.add_edge(0, 1, T_0_1, cov)
         w.set_odometry(stamps, poses)
-        w.finalize({"nodes": n})
+        w.finalize({"nodes": n})  # complete: renamed onto route.ltr2
     with Route.open("route.ltr2", require_complete=True) as route:
         print(route.info())
 """
@@ -64,6 +73,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from ltr2_core.atomic import OutputError, check_output, partial_path, replace_into_place
 
 SCHEMA_VERSION = 2  #: v2 added the runs and run_frames tables (v1 routes are read and migrated)
 APPLICATION_ID = 0x4C545232  #: 'LTR2' in the SQLite header, so a route is recognisable as one
@@ -521,38 +532,66 @@ def _connect_readonly(path: Path) -> sqlite3.Connection:
 # Writer
 
 
-class RouteWriter:
-    """Writes a route file; each call is one transaction, so a kill leaves a consistent, incomplete file."""
+def check_route_output(path: str | os.PathLike, overwrite: bool = False) -> Path:
+    """Refuse a route destination before any work starts; returns it as a ``Path``.
 
-    def __init__(self, path: Path, conn: sqlite3.Connection, complete: bool) -> None:
-        self.path = path
+    Refused (one line, a :class:`RouteError`): a missing parent folder, a folder at ``path``,
+    an existing file without ``overwrite`` (the message names ``--overwrite``), and with it
+    anything but an LTR2 route or an empty file, so a mistyped path never replaces a bag.
+    """
+    path = Path(path)
+    try:
+        check_output(path, overwrite=overwrite, what="route")
+    except OutputError as exc:
+        raise RouteError(_one_line(exc)) from None
+    if (path.exists() or path.is_symlink()) and not _replaceable(path):
+        raise _fail(path, "exists and is not an LTR2 route; refusing to overwrite it")
+    return path
+
+
+class RouteWriter:
+    """Writes a route; each call is one transaction, so a kill leaves a consistent, incomplete file.
+
+    A new route is written into its staging file (``path``, ``.NAME.partial`` beside the
+    destination ``target``) and renamed onto ``target`` by :meth:`finalize`; from then on
+    ``path`` is ``target``. A writer from :meth:`append` writes the route in place.
+    """
+
+    def __init__(self, path: Path, conn: sqlite3.Connection, complete: bool, *, target: Path | None = None,
+                 overwrite: bool = False) -> None:
+        self.path = path  #: the file being written: the staging file until finalize, then the route
+        self._target = path if target is None else target
+        self._overwrite = overwrite
         self._conn: sqlite3.Connection | None = conn
         self._complete = complete
+
+    @property
+    def target(self) -> Path:
+        """Where the route is once finalized (``path`` itself for a writer from :meth:`append`)."""
+        return self._target
 
     # -- opening -------------------------------------------------------------------------------
 
     @classmethod
     def create(cls, path: str | os.PathLike, metadata: dict[str, Any], overwrite: bool = False, *,
                ltr2_version: str | None = None) -> RouteWriter:
-        """New route file with ``metadata`` (a dict of JSON-able values); ``complete`` is false until finalize.
+        """New route with ``metadata`` (a dict of JSON-able values); ``complete`` is false until finalize.
 
-        An existing file is refused unless ``overwrite``; even then only an LTR2 route or an
-        empty file is replaced, so a mistyped path never deletes a bag.
+        ``path`` is checked at once (:func:`check_route_output`): an existing file is refused
+        unless ``overwrite``, and even then only an LTR2 route or an empty file is replaced.
+        Nothing at ``path`` changes before :meth:`finalize`: the route is written into
+        ``ltr2_core.atomic.partial_path(path)`` (a stale one from an interrupted teach is
+        replaced).
         """
         path = Path(path)
-        rows = {k: _to_json(path, k, v) for k, v in dict(metadata).items()}  # before anything is deleted
+        rows = {k: _to_json(path, k, v) for k, v in dict(metadata).items()}  # refused before any file is touched
         owned = sorted(_OWNED_KEYS.intersection(rows))
         if owned:
             raise _fail(path, f"metadata keys {owned} are set by the route database itself")
-        if not path.parent.is_dir():
-            raise _fail(path, f"directory {path.parent} does not exist")
-        if path.exists() or path.is_symlink():
-            if not overwrite:
-                raise _fail(path, "route file already exists (pass overwrite=True to replace it)")
-            if not _replaceable(path):
-                raise _fail(path, "exists and is not an LTR2 route; refusing to overwrite it")
-            for p in (path, *_sidecars(path)):
-                p.unlink(missing_ok=True)
+        check_route_output(path, overwrite)
+        staging = partial_path(path)
+        for p in (staging, *_sidecars(staging)):
+            p.unlink(missing_ok=True)
         rows.update({
             "schema_version": json.dumps(SCHEMA_VERSION),
             "created_utc": json.dumps(_utc_now()),
@@ -561,11 +600,11 @@ class RouteWriter:
         if ltr2_version is not None:
             rows["ltr2_version"] = json.dumps(str(ltr2_version))
         try:
-            conn = sqlite3.connect(path, isolation_level=None)
+            conn = sqlite3.connect(staging, isolation_level=None)
             conn.execute("PRAGMA journal_mode=WAL")
         except sqlite3.Error as exc:
-            raise _fail(path, f"cannot create ({exc})") from None
-        writer = cls(path, conn, complete=False)
+            raise _fail(staging, f"cannot create ({exc})") from None
+        writer = cls(staging, conn, complete=False, target=path, overwrite=overwrite)
         writer._configure()
         with writer._tx() as c:
             c.execute(f"PRAGMA application_id = {APPLICATION_ID}")
@@ -602,7 +641,7 @@ class RouteWriter:
         self.close()
 
     def close(self) -> None:
-        """Close the file; without ``finalize`` it stays ``complete = False``."""
+        """Close the file; without ``finalize`` it stays ``complete = False`` at the staging path."""
         if self._conn is not None:
             self._conn.close()
             self._conn = None
@@ -751,6 +790,38 @@ class RouteWriter:
             self._connection().execute("PRAGMA wal_checkpoint(TRUNCATE)").fetchall()
         except sqlite3.Error as exc:
             raise _fail(self.path, f"WAL checkpoint failed ({exc})") from None
+        if self.path != self._target:
+            self._publish()
+
+    def _publish(self) -> None:
+        """Rename the finished staging file onto the destination and keep writing there.
+
+        The destination is checked again (it may have appeared, or changed kind, while the
+        teach ran); when it is refused the finished route stays at the staging path. Stale
+        -wal/-shm files of the destination are removed before the rename: SQLite would
+        otherwise read them as part of the new route.
+        """
+        staging, target = self.path, self._target
+        self._connection().close()
+        self._conn = None
+        for p in _sidecars(staging)[:2]:  # empty after the TRUNCATE checkpoint
+            p.unlink(missing_ok=True)
+        try:
+            check_route_output(target, self._overwrite)
+        except RouteError as exc:
+            raise RouteError(f"{exc}; the finished route stays at {staging}") from None
+        for p in _sidecars(target):
+            p.unlink(missing_ok=True)
+        try:
+            replace_into_place(staging, target)
+        except OSError as exc:
+            raise _fail(target, f"cannot rename {staging.name} into place ({exc.strerror or exc})") from None
+        self.path = target
+        try:
+            self._conn = sqlite3.connect(target, isolation_level=None)
+        except sqlite3.Error as exc:
+            raise _fail(target, f"cannot reopen for writing ({exc})") from None
+        self._configure()
 
     # -- libraries filled by later stages ------------------------------------------------------
 
@@ -1067,7 +1138,11 @@ class Route:
 
     def _load_meta(self) -> dict[str, Any]:
         meta = {}
-        for key, value in self._query("SELECT key, value FROM meta"):
+        # read as the meta digest reads it: a plain scan takes the keys from the table's b-tree
+        # and the digest's ORDER BY from the key's index, so a damaged key in the one would pass
+        # the check on the other unseen (quick_check does not compare an index with its table)
+        rows = self._query("SELECT key, value FROM meta WHERE key = 'digests'") + self._query(_DIGEST_QUERIES["meta"])
+        for key, value in rows:
             try:
                 meta[key] = json.loads(value)
             except (TypeError, ValueError):
@@ -1123,6 +1198,18 @@ class Route:
     @property
     def complete(self) -> bool:
         return bool(self._meta["complete"])
+
+    @property
+    def content_digest(self) -> str | None:
+        """SHA-256 over the teach content's digests (``meta['digests']``), None for an incomplete route.
+
+        It changes whenever the route is rebuilt (even from the same bag: the metadata holds
+        the build time) and not when runs, samples or checkpoints are added, so caches derived
+        from the teach (``ROUTE.teach_gt.npz``) key on it.
+        """
+        if not self._digests:
+            return None
+        return hashlib.sha256(json.dumps(self._digests, sort_keys=True).encode()).hexdigest()
 
     @property
     def node_ids(self) -> np.ndarray:

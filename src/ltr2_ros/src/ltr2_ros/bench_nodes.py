@@ -28,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ltr2_core.atomic import atomic_path, write_json
 from ltr2_gtsam.se3 import from_xyz_yaw, invert
 
 
@@ -54,16 +55,27 @@ class NodeBenchConfig:
 
 
 def _bags(cfg: NodeBenchConfig, bag_dir: Path, progress: bool) -> dict[str, Path]:
-    from ltr2_sim.record import record
+    """The teach and repeat bags: reused when complete recordings of this configuration
+    (:func:`ltr2_sim.record.recorded_bag_problem`), else recorded (again)."""
+    from ltr2_sim.record import record, recorded_bag_problem
+    from ltr2_sim.scenarios import validate
 
     out = {}
     for phase in ("teach", "repeat"):
         p = bag_dir / f"{cfg.scenario}_s{cfg.seed}_l{cfg.length_m:g}_{phase}.bag"
-        if not p.with_name(p.name + ".meta.json").exists():
-            # the repeat bag feeds only radar frames and ground truth to the open-loop part:
-            # radar-only, it is 0.18 GB instead of ~8 GB at 600 m (measured)
+        # the repeat bag feeds only radar frames and ground truth to the open-loop part:
+        # radar-only, it is 0.18 GB instead of ~8 GB at 600 m (measured)
+        lidar = phase == "teach"
+        _, length = validate(cfg.scenario, cfg.length_m, phase)
+        problem = recorded_bag_problem(p, {"scenario": cfg.scenario, "seed": cfg.seed, "phase": phase,
+                                           "length_m": length, "lidar": lidar})
+        if problem is not None:
+            if p.exists() or p.with_name(p.name + ".meta.json").exists():
+                print(f"recording {p.name} again: {problem}", flush=True)
+            # overwrite: the file there is an incomplete or other recording (record() still
+            # refuses anything that is not a bag)
             record(cfg.scenario, cfg.seed, p, phase, cfg.length_m, compression=cfg.compression, progress=progress,
-                   lidar=(phase == "teach"))
+                   lidar=lidar, overwrite=True)
         out[phase] = p
     return out
 
@@ -212,7 +224,7 @@ def run_node_benchmark(cfg: NodeBenchConfig, out: Path, progress: bool = True) -
                             "targets on ground truth, prior = truth moved by N(0, prior_sigma), mean "
                             "translation/yaw error of the localized radar pose",
               "methods": rows, "compact_vs_raw": compact_vs_raw}
-    (out / "results.json").write_text(json.dumps(result, indent=2, default=str))
+    write_json(out / "results.json", result, default=str)
     plot_storage(out / "storage.png", rows, route_plots)
     return result
 
@@ -265,5 +277,6 @@ def plot_storage(path: Path, rows: list[dict], route_plots: dict) -> None:
     for ax in axes.ravel()[n:]:
         ax.axis("off")
     fig.colorbar(sc, ax=axes.ravel().tolist(), label="nodes per 10 m", shrink=0.6)
-    fig.savefig(path, dpi=110)
+    with atomic_path(path, overwrite=True) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
     plt.close(fig)

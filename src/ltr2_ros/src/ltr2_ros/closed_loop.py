@@ -74,7 +74,7 @@ class ClosedLoopConfig:
     use_wheel_odometry: bool = True  #: fuse /odom as a between factor (the Scout publishes it)
     #: torch CPU threads for the frames (0: torch's default, all cores), as the repeat node's
     #: ``~torch_threads``. Two threads on the 2-core machine fought the prefetch process: the frame
-    #: after a switch took 65 ms in the median against 46-54 ms with one (README, stop 22)
+    #: after a switch took 65 ms in the median against 46-54 ms with one (docs/measured.md)
     torch_threads: int = 1
     overrides: dict[str, Any] = field(default_factory=dict)  #: repeat.* (and registration.*) config overrides
     #: stream every radar frame into the route as a repeat run (what fine-tuning evaluates)

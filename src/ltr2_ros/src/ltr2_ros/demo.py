@@ -61,7 +61,8 @@ def run_demo(out: Path, scenario: str = "smoke", seed: int = 0, length: float | 
                     frames[key] = (d, event)
 
         bag = bags[phase]
-        summary = record(scenario, seed, bag, phase, length, cfg, progress=progress, on_event=on_event)
+        summary = record(scenario, seed, bag, phase, length, cfg, progress=progress, on_event=on_event,
+                         overwrite=True)
         results[phase] = {"bag": bag.name, "sim_seconds": round(summary.sim_seconds, 1),
                           "wall_seconds": round(summary.wall_seconds, 1),
                           "realtime_factor": round(summary.realtime_factor, 2),
@@ -174,6 +175,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 
 def add_demo_parser(sub: argparse._SubParsersAction) -> None:
+    from ltr2_sim.cli import ROUTE_LENGTH, SEED
+    from ltr2_sim.config import MAX_ROUTE_LENGTH_M, MIN_ROUTE_LENGTH_M
     from ltr2_sim.scenarios import SCENARIOS
 
     demo = sub.add_parser("demo", help="run the main job on the simulated campus and write a report",
@@ -183,7 +186,9 @@ def add_demo_parser(sub: argparse._SubParsersAction) -> None:
                                       "registration benchmark, with a Markdown report.")
     demo.add_argument("--out", type=Path, default=Path("runs/demo"), help="output directory")
     demo.add_argument("--scenario", default="smoke", choices=sorted(SCENARIOS))
-    demo.add_argument("--seed", type=int, default=0)
-    demo.add_argument("--length", type=float, default=None)
+    demo.add_argument("--seed", type=SEED, default=0, help="world and drive seed, >= 0 (default 0)")
+    demo.add_argument("--length", type=ROUTE_LENGTH, default=None,
+                      help=f"route length in metres, {MIN_ROUTE_LENGTH_M:g} to {MAX_ROUTE_LENGTH_M:g} "
+                           "(default: the scenario's)")
     demo.add_argument("--quiet", action="store_true")
     demo.set_defaults(func=cmd_demo)

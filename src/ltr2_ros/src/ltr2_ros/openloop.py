@@ -15,7 +15,6 @@ Pure Python: bags through ``ltr2_cmr.bagio``, no ROS master.
 
 from __future__ import annotations
 
-import json
 import sys
 import time
 from dataclasses import asdict, dataclass, field
@@ -24,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from ltr2_core.atomic import atomic_path, write_json, write_text
 from ltr2_gtsam.metrics import percentile_summary, relative_pose_error, signed_translation_error, summarize_errors
 from ltr2_gtsam.se3 import from_xyz_yaw
 
@@ -52,7 +52,7 @@ class OpenLoopConfig:
     #: also compute each pair's radar-noise Cramér-Rao bound (``ltr2_cmr.noise_bound``)
     bound: bool = False
     #: torch CPU threads for the learned methods: 1, as the repeat node and the closed loop run
-    #: them (two threads on two busy cores took 2.2 s a frame against 74 ms, stop 29); 0: torch's own
+    #: them (two threads on two busy cores took 2.2 s a frame against 74 ms); 0: torch's own
     torch_threads: int = 1
 
 
@@ -131,14 +131,14 @@ def pair_at_offsets(radar_poses: np.ndarray, lidar_poses: np.ndarray, ahead_m: t
 
 
 def write_outputs(out: Path, result: dict) -> None:
-    """results.json, tables.md and errors.png."""
+    """results.json, tables.md, pairs.npz and errors.png, each written whole or not at all
+    (a temporary file renamed into place), so a reader never sees half a result."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    (out / "results.json").write_text(json.dumps({k: v for k, v in result.items() if not k.startswith("_")},
-                                                 indent=1))
+    write_json(out / "results.json", {k: v for k, v in result.items() if not k.startswith("_")}, indent=1)
     methods = result["methods"]
     levels = [f"{x:g}" for x in result["config"]["openloop"]["yaw_noise_deg"]]
     lines = [f"# Open-loop registration: {result['scenario']} (seed {result['seed']}, "
@@ -178,14 +178,15 @@ def write_outputs(out: Path, result: dict) -> None:
     lines += ["## Doppler ego-speed error", "",
               f"median {dop['speed_error_median_mps']:.3f} m/s, p95 {dop['speed_error_p95_mps']:.3f} m/s over "
               f"{dop['frames']} frames ({dop['valid_fraction']:.1%} valid estimates)", ""]
-    (out / "tables.md").write_text("\n".join(lines))
+    write_text(out / "tables.md", "\n".join(lines))
     # every pair's numbers, for analyses the summary does not hold (errors against the offset)
     per_pair = {f"{m}/{lv}/{k}": np.asarray(v) for m in methods for lv in levels
                 for k, v in result["_raw"][m][lv].items()}
     if len(result.get("_bound", ())):
         per_pair |= {"bound/trans_xy": result["_bound"][:, 0], "bound/yaw": result["_bound"][:, 1],
                      "bound/points": result["_bound"][:, 2]}
-    np.savez_compressed(out / "pairs.npz", T_true=result["_T_true"], **per_pair)
+    with atomic_path(out / "pairs.npz", overwrite=True) as tmp, open(tmp, "wb") as f:
+        np.savez_compressed(f, T_true=result["_T_true"], **per_pair)  # a file object: no ".npz" appended
 
     raw = result["_raw"]
     fig, axes = plt.subplots(2, len(levels), figsize=(4 * len(levels), 7), squeeze=False)
@@ -201,7 +202,8 @@ def write_outputs(out: Path, result: dict) -> None:
     axes[0, 0].legend(fontsize=7)
     fig.suptitle(f"{result['scenario']}: error distributions over {result['pairs']} pairs")
     fig.tight_layout()
-    fig.savefig(out / "errors.png", dpi=100)
+    with atomic_path(out / "errors.png", overwrite=True) as tmp:
+        fig.savefig(tmp, dpi=100, format="png")
     plt.close(fig)
 
 
@@ -305,18 +307,17 @@ def bag_paths(cfg: OpenLoopConfig, bag_dir: Path, length: float) -> dict[str, Pa
 
 
 def ensure_bags(cfg: OpenLoopConfig, bag_dir: Path, length: float, progress: bool = True) -> dict[str, Path]:
-    """Record the teach and repeat bags unless a complete recording of them exists."""
-    from ltr2_sim.record import record
+    """Record the teach and repeat bags unless a complete recording of them exists
+    (:func:`ltr2_sim.record.recorded_bag_problem`: the meta says complete, and matches the
+    bag's size and digest and this configuration)."""
+    from ltr2_sim.record import record, recorded_bag_problem
 
     paths = bag_paths(cfg, bag_dir, length)
     for phase, path in paths.items():
-        meta = path.with_name(path.name + ".meta.json")
-        if path.exists() and meta.exists():
-            m = json.loads(meta.read_text())
-            if (m.get("scenario"), m.get("seed"), m.get("phase"), m.get("interrupted"),
-                    m["summary"].get("reached_end")) == (cfg.scenario, cfg.seed, phase, False, True):
-                continue
-        record(cfg.scenario, cfg.seed, path, phase, length, progress=progress)
+        if recorded_bag_problem(path, {"scenario": cfg.scenario, "seed": cfg.seed, "phase": phase}) is None:
+            continue
+        # overwrite: what is there is an incomplete or other recording (record() refuses a non-bag)
+        record(cfg.scenario, cfg.seed, path, phase, length, progress=progress, overwrite=True)
     return paths
 
 

@@ -23,6 +23,12 @@ key                default topic            message
 
 Header stamps and bag record times are ``SIM_EPOCH + event.stamp``; ``header.seq`` counts
 per topic from 0.
+
+An existing file is replaced only with ``overwrite``, and then only a ROS bag or an empty
+file (:func:`check_bag_output`: a route database given as a bag path is never replaced).
+With ``atomic=True`` (what ``ltr2 sim record`` uses) the bag is written to
+``.NAME.partial`` beside ``path`` and renamed onto it by :meth:`SimBagWriter.publish`, so
+an earlier bag at ``path`` stays as it was until the new one is complete.
 """
 
 from __future__ import annotations
@@ -43,6 +49,8 @@ from rosbags.rosbag1.reader import RecordType
 from rosbags.rosbag1.writer import Header
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from scipy.spatial.transform import Rotation
+
+from ltr2_core.atomic import OutputError, check_output, partial_path, replace_into_place
 
 from .layouts import lidar_scan_to_cloud, radar_scan_to_channels, radar_scan_to_cloud2
 from .types import (
@@ -87,6 +95,43 @@ _MSGTYPES = {
     "tf_static": TF_MESSAGE_TYPE,
     "ground_truth": "nav_msgs/msg/Odometry",
 }
+
+
+_BAG_MAGIC = b"#ROSBAG"
+_SQLITE_MAGIC = b"SQLite format 3\x00"
+
+
+def check_bag_output(path: str | os.PathLike[str], overwrite: bool = False, what: str = "bag") -> Path:
+    """Refuse a bag destination before anything is written (:class:`OutputError`, one line).
+
+    Refused: a folder at ``path`` or a missing parent folder, an existing file without
+    ``overwrite`` (the message names ``--overwrite``), and, even with it, any file that is
+    neither a ROS bag nor empty: a route database or a config never gets replaced by a bag.
+    """
+    p = check_output(path, overwrite=overwrite, what=what)
+    if p.exists() and not _replaceable_bag(p):
+        kind = "an SQLite database (an LTR2 route?)" if _head(p, len(_SQLITE_MAGIC)) == _SQLITE_MAGIC else \
+            "not a ROS bag"
+        raise OutputError(f"{what} {p}: exists and is {kind}; refusing to replace it")
+    return p
+
+
+def _head(path: Path, n: int) -> bytes:
+    try:
+        with path.open("rb") as f:
+            return f.read(n)
+    except OSError:
+        return b""
+
+
+def _replaceable_bag(path: Path) -> bool:
+    """An empty file or a ROS bag: the only files ``overwrite`` may replace with a bag."""
+    try:
+        if path.is_file() and path.stat().st_size == 0:
+            return True
+    except OSError:
+        return False
+    return path.is_file() and _head(path, len(_BAG_MAGIC)) == _BAG_MAGIC
 
 
 @functools.cache
@@ -193,11 +238,16 @@ class SimBagWriter:
         chunk_threshold: bytes of serialised messages after which a chunk is written.
         compression: ``None``, ``"lz4"`` or ``"bz2"`` chunk compression.
         fsync: ``os.fsync`` after every chunk (survives power loss, not only a kill).
-        overwrite: replace an existing file at ``path``.
+        overwrite: replace an existing file at ``path`` (only a ROS bag or an empty file).
+        atomic: write to ``.NAME.partial`` beside ``path`` (:attr:`path` while writing) and
+            rename it onto ``path`` (:attr:`target`) in :meth:`publish`; an earlier bag at
+            ``path`` is untouched until then. Without it the bag is written at ``path``
+            directly, and ``overwrite`` deletes an earlier one at once.
         odom_pose_cov_diag, odom_twist_cov_diag: diagonals of the /odom covariances.
 
     Use as a context manager, or call :meth:`close` (idempotent). An exception inside the
-    ``with`` block still closes the bag properly, so what was written stays indexed.
+    ``with`` block still closes the bag properly, so what was written stays indexed; an
+    atomic bag is then left at its temporary name (a clean exit publishes it).
     """
 
     def __init__(
@@ -213,6 +263,7 @@ class SimBagWriter:
         compression: str | None = None,
         fsync: bool = False,
         overwrite: bool = False,
+        atomic: bool = False,
         odom_pose_cov_diag: tuple[float, ...] = ODOM_POSE_COV_DIAG,
         odom_twist_cov_diag: tuple[float, ...] = ODOM_TWIST_COV_DIAG,
     ) -> None:
@@ -223,7 +274,10 @@ class SimBagWriter:
             raise ValueError(f"unknown lidar layout {lidar_layout!r}")
         if chunk_threshold <= 0:
             raise ValueError("chunk_threshold must be positive")
-        self.path = Path(path)
+        self.target = Path(path)  #: where the finished bag is
+        self.path = partial_path(self.target) if atomic else self.target  #: the file being written
+        self.atomic = atomic
+        self.overwrite = overwrite
         self.extrinsics = extrinsics
         self.topics: dict[str, str | None] = {**DEFAULT_TOPICS, **dict(topics or {})}
         self.lidar_layout = lidar_layout
@@ -235,9 +289,10 @@ class SimBagWriter:
 
         self._ts = make_typestore()
         self._t = self._ts.types
-        if overwrite and self.path.exists():
+        self.target.parent.mkdir(parents=True, exist_ok=True)
+        check_bag_output(self.target, overwrite)
+        if self.path.exists():  # a stale temporary bag (atomic), or the bag ``overwrite`` replaces
             self.path.unlink()
-        self.path.parent.mkdir(parents=True, exist_ok=True)
         self._writer = _FlushingWriter(self.path, fsync=fsync)
         self._writer.chunk_threshold = int(chunk_threshold)
         if compression is not None:
@@ -264,7 +319,7 @@ class SimBagWriter:
         exc: BaseException | None,
         tb: TracebackType | None,
     ) -> None:
-        self.close()
+        self.close(publish=exc_type is None)
 
     @property
     def closed(self) -> bool:
@@ -350,12 +405,25 @@ class SimBagWriter:
             sample.frame_id,
         )
 
-    def close(self) -> None:
-        """Write the open chunk and the index; safe to call more than once."""
-        if self._closed:
-            return
-        self._closed = True
-        self._writer.close()
+    def close(self, publish: bool = True) -> None:
+        """Write the open chunk and the index; an atomic bag is also renamed into place unless
+        ``publish`` is false (:meth:`publish` does it later). Safe to call more than once."""
+        if not self._closed:
+            self._closed = True
+            self._writer.close()
+        if publish:
+            self.publish()
+
+    def publish(self) -> Path:
+        """Rename a closed atomic bag onto :attr:`target` (the destination is checked again:
+        it may have appeared while recording); a no-op once done or for a direct bag."""
+        if not self._closed:
+            raise ValueError(f"bag {self.path} is still open; close it before publishing")
+        if self.path != self.target:
+            check_bag_output(self.target, self.overwrite)
+            replace_into_place(self.path, self.target)
+            self.path = self.target
+        return self.target
 
     # ------------------------------------------------------------------ internals
     def _write_tf_static(self, stamp: float) -> None:

@@ -9,7 +9,11 @@ in time) giving the val loss and the val RTE/RYE of ``T_est = output.T @ T_prior
 ``T_true``.
 
 Writes under ``out`` (rank 0 only): ``config.json`` (effective config), ``train.log``,
-``history.json``, ``curves.png``, ``last.pt`` and ``best.pt`` (by ``best_metric``). A
+``history.json``, ``curves.png``, ``last.pt`` and ``best.pt`` (by ``best_metric``), each
+(but the appended log) to a temporary file renamed into place, so a kill never leaves half
+a checkpoint. An ``out`` that already holds a run (:data:`RUN_FILES`) is refused before any
+data is read unless ``resume`` continues it or ``overwrite`` starts it afresh; even then
+its checkpoints are replaced only as the new run writes its own. A
 checkpoint holds only tensors, primitives and dicts (``torch.load(weights_only=True)``):
 model, loss, optimiser and scheduler state, epoch, history, the full config and the sha256
 of the canonical JSON of the model config, which :func:`load_checkpoint` checks.
@@ -26,7 +30,9 @@ import hashlib
 import json
 import math
 import os
+import pickle
 import time
+import zipfile
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -34,7 +40,7 @@ from typing import Any, Literal
 
 import numpy as np
 import torch
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, NonNegativeFloat, ValidationError, field_validator
 
 from ltr2_cmr.cmr.data import (
     AugmentConfig,
@@ -49,10 +55,12 @@ from ltr2_cmr.cmr.data import (
 from ltr2_cmr.cmr.geometry import matrix_to_quat
 from ltr2_cmr.frames import FrameError
 from ltr2_cmr.plane_config import CmrPlaneConfig
+from ltr2_core.atomic import atomic_path, partial_path, replace_into_place, write_json
 
 CHECKPOINT_FORMAT = 1
 
 __all__ = ["TrainConfig", "LossConfig", "TrainError", "Backend", "config_hash", "load_checkpoint", "load_model",
+           "check_checkpoint",
            "train", "apply_overrides"]
 
 
@@ -63,9 +71,9 @@ class TrainError(RuntimeError):
 class LossConfig(BaseModel):
     """Arguments of ``CMRLoss`` (paper Sec. V-A)."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
-    level_weights: tuple[float, ...] = (1.6, 0.8, 0.4, 0.2)  #: finest level first
+    level_weights: tuple[NonNegativeFloat, ...] = (1.6, 0.8, 0.4, 0.2)  #: finest level first
     s_q_init: float = -2.5
     s_t_init: float = 0.0
     learn_scales: bool = True
@@ -74,7 +82,7 @@ class LossConfig(BaseModel):
 class TrainConfig(BaseModel):
     """``train:`` section of ``config/cmr/<size>.yaml``."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     epochs: int = Field(30, ge=1)
     #: end this run after this epoch (1-based) while the lr schedule stays that of ``epochs``;
@@ -83,7 +91,7 @@ class TrainConfig(BaseModel):
     batch_size: int = Field(16, ge=1)  #: global batch (split over DDP ranks)
     lr: float = Field(2e-3, gt=0.0)
     lr_min: float = Field(1e-5, gt=0.0)
-    betas: tuple[float, float] = (0.9, 0.999)
+    betas: tuple[float, float] = (0.9, 0.999)  #: Adam's, each in [0, 1)
     weight_decay: float = Field(0.0, ge=0.0)
     decay: Literal["exponential", "none"] = "exponential"
     decay_every_steps: int = Field(1, ge=1)  #: paper: exponential decay every N steps
@@ -108,6 +116,13 @@ class TrainConfig(BaseModel):
     #: (``levels.4.``: pose level 4), the rest frozen; the loss scales always train. None: all.
     #: How new levels are fitted onto a trained network without moving what it had learnt.
     trainable: list[str] | None = None
+
+    @field_validator("betas")
+    @classmethod
+    def _betas(cls, v: tuple[float, float]) -> tuple[float, float]:
+        if not all(0.0 <= b < 1.0 for b in v):
+            raise ValueError(f"betas must each be >= 0 and < 1, got {v}")
+        return v
 
     @field_validator("trainable")
     @classmethod
@@ -213,12 +228,20 @@ def load_checkpoint(path: str | os.PathLike[str], expected_model_config: Any = N
     path = Path(path)
     if not path.is_file():
         raise TrainError(f"no checkpoint at {path}")
+    why = _unreadable_archive(path)
+    if why:
+        raise TrainError(f"{path}: not a CMR checkpoint ({why})")
     try:
         ck = torch.load(path, map_location=map_location, weights_only=True)
-    except Exception as exc:
-        raise TrainError(f"cannot read checkpoint {path}: {str(exc).splitlines()[0]}") from None
+    except pickle.UnpicklingError:
+        # torch's own message suggests weights_only=False, which would run the file's code: never
+        raise TrainError(f"{path}: not a CMR checkpoint (it holds Python objects other than tensors and "
+                         f"plain data; LTR2 loads tensors only)") from None
+    except Exception as exc:  # noqa: BLE001 - torch raises RuntimeError, EOFError, ValueError... for a bad file
+        first = str(exc).splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise TrainError(f"{path}: not a CMR checkpoint (unreadable: {first[:120]})") from None
     if not isinstance(ck, dict) or "config_hash" not in ck or "model" not in ck:
-        raise TrainError(f"{path} is not a CMR training checkpoint")
+        raise TrainError(f"{path}: not a CMR checkpoint (no model weights and config hash in it)")
     if expected_model_config is not None:
         want = expected_model_config if isinstance(expected_model_config, str) else config_hash(expected_model_config)
         if ck["config_hash"] != want:
@@ -226,6 +249,23 @@ def load_checkpoint(path: str | os.PathLike[str], expected_model_config: Any = N
             raise TrainError(f"checkpoint {path} was trained with another model config ('{name}', hash "
                              f"{ck['config_hash'][:12]}) than the one given (hash {want[:12]})")
     return ck
+
+
+def _unreadable_archive(path: Path) -> str:
+    """Why ``path`` cannot be a checkpoint that ``torch.save`` wrote (a zip archive), or "".
+
+    Checked before ``torch.load``, whose messages for a text file or a truncated archive are
+    a bare byte value or a paragraph about miniz."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(4)
+    except OSError as exc:
+        return f"cannot be read: {exc.strerror or exc}"
+    if head != b"PK\x03\x04":
+        return "not a PyTorch archive: text, or another kind of file" if head else "an empty file"
+    if not zipfile.is_zipfile(path):
+        return "a truncated or damaged PyTorch archive"
+    return ""
 
 
 def load_model(path: str | os.PathLike[str], device: str = "cpu", backend: Backend | None = None
@@ -241,6 +281,42 @@ def load_model(path: str | os.PathLike[str], device: str = "cpu", backend: Backe
     model = backend.build_model(model_cfg)
     model.load_state_dict(ck["model"])
     return model.to(device).eval(), ck
+
+
+def check_checkpoint(path: str | os.PathLike[str], *, use_intensity: bool | None = None) -> dict[str, Any]:
+    """Refuse, before any work, a file the CMR cannot run: missing, not a ``torch.save``
+    archive, holding more than tensors and plain data, without the model's weights and
+    config, with a model config that does not validate or weights that do not fit it, or
+    (``use_intensity``) a network with or without the intensity branches the method wants.
+
+    Raises :class:`TrainError` with one line (``PATH: not a CMR checkpoint (why)``); returns
+    the checkpoint's summary (``name``, ``config_hash``, ``use_intensity``, ``epoch``). Costs a
+    load of the file and one build of its network on the CPU (a second for the shipped ones).
+    """
+    from ltr2_cmr.cmr.config import CMRModelConfig
+    from ltr2_cmr.cmr.model import build_model
+
+    ck = load_checkpoint(path)
+    config = ck.get("config")
+    model_dict = config.get("model") if isinstance(config, dict) else None
+    if not isinstance(model_dict, dict):
+        raise TrainError(f"{path}: not a CMR checkpoint (no model config in it)")
+    try:
+        model_cfg = CMRModelConfig(**model_dict)
+    except ValidationError as exc:
+        raise TrainError(f"{path}: not a CMR checkpoint ({_validation_message(exc, 'model config')})") from None
+    try:
+        build_model(model_cfg).load_state_dict(ck["model"])
+    except (RuntimeError, TypeError, AttributeError) as exc:
+        first = str(exc).splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise TrainError(f"{path}: not a CMR checkpoint (its weights do not fit its model config: "
+                         f"{first[:120]})") from None
+    if use_intensity is not None and model_cfg.use_intensity != use_intensity:
+        have = "with" if model_cfg.use_intensity else "without"
+        raise TrainError(f"{path}: a network {have} the intensity branches; this method needs one "
+                         f"{'with' if use_intensity else 'without'} them")
+    return {"name": config.get("name", "?"), "config_hash": ck["config_hash"],
+            "use_intensity": model_cfg.use_intensity, "epoch": ck.get("epoch")}
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -422,8 +498,48 @@ def write_curves(history: list[dict[str, Any]], path: Path) -> None:
         a.set_xlabel("epoch")
         a.grid(alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path, dpi=90)
+    with atomic_path(path, overwrite=True) as tmp:
+        fig.savefig(tmp, dpi=90, format="png")
     plt.close(fig)
+
+
+#: what makes a folder a training run: ``--out`` holding one is refused without resume/overwrite
+RUN_FILES = ("last.pt", "best.pt", "history.json")
+
+
+def check_run_dir(out: str | os.PathLike[str], resume: bool = False, overwrite: bool = False) -> Path:
+    """Refuse ``out`` before any data is read (a :class:`TrainError`, one line).
+
+    Refused: a path that is a file (or under one), ``resume`` together with ``overwrite``,
+    and a folder holding a run (:data:`RUN_FILES`) when neither ``resume`` continues it nor
+    ``overwrite`` starts it afresh.
+    """
+    out = Path(out)
+    if resume and overwrite:
+        raise TrainError("--resume continues the run in --out and --overwrite starts it afresh: give one of them")
+    if out.exists() and not out.is_dir():
+        raise TrainError(f"--out {out}: exists and is not a folder")
+    ancestor = out.parent
+    while not ancestor.exists() and ancestor != ancestor.parent:
+        ancestor = ancestor.parent
+    if not ancestor.is_dir():
+        raise TrainError(f"--out {out}: {ancestor} is not a folder")
+    found = [name for name in RUN_FILES if (out / name).exists()]
+    if found and not (resume or overwrite):
+        raise TrainError(f"--out {out} already holds a training run ({', '.join(found)}): --resume continues it, "
+                         f"--overwrite starts it afresh")
+    return out
+
+
+def _save_checkpoint(ck: dict[str, Any], path: Path) -> None:
+    """``torch.save`` to a temporary file beside ``path``, renamed into place when written."""
+    tmp = partial_path(path)
+    try:
+        torch.save(ck, tmp)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    replace_into_place(tmp, path)
 
 
 # ----------------------------------------------------------------------------- train
@@ -433,13 +549,18 @@ def train(config_path: str | os.PathLike[str], data: Sequence[str | os.PathLike[
           resume: bool = False, *, val: Sequence[str | os.PathLike[str]] | None = None, epochs: int | None = None,
           device: str | None = None, overrides: dict[str, Any] | None = None,
           cache_dir: str | os.PathLike[str] | None = None, progress: bool = True,
-          backend: Backend | None = None) -> dict[str, Any]:
+          backend: Backend | None = None, overwrite: bool = False) -> dict[str, Any]:
     """Train (or resume) the CMR network; see the module doc. Returns ``history``, ``best``,
-    ``epoch``, ``model`` (the unwrapped network) and ``loss``."""
+    ``epoch``, ``model`` (the unwrapped network) and ``loss``.
+
+    ``out`` holding a run is refused at once unless ``resume`` or ``overwrite``
+    (:func:`check_run_dir`); the check runs on every rank before the ranks meet, so none has
+    written anything yet.
+    """
     from tqdm import tqdm
 
     backend = backend or default_backend()
-    out = Path(out)
+    out = check_run_dir(out, resume, overwrite)
     try:
         name, model_cfg, train_dict = backend.load_config(config_path)
     except ValidationError as exc:
@@ -585,7 +706,13 @@ def _train(cfg: TrainConfig, name: str, model_cfg: Any, m_dict: dict[str, Any], 
                      "sources": {"train": [s.name for s in train_src], "val": [s.name for s in val_src]},
                      "pairs": {"train": len(train_ds), "val": len(val_ds)}, "world_size": dist.world,
                      "device": str(dev), "steps_per_epoch": steps_per_epoch, "lr_gamma": sched.gamma}
-        (out / "config.json").write_text(json.dumps(effective, indent=1))
+    # a run started afresh over an earlier one (overwrite) writes its config.json with its first
+    # checkpoint: until then the files in ``out`` stay the earlier run's, and agree
+    config_pending = ck is None and any((out / n).exists() for n in RUN_FILES)
+    if config_pending:
+        log(f"starting afresh over the run in {out}: its files are replaced as this run writes its own")
+    elif dist.main:
+        write_json(out / "config.json", effective, indent=1)
 
     def checkpoint(epoch: int) -> dict[str, Any]:
         return {"format": CHECKPOINT_FORMAT, "epoch": epoch, "model": net.model.state_dict(),
@@ -646,12 +773,13 @@ def _train(cfg: TrainConfig, name: str, model_cfg: Any, m_dict: dict[str, Any], 
             best = {"metric": cfg.best_metric, "value": float(key), "epoch": epoch + 1}
         if dist.main:
             ck_now = checkpoint(epoch)
-            torch.save(ck_now, out / "last.pt.tmp")
-            os.replace(out / "last.pt.tmp", last_path)
+            _save_checkpoint(ck_now, last_path)
             if improved:
-                torch.save(ck_now, out / "best.pt.tmp")
-                os.replace(out / "best.pt.tmp", out / "best.pt")
-            (out / "history.json").write_text(json.dumps(history, indent=1))
+                _save_checkpoint(ck_now, out / "best.pt")
+            if config_pending:
+                write_json(out / "config.json", effective, indent=1)
+                config_pending = False
+            write_json(out / "history.json", history, indent=1)
             write_curves(history, out / "curves.png")
             line = (f"epoch {epoch + 1}/{cfg.epochs}: train loss {rec['train_loss']:.4f}, val loss "
                     f"{rec['val_loss']:.4f}, val RTE {rec['val_rte_m']:.3f} m, RYE {rec['val_rye_deg']:.2f} deg "
