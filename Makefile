@@ -4,12 +4,13 @@ SHELL := /bin/bash
 .DEFAULT_GOAL := help
 ENV := scripts/env.sh
 
-.PHONY: help setup test lint check-launch pytest rostest demo clean distclean
+.PHONY: help setup test lint check-launch pytest rostest demo fuzz clean distclean
 
 help:
 	@echo "make setup         apt + venv + pip + catkin_make (idempotent; seconds when done)"
 	@echo "make test          setup, then ruff, launch-file check, pytest, rostest"
 	@echo "make demo          setup, then ltr2 demo --out runs/demo"
+	@echo "make fuzz          setup, then 60 s of corrupted bags and routes fed to their readers (runs/fuzz/)"
 	@echo "make lint          ruff check ."
 	@echo "make check-launch  static check of launch/*.launch and tests/rostest/*.test"
 	@echo "make clean         remove build/, devel/, caches and stamps (keeps .venv)"
@@ -38,6 +39,9 @@ rostest: setup
 
 demo: setup
 	@$(ENV) ltr2 demo --out runs/demo
+
+fuzz: setup
+	@$(ENV) python3 scripts/fuzz_readers.py --seconds 60 --out runs/fuzz/readers.json
 
 clean:
 	rm -rf build devel install .stamps .pytest_cache .ruff_cache

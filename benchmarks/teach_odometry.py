@@ -27,15 +27,19 @@ from ltr2_ros.teach import load_teach_config, teach_odometry
 from ltr2_sim.config import load_sim_config
 from ltr2_sim.record import git_revision
 
-OFF = {"odometry.doppler_scale": False}
+#: the benchmark measures every source's drift, a stalled one too: its plausibility check warns
+#: (and the report says so) instead of refusing the teach
+OFF = {"odometry.doppler_scale": False, "odometry.plausibility": "warn"}
 FLAT = {"odometry.lidar_attitude.mode": "off"}  # kiss-icp is 3-D: its attitude stays off anyway (auto)
 SOURCES = {
     "kiss-icp": {"odometry.source": "kiss-icp", "odometry.min_height_m": None, **OFF},
     "kiss-icp-no-ground": {"odometry.source": "kiss-icp", "odometry.min_height_m": -0.4, **OFF},
-    "kiss-icp + Doppler scale": {"odometry.source": "kiss-icp", "odometry.min_height_m": None},
+    "kiss-icp + Doppler scale": {"odometry.source": "kiss-icp", "odometry.min_height_m": None,
+                                 "odometry.plausibility": "warn"},
     "wheel (/odom)": {"odometry.source": "topic:/odom", **OFF, **FLAT},
-    "wheel + Doppler scale": {"odometry.source": "topic:/odom", **FLAT},
-    "wheel + Doppler scale + LiDAR attitude (default)": {"odometry.source": "topic:/odom"},
+    "wheel + Doppler scale": {"odometry.source": "topic:/odom", "odometry.plausibility": "warn", **FLAT},
+    "wheel + Doppler scale + LiDAR attitude (default)": {"odometry.source": "topic:/odom",
+                                                         "odometry.plausibility": "warn"},
 }
 
 
@@ -59,8 +63,10 @@ def segment_errors(G: np.ndarray, E: np.ndarray, length_m: float = 10.0) -> tupl
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--bags", nargs="+", type=Path, required=True)
+    from ltr2_core.validate import OneLineParser, existing_file
+
+    ap = OneLineParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--bags", nargs="+", type=existing_file, required=True)
     ap.add_argument("--out", type=Path, default=Path("runs/bench/teach_odometry"))
     ap.add_argument("--sources", nargs="+", default=list(SOURCES))
     args = ap.parse_args()

@@ -75,7 +75,7 @@ registration:          # classical baselines; every method shares the interface
   cmr_plane:                    # methods cmr, cmr-no-intensity (beyond the paper): point-to-plane Gauss-Newton
     # steps on the network's pose in x, y, yaw, weighted by its own point weights (ltr2_cmr/cmr/plane.py).
     # v4 from the nominal prior on the held-out routes: RTE 0.214 -> 0.111 m (campus-long);
-    # closed loop on smoke: localization error 0.084 -> 0.021 m (README, "The CMR network"). 0: off.
+    # closed loop on smoke: localization error 0.084 -> 0.021 m (docs/cmr.md). 0: off.
     iterations: 3
     huber_m: 0.05               # point-to-plane residuals beyond are down-weighted (IRLS)
     sigma_residual_m: 0.05      # one point's residual noise, weighed against the prior below
@@ -108,7 +108,7 @@ registration:          # classical baselines; every method shares the interface
     gain_per_deg: 0.005         # an aliased heading at the search's edge must be clearly better (pedestrians)
     # the fine stage: the start moves to the posterior mean of offsets +-fine_shift_m and headings
     # +-fine_yaw_deg about the heading stage's start, in a sharper field; 0: off. Held-out open loop, cmr at the
-    # nominal prior: RTE 0.112 -> 0.099 m (campus-long), 0.140 -> 0.126 m (pedestrians); README.
+    # nominal prior: RTE 0.112 -> 0.099 m (campus-long), 0.140 -> 0.126 m (pedestrians); docs/cmr.md.
     fine_shift_m: 0.8
     fine_step_m: 0.1
     fine_yaw_deg: 2.0
@@ -121,7 +121,7 @@ registration:          # classical baselines; every method shares the interface
 teach:                 # Sec. III-C, Alg. 1; read by ltr2_ros.teach.TeachConfig
   odometry:                     # ltr2_cmr.odometry.TeachOdometryConfig
     # kiss-icp | topic:/odom_topic (LIO-SAM, FAST-LIO, wheel odometry). Default: the Scout's wheel
-    # odometry. Measured on simulated 80 m teach drives (benchmarks/teach_odometry.py, README):
+    # odometry. Measured on simulated 80 m teach drives (benchmarks/teach_odometry.py, docs/measured.md):
     # kiss-icp drifts 10 % (smoke) / 44 % (campus-long) per 10 m on the simulator's smooth ground,
     # wheel odometry 1.4 % / 12.8 % (2-D odometry on 3-D slopes; 0.7 % / 5.2 % with the LiDAR attitude below).
     source: topic:/odom
@@ -141,6 +141,15 @@ teach:                 # Sec. III-C, Alg. 1; read by ltr2_ros.teach.TeachConfig
     doppler_scale_min_speed_mps: 0.3
     doppler_scale_max_ratio_error: 0.2 # |v_doppler / v_odom - 1| above: outlier sample
     doppler_scale_min_samples: 100     # fewer in a window: the route's scale; fewer on the route: none
+    # Plausibility (beyond the paper; ltr2_cmr.odometry.odometry_plausibility): the final odometry
+    # against the Doppler ego-speed over the whole drive; a frame where only one of them moves counts
+    # as disagreement. Bounds measured on simulated drives (docs/teach.md).
+    plausibility: refuse               # refuse: no route is written | warn: a warning, marked in the route
+    plausibility_min_speed_mps: 0.3    # slower: standing
+    plausibility_speed_tolerance: 0.3  # |v_odom / v_doppler - 1| above: the frame disagrees
+    plausibility_max_disagreeing_fraction: 0.3
+    plausibility_max_length_error: 0.1 # odometry vs Doppler-integrated path length
+    plausibility_min_samples: 20
     # Roll, pitch and z of a planar (2-D wheel) odometry from GICP between LiDAR key frames
     # (beyond the paper; ltr2_cmr.lidar_attitude): without it a route over ramps has flat nodes
     # whose scans are pitched by the terrain (median 4 deg, up to 23 deg between nodes on slopes).
@@ -210,7 +219,7 @@ repeat:                # Sec. III-D; read by ltr2_ros.repeat.RepeatConfig
     sigma_roll_pitch_deg: 0.5
     sigma_z_m: 0.05
   wheel_noise:                  # the wheel odometry's between factor, per radar frame (RepeatPipeline; beyond the paper)
-    mode: fixed                 # fixed: fixed_sigmas | motion: from the frame's motion (skid-steer; measured: README, Repeat)
+    mode: fixed                 # fixed: fixed_sigmas | motion: from the frame's motion (skid-steer; measured: docs/repeat.md)
     fixed_sigmas: [0.02, 0.02, 0.005, 0.01, 0.01, 0.02]  # roll pitch yaw (rad), x y z (m)
     yaw_per_turned: 0.08        # motion: 1-sigma yaw per radian turned (the sim's Scout slips 4 % +- 2 %)
     yaw_deg_per_m: 0.2          # motion: 1-sigma yaw per metre driven
@@ -221,7 +230,7 @@ repeat:                # Sec. III-D; read by ltr2_ros.repeat.RepeatConfig
   max_correction_deg: 5.0
   tracking_prior_sigma_m: 0.05  # the prediction's position error per axis, for the yaw search's fine stage
                                 # (place recognition and relocalisation keep its fine_prior_sigma_m)
-  drop_moving_points: false     # true: register only the Doppler inliers (measured worse: README)
+  drop_moving_points: false     # true: register only the Doppler inliers (measured worse: docs/repeat.md)
   doppler_wheel_gate: true      # Doppler RANSAC only near the wheels' velocity (crowds outnumber the static points)
   target_cache_nodes: 12
   prefetch_nodes: 2
@@ -251,11 +260,11 @@ repeat:                # Sec. III-D; read by ltr2_ros.repeat.RepeatConfig
     min_normals: 50             # fewer structure normals: no verdict
     ratio_degenerate: 0.05      # weak/strong eigenvalue of sum(n n^T): corridor nodes 0.03-0.12,
     ratio_observed: 0.10        # every other scenario's nodes 0.10-0.99 (measured)
-    sigma_degenerate_m: 1.0     # 10 m let millimetre residuals slide the estimate along the corridor (README)
+    sigma_degenerate_m: 1.0     # 10 m let millimetre residuals slide the estimate along the corridor (docs/repeat.md)
     min_observed_fix: 0.5       # a registration to a node observed at least this much ends weak-axis dead reckoning
   graph:                        # ltr2_gtsam.repeat_graph.RepeatGraphConfig
     lag_s: 3.0
-    registration_sigma_t_m: 0.20      # the small CMR's error at node offsets (measured, README)
+    registration_sigma_t_m: 0.20      # the small CMR's error at node offsets (measured, docs/measured.md)
     registration_sigma_rot_deg: 2.0
     robust_kernel: cauchy
     robust_k: 1.0
@@ -281,6 +290,13 @@ repeat:                # Sec. III-D; read by ltr2_ros.repeat.RepeatConfig
     max_weak_axis_dead_reckoning_m: 350.0
     stale_sensor_s: 0.5
     max_time_jump_back_s: 0.05
+    # input faults are frame faults: a frame stamped this far ahead of / behind the clock is
+    # rejected (counted by reason), the next good one processed; a clock read back by more than
+    # clock_jump_back_s resets the repeat by itself (rosbag play --loop, a restarted simulator)
+    max_future_stamp_s: 0.5
+    max_past_stamp_s: 2.0
+    clock_jump_back_s: 1.0
+    restart_after_frames: 3     # without a clock: frames agreeing on a new time that make it the clock
   tracking:                     # ltr2_ros.tracking.TrackingConfig
     speed_mps: 1.2              # v_i
     lookahead_m: 1.5

@@ -12,15 +12,25 @@ record time (``start <= t < stop``). "Record" stamps are the times the recorder 
 not a full deserialisation). The simulator writes both equal; on a real robot they differ
 by the transport latency — pair frames by header stamps.
 
-Failures raise :class:`BagError` (a :class:`~ltr2_cmr.frames.FrameError`).
+Failures raise :class:`BagError` (a :class:`~ltr2_cmr.frames.FrameError`), damaged bags
+included: whatever ``rosbags`` raises while it opens or reads one (``ReaderError``, its
+internal asserts, a ``KeyError`` for a connection id that a flipped byte invented) becomes
+a one-line ``BagError``. A ROS bag stores no checksums, so a changed byte inside a
+message's data is read as it is; what the format does make checkable is checked: the
+index's connections against the chunks' message counts (a corrupted connection id would
+otherwise drop its topic's messages silently), each message's connection against the
+topic asked for and its length against the room its record has before the next one, and
+the poses' quaternions (``read_odometry``, ``read_extrinsics``).
+``scripts/fuzz_readers.py`` (``make fuzz``) corrupts a small bag byte by byte against this.
 """
 
 from __future__ import annotations
 
+import bisect
 import heapq
 import os
 import struct
-from collections import deque
+from collections import Counter, deque
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -40,10 +50,17 @@ TF_MESSAGE_MSG = "geometry_msgs/TransformStamped[] transforms\n"
 TF_MESSAGE_TYPE = "tf2_msgs/msg/TFMessage"
 HEADER_TYPE = "std_msgs/msg/Header"
 RADAR_FORMS = ("pcl", "pcl2")
+_MSG_RECORD_MIN = 46  #: bytes of a message record before its data: lengths (2 x 4) and the op, conn, time fields
 
 
 class BagError(FrameError):
-    """A bag cannot be read as asked (missing topic, index out of range, bad message)."""
+    """A bag cannot be read as asked (missing topic, index out of range, bad message).
+
+    The message is kept on one line: it can quote a damaged bag's topic or type names.
+    """
+
+    def __init__(self, message: str) -> None:
+        super().__init__(" ".join(str(message).split()))
 
 
 @dataclass
@@ -64,6 +81,13 @@ def _ns(t: float | None) -> int | None:
     return None if t is None else int(round(float(t) * 1e9))
 
 
+def _why(exc: BaseException, limit: int = 200) -> str:
+    """An exception as one short line: its message (a definition that fails to parse is
+    quoted whole, over many lines), else its type (rosbags' asserts have none)."""
+    text = " ".join(str(exc).split()) or type(exc).__name__
+    return text if len(text) <= limit else text[:limit - 3] + "..."
+
+
 class Bag:
     """An open ROS 1 bag: the rosbags reader, a typestore, the per-topic index (cached).
 
@@ -78,11 +102,18 @@ class Bag:
         self.reader = Reader(self.path)
         try:
             self.reader.open()
-        except Exception as exc:  # rosbags raises ReaderError, struct.error...
-            raise BagError(f"cannot read bag {self.path}: {exc}") from None
+        except Exception as exc:  # rosbags raises ReaderError, struct.error, AssertionError...
+            raise BagError(f"cannot read bag {self.path}: {_why(exc)}") from None
+        try:
+            self._check_index()
+        except BagError:
+            self.reader.close()
+            raise
         self.store = get_typestore(Stores.ROS1_NOETIC)
         self.store.register(get_types_from_msg(TF_MESSAGE_MSG, TF_MESSAGE_TYPE))
         self._index: dict[str, TopicIndex] | None = None
+        self._next_record: dict[int, np.ndarray] | None = None
+        self._merged: dict[str, list[Any]] = {}
 
     def __enter__(self) -> Bag:
         return self
@@ -95,6 +126,27 @@ class Bag:
         self.reader.close()
 
     # ----------------------------------------------------------------- index
+    def _check_index(self) -> None:
+        """The index's connections against the chunks' message counts.
+
+        rosbags keeps the index entries of the connections it knows and drops the others: a
+        connection record whose id was corrupted would leave its topic with no messages.
+        """
+        r = self.reader
+        counted: Counter[int] = Counter()
+        for info in r.chunk_infos:
+            counted.update(info.connection_counts)
+        known = {c.id for c in r.connections}
+        unknown = sorted(set(counted) - known)
+        if unknown:
+            raise BagError(f"cannot read bag {self.path}: its chunks hold messages of connection(s) "
+                           f"{', '.join(map(str, unknown[:5]))} that its index does not define (damaged index)")
+        for c in r.connections:
+            have = len(r.indexes.get(c.id, ()))
+            if have != counted[c.id]:
+                raise BagError(f"cannot read bag {self.path}: the index lists {have} messages on {c.topic}, "
+                               f"its chunks {counted[c.id]} (damaged index)")
+
     @property
     def topics(self) -> list[str]:
         return sorted({c.topic for c in self.reader.connections})
@@ -106,8 +158,11 @@ class Bag:
         return conns
 
     def _entries(self, topic: str) -> list[Any]:
-        """Index entries of a topic in the order :meth:`Reader.messages` yields them."""
-        return list(heapq.merge(*[self.reader.indexes[c.id] for c in self.connections(topic)]))
+        """Index entries of a topic in the order :meth:`Reader.messages` yields them (cached:
+        every :meth:`message_at` and every read walks them)."""
+        if topic not in self._merged:
+            self._merged[topic] = list(heapq.merge(*[self.reader.indexes[c.id] for c in self.connections(topic)]))
+        return self._merged[topic]
 
     def index(self) -> dict[str, TopicIndex]:
         if self._index is None:
@@ -124,19 +179,63 @@ class Bag:
             try:
                 self.store.register(get_types_from_msg(conn.msgdef.data, conn.msgtype))
             except Exception as exc:
-                raise BagError(f"cannot parse the definition of {conn.msgtype} on {conn.topic}: {exc}") from None
+                raise BagError(f"cannot parse the definition of {conn.msgtype!r} on {conn.topic}: "
+                               f"{_why(exc)}") from None
 
     def deserialize(self, conn: Any, raw: bytes | memoryview) -> Any:
         self._ensure_type(conn)
         try:
             return self.store.deserialize_ros1(raw, conn.msgtype)
         except Exception as exc:
-            raise BagError(f"cannot deserialise {conn.msgtype} on {conn.topic}: {exc}") from None
+            raise BagError(f"cannot deserialise {conn.msgtype} on {conn.topic}: {_why(exc)}") from None
+
+    def _room(self, chunk_pos: int, offset: int) -> float:
+        """Bytes from an indexed record to the next indexed record of its chunk (inf for the last)."""
+        if self._next_record is None:
+            offsets: dict[int, list[int]] = {}
+            for entries in self.reader.indexes.values():
+                for e in entries:
+                    offsets.setdefault(e.chunk_pos, []).append(e.offset)
+            self._next_record = {pos: np.unique(np.asarray(v, dtype=np.int64)) for pos, v in offsets.items()}
+        offs = self._next_record.get(chunk_pos)
+        if offs is None:
+            return float("inf")
+        k = int(np.searchsorted(offs, offset, side="right"))
+        return float(offs[k] - offset) if k < len(offs) else float("inf")
+
+    def _read(self, topic: str, start_ns: int | None, stop_ns: int | None) -> Iterator[tuple[Any, int, bytes]]:
+        """rosbags' messages of a topic with its failures as ``BagError``, and what its reader
+        takes on trust checked: each message's connection against the topic's (a damaged
+        record can name another one), and its length against the room before the next
+        indexed record (a damaged length would read the records after it as its data)."""
+        conns = self.connections(topic)
+        ids = {c.id for c in conns}
+        # the index entries in the order rosbags yields them (the same merge, the same start)
+        merged = self._entries(topic)
+        first = 0 if start_ns is None else bisect.bisect_left(merged, (start_ns,))  # entries compare by time
+        entries = (merged[i] for i in range(first, len(merged)))
+        messages = self.reader.messages(conns, start=start_ns, stop=stop_ns)
+        while True:
+            try:
+                conn, t, raw = next(messages)
+            except StopIteration:
+                return
+            except Exception as exc:  # ReaderError, AssertionError, KeyError, struct.error... of a damaged bag
+                raise BagError(f"bag {self.path.name}: cannot read {topic} ({_why(exc)}); the bag is damaged") from None
+            if conn.id not in ids:
+                raise BagError(f"bag {self.path.name}: a message indexed on {topic} names connection {conn.id} "
+                               f"({conn.topic}); the bag is damaged")
+            entry = next(entries, None)
+            # a message record is at least 4 + 38 + 4 bytes before its data (op, conn and time)
+            if entry is not None and _MSG_RECORD_MIN + len(raw) > self._room(entry.chunk_pos, entry.offset):
+                raise BagError(f"bag {self.path.name}: a {topic} message at t={t * 1e-9:.3f} claims {len(raw)} bytes, "
+                               f"more than its record holds; the bag is damaged")
+            yield conn, t, raw
 
     def raw_messages(self, topic: str, start: float | None = None,
                      stop: float | None = None) -> Iterator[tuple[Any, int, bytes]]:
         """(connection, record time ns, serialised bytes) of a topic, in time order."""
-        yield from self.reader.messages(self.connections(topic), start=_ns(start), stop=_ns(stop))
+        yield from self._read(topic, _ns(start), _ns(stop))
 
     def messages(self, topic: str, start: float | None = None,
                  stop: float | None = None) -> Iterator[tuple[float, Any]]:
@@ -153,7 +252,7 @@ class Bag:
         k %= n
         t = entries[k].time
         skip = k - next(i for i in range(k, -1, -1) if i == 0 or entries[i - 1].time != t)
-        for conn, time, raw in self.reader.messages(self.connections(topic), start=t):
+        for conn, time, raw in self._read(topic, t, None):
             if skip == 0:
                 return time * 1e-9, self.deserialize(conn, raw)
             skip -= 1
@@ -167,6 +266,8 @@ class Bag:
             fields = self.store.fielddefs[conn.msgtype][1]
             if not fields or fields[0][1][1] != HEADER_TYPE:
                 raise BagError(f"{topic} ({conn.msgtype}) has no header")
+            if len(raw) < 12:
+                raise BagError(f"bag {self.path.name}: a {topic} message of {len(raw)} bytes is too short for a header")
             _, sec, nsec = struct.unpack_from("<III", raw, 0)
             out.append(sec + nsec * 1e-9)
         return np.asarray(out, dtype=np.float64)
@@ -204,11 +305,21 @@ def topic_stamps(bag: Bag | str | os.PathLike[str], topic: str, source: str = "r
 
 
 # ----------------------------------------------------------------------------- transforms
-def _transform_matrix(tf: Any) -> np.ndarray:
+def _rotation(q: Any, what: str) -> np.ndarray:
+    """The rotation matrix of a ROS quaternion; a zero or non-finite one is a ``BagError``."""
+    xyzw = np.array([q.x, q.y, q.z, q.w], dtype=np.float64)
+    with np.errstate(over="ignore", invalid="ignore"):
+        norm = float(np.linalg.norm(xyzw))
+    if not (np.isfinite(norm) and norm > 1e-12):
+        raise BagError(f"{what}: quaternion {xyzw.tolist()} is not a rotation")
+    return Rotation.from_quat(xyzw).as_matrix()
+
+
+def _transform_matrix(tf: Any, what: str = "transform") -> np.ndarray:
     q = tf.rotation
     t = tf.translation
     T = np.eye(4)
-    T[:3, :3] = Rotation.from_quat([q.x, q.y, q.z, q.w]).as_matrix()
+    T[:3, :3] = _rotation(q, what)
     T[:3, 3] = (t.x, t.y, t.z)
     return T
 
@@ -226,7 +337,7 @@ def read_extrinsics(bag: Bag | str | os.PathLike[str], base_frame: str = "base_l
             for ts in msg.transforms:
                 parent = str(ts.header.frame_id).lstrip("/")
                 child = str(ts.child_frame_id).lstrip("/")
-                edges[child] = (parent, _transform_matrix(ts.transform))
+                edges[child] = (parent, _transform_matrix(ts.transform, f"{topic} {parent} -> {child}"))
     base = base_frame.lstrip("/")
     adj: dict[str, list[tuple[str, np.ndarray]]] = {}
     for child, (parent, T) in edges.items():
@@ -312,7 +423,7 @@ def read_odometry(bag: Bag | str | os.PathLike[str],
         for _, msg in b.messages(topic):
             p, q = msg.pose.pose.position, msg.pose.pose.orientation
             T = np.eye(4)
-            T[:3, :3] = Rotation.from_quat([q.x, q.y, q.z, q.w]).as_matrix()
+            T[:3, :3] = _rotation(q, f"{topic} message {len(stamps)}")
             T[:3, 3] = (p.x, p.y, p.z)
             lin, ang = msg.twist.twist.linear, msg.twist.twist.angular
             stamps.append(stamp_to_sec(msg.header.stamp))

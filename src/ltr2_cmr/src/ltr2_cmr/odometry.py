@@ -21,6 +21,13 @@ forward speed metrically whatever the geometry, so the odometry's forward speed 
 compared with it over a sliding window of path length and each increment's translation is
 rescaled by the window's least-squares ratio. Rotations are kept: the Doppler's yaw rate
 from a 0.3 m lever arm is far noisier than the odometry's.
+
+Plausibility (:func:`odometry_plausibility`, beyond the paper): the scale correction only
+uses samples within 20 % of the Doppler, so an odometry that is wrong by more (a stalled
+kiss-icp, a wrong wheel radius) is left as it is. The teach compares the final track's
+forward speed with the Doppler's at every radar frame, counting frames where the odometry
+stands still while the Doppler says the robot moves as disagreement, and refuses the route
+(or warns and marks it) when too many frames, or the drive's length, disagree.
 """
 
 from __future__ import annotations
@@ -29,14 +36,18 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from ltr2_cmr.frames import FrameError, LidarFrame
 from ltr2_cmr.lidar_attitude import LidarAttitudeConfig
 from ltr2_gtsam.se3 import invert
 
 __all__ = ["OdometryError", "TeachOdometryConfig", "KissOdometry", "OdometryTrack", "odometry_from_topic",
-           "doppler_scale_correction", "odometry_forward_speed", "base_increments"]
+           "doppler_scale_correction", "odometry_forward_speed", "base_increments", "odometry_plausibility",
+           "PLAUSIBILITY_MODES"]
+
+#: what the teach does with an implausible odometry: refuse the route, or build it with a warning
+PLAUSIBILITY_MODES = ("refuse", "warn")
 
 
 class OdometryError(FrameError):
@@ -46,21 +57,21 @@ class OdometryError(FrameError):
 class TeachOdometryConfig(BaseModel):
     """``teach.odometry`` section of config/ltr2.yaml."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     source: str = "kiss-icp"  #: "kiss-icp" or "topic:/odom_topic"
-    max_range_m: float = 80.0
-    min_range_m: float = 1.0  #: the robot's own body and the mount
-    voxel_size_m: float = 0.5  #: kiss-icp's map voxel (its auto value is max_range / 100)
+    max_range_m: float = Field(80.0, gt=0.0)
+    min_range_m: float = Field(1.0, ge=0.0)  #: the robot's own body and the mount
+    voxel_size_m: float = Field(0.5, gt=0.0)  #: kiss-icp's map voxel (its auto value is max_range / 100)
     deskew: bool = True
-    max_points_per_voxel: int = 20
-    max_threads: int = 1  #: kiss-icp registration threads (0 = all cores)
+    max_points_per_voxel: int = Field(20, ge=1)
+    max_threads: int = Field(1, ge=0)  #: kiss-icp registration threads (0 = all cores)
     #: drop points lower than this in the LiDAR frame before kiss-icp (None: keep all). On
     #: smooth ground a 32-beam LiDAR samples concentric rings that move with the sensor and
     #: pull point-to-point ICP toward zero motion (measured: benchmarks/teach_odometry.py).
     min_height_m: float | None = None
-    max_frame_translation_m: float = 1.0  #: a larger jump between 10 Hz frames is a lost track
-    max_gap_s: float = 0.5  #: a larger gap between LiDAR frames is a dropped sensor
+    max_frame_translation_m: float = Field(1.0, gt=0.0)  #: a larger jump between 10 Hz frames is a lost track
+    max_gap_s: float = Field(0.5, gt=0.0)  #: a larger gap between LiDAR frames is a dropped sensor
     #: rescale the odometry's translations to the teach radar's Doppler forward speed
     doppler_scale: bool = True
     doppler_scale_window_m: float = Field(40.0, gt=0.0)  #: path length over which one scale is fitted
@@ -69,6 +80,24 @@ class TeachOdometryConfig(BaseModel):
     doppler_scale_max_ratio_error: float = Field(0.2, gt=0.0, lt=1.0)
     #: fewer valid samples in a window: the whole route's scale; fewer on the route: no correction
     doppler_scale_min_samples: int = Field(100, ge=1)
+    #: odometry that disagrees with the Doppler (odometry_plausibility): "refuse" the route, or
+    #: "warn" (build it, warn on stderr, mark the route's metadata)
+    plausibility: str = "refuse"
+    #: a radar frame is moving when either speed exceeds this; the odometry below it while the
+    #: Doppler is above counts as disagreement (stopped odometry)
+    plausibility_min_speed_mps: float = Field(0.3, gt=0.0, le=5.0, allow_inf_nan=False)
+    #: a moving frame disagrees when the speeds differ by more than this fraction of the larger
+    plausibility_speed_tolerance: float = Field(0.3, gt=0.0, lt=1.0, allow_inf_nan=False)
+    #: the route is refused when more than this fraction of the moving frames disagree. Measured on
+    #: 10 m simulated teach drives (docs/measured.md): at most 0.10 for a working odometry, 0.70-1.0
+    #: for a stalled kiss-icp
+    plausibility_max_disagreeing_fraction: float = Field(0.3, gt=0.0, lt=1.0, allow_inf_nan=False)
+    #: ... or when the odometry's length differs from the Doppler-integrated one by more than this
+    #: fraction (measured: at most 0.013 for a working odometry; 0.13 and 0.19 for one 15 % and
+    #: 20 % short, which the scale correction's outlier gate leaves as they are)
+    plausibility_max_length_error: float = Field(0.1, gt=0.0, lt=1.0, allow_inf_nan=False)
+    #: fewer valid radar frames (or a drive shorter than 1 m by both): no verdict, the route is built
+    plausibility_min_samples: int = Field(20, ge=1)
     #: roll, pitch and z of a planar (wheel) odometry from LiDAR key-frame registrations
     lidar_attitude: LidarAttitudeConfig = Field(default_factory=LidarAttitudeConfig)
 
@@ -77,6 +106,19 @@ class TeachOdometryConfig(BaseModel):
     def _check_source(cls, v: str) -> str:
         if v != "kiss-icp" and not (v.startswith("topic:") and len(v) > len("topic:")):
             raise ValueError(f"odometry source must be 'kiss-icp' or 'topic:/name', got {v!r}")
+        return v
+
+    @model_validator(mode="after")
+    def _check_ranges(self) -> TeachOdometryConfig:
+        if self.min_range_m >= self.max_range_m:
+            raise ValueError(f"min_range_m ({self.min_range_m:g}) must be below max_range_m ({self.max_range_m:g})")
+        return self
+
+    @field_validator("plausibility")
+    @classmethod
+    def _check_plausibility(cls, v: str) -> str:
+        if v not in PLAUSIBILITY_MODES:
+            raise ValueError(f"odometry.plausibility must be one of {', '.join(PLAUSIBILITY_MODES)}, got {v!r}")
         return v
 
     @property
@@ -95,6 +137,8 @@ class OdometryTrack:
     scale_correction: dict | None = None
     #: what :func:`ltr2_cmr.lidar_attitude.fuse_lidar_attitude` did (None: not run)
     attitude_correction: dict | None = None
+    #: :func:`odometry_plausibility`'s report (None: not run)
+    plausibility: dict | None = None
 
     def __len__(self) -> int:
         return int(self.stamps.shape[0])
@@ -297,3 +341,76 @@ def doppler_scale_correction(track: OdometryTrack, T_base_lidar: np.ndarray, rad
                   windows_on_global=int((count < cfg.doppler_scale_min_samples).sum()),
                   length_before_m=round(float(step.sum()), 3), length_after_m=round(new_len, 3))
     return OdometryTrack(track.stamps.copy(), T_new, track.source, report)
+
+
+# ----------------------------------------------------------------------------- plausibility
+
+
+def odometry_plausibility(track: OdometryTrack, T_base_lidar: np.ndarray, radar_stamps: np.ndarray,
+                          doppler_forward_mps: np.ndarray, doppler_valid: np.ndarray,
+                          cfg: TeachOdometryConfig | None = None) -> dict:
+    """Does the track's forward speed agree with the radar's Doppler over the whole drive?
+
+    Pure: returns a report and raises nothing. At every valid radar frame inside the track's
+    time span the odometry's forward speed ``v_o`` (interpolated between LiDAR frames) is
+    compared with the Doppler's ``v_d``. A frame is *moving* when either ``|v|`` exceeds
+    ``plausibility_min_speed_mps``; a moving frame *disagrees* when only one of the two
+    exceeds it (the odometry standing still while the Doppler moves is the failure a
+    stalled kiss-icp shows, and a speed ratio cannot see it) or when ``|v_o - v_d|`` exceeds
+    ``plausibility_speed_tolerance`` of the larger speed. The path lengths are ``∫|v| dt``
+    of both over the same radar stamps (trapezoid), so gaps in the Doppler count alike.
+
+    Verdict ``fail`` when the disagreeing fraction of moving frames exceeds
+    ``plausibility_max_disagreeing_fraction`` or the length error ``L_o / L_d - 1`` exceeds
+    ``plausibility_max_length_error`` in magnitude; ``insufficient`` (no verdict) with fewer
+    than ``plausibility_min_samples`` valid frames or when neither length reaches 1 m (a
+    standstill teach); ``pass`` otherwise. ``reasons`` says which bound failed, in words.
+    """
+    cfg = cfg or TeachOdometryConfig()
+    vmin, tol = cfg.plausibility_min_speed_mps, cfg.plausibility_speed_tolerance
+    report: dict = {"verdict": "insufficient", "mode": cfg.plausibility, "samples": 0, "moving_samples": 0,
+                    "disagreeing_samples": 0, "stopped_odometry_samples": 0, "disagreeing_fraction": None,
+                    "odometry_length_m": None, "doppler_length_m": None, "length_error": None,
+                    "max_disagreeing_fraction": cfg.plausibility_max_disagreeing_fraction,
+                    "max_length_error": cfg.plausibility_max_length_error, "speed_tolerance": tol,
+                    "min_speed_mps": vmin, "reasons": []}
+    if len(track) < 2:
+        return report
+    mid, v_seg = odometry_forward_speed(track, T_base_lidar)
+    t_r = np.asarray(radar_stamps, float)
+    v_d = np.asarray(doppler_forward_mps, float)
+    ok = np.asarray(doppler_valid, bool) & np.isfinite(v_d) & np.isfinite(t_r)
+    ok &= (t_r >= track.stamps[0]) & (t_r <= track.stamps[-1])
+    order = np.argsort(t_r[ok], kind="stable")
+    t_k, vd_k = t_r[ok][order], v_d[ok][order]
+    vo_k = np.interp(t_k, mid, v_seg)
+    report["samples"] = int(len(t_k))
+    if len(t_k) < max(cfg.plausibility_min_samples, 2):
+        return report
+    o_moving, d_moving = np.abs(vo_k) > vmin, np.abs(vd_k) > vmin
+    moving = o_moving | d_moving
+    mismatch = np.abs(vo_k - vd_k) > tol * np.maximum(np.abs(vo_k), np.abs(vd_k))
+    disagree = moving & ((o_moving != d_moving) | mismatch)
+    stopped = d_moving & ~o_moving
+    L_o = float(np.trapezoid(np.abs(vo_k), t_k))
+    L_d = float(np.trapezoid(np.abs(vd_k), t_k))
+    n_moving = int(moving.sum())
+    fraction = float(disagree.sum() / n_moving) if n_moving else 0.0
+    report.update(moving_samples=n_moving, disagreeing_samples=int(disagree.sum()),
+                  stopped_odometry_samples=int(stopped.sum()), disagreeing_fraction=round(fraction, 4),
+                  odometry_length_m=round(L_o, 3), doppler_length_m=round(L_d, 3),
+                  track_length_m=round(track.path_length_m(), 3))
+    if max(L_o, L_d) < 1.0:
+        return report
+    length_error = L_o / L_d - 1.0 if L_d > 0 else float("inf")
+    report["length_error"] = round(length_error, 4) if np.isfinite(length_error) else None
+    reasons = []
+    if fraction > cfg.plausibility_max_disagreeing_fraction:
+        reasons.append(f"{100 * fraction:.0f} % of {n_moving} moving radar frames disagree "
+                       f"(max {100 * cfg.plausibility_max_disagreeing_fraction:.0f} %, "
+                       f"{int(stopped.sum())} with the odometry stopped)")
+    if not abs(length_error) <= cfg.plausibility_max_length_error:
+        reasons.append(f"{L_o:.1f} m of odometry for {L_d:.1f} m of Doppler travel "
+                       f"(max {100 * cfg.plausibility_max_length_error:.0f} % apart)")
+    report.update(verdict="fail" if reasons else "pass", reasons=reasons)
+    return report

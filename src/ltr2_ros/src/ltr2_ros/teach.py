@@ -13,8 +13,9 @@
 4. The route database (``ltr2_gtsam.route_db``): nodes with their deskewed LiDAR frames as
    compact cylindrical images, edges, the full-rate odometry, and the metadata (sensors,
    extrinsics, parameters, the checkpoint hash used for selection). Written in
-   transactions and finalised last, so an interrupted build leaves a route marked
-   incomplete.
+   transactions into a staging file beside ``out`` and renamed onto it when finalised, so
+   an interrupted build leaves an earlier route intact and its own work readable (marked
+   incomplete) at the staging path.
 
 Pure Python: no rospy; the teach node and the CLI both call ``build_route``.
 """
@@ -22,41 +23,55 @@ Pure Python: no rospy; the teach node and the CLI both call ``build_route``.
 from __future__ import annotations
 
 import json
+import logging
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from ltr2_cmr.frames import LidarFrame
 from ltr2_cmr.odometry import OdometryTrack, TeachOdometryConfig
 from ltr2_gtsam.node_selection import NodeSelectionConfig
 from ltr2_gtsam.se3 import from_xyz_yaw, invert
 
-__all__ = ["TeachConfig", "TeachError", "load_teach_config", "parse_selection", "build_route", "compact_scan",
-           "scan_to_frame", "teach_odometry", "teach_radar_topic", "doppler_scaled", "lidar_attitude_refined"]
+__all__ = ["TeachConfig", "TeachError", "OdometryImplausible", "load_teach_config", "parse_selection",
+           "build_route", "compact_scan", "scan_to_frame", "teach_odometry", "teach_radar_topic", "doppler_scaled",
+           "teach_doppler_speeds", "DopplerSpeeds", "checked_plausibility", "lidar_attitude_refined"]
+
+_LOG = logging.getLogger(__name__)
 
 
 class TeachError(RuntimeError):
     """The route cannot be built (bad bag, missing topics, odometry lost, unusable frames)."""
 
 
+class OdometryImplausible(TeachError):
+    """The teach odometry disagrees with the radar's Doppler (``odometry.plausibility: refuse``);
+    ``report`` is :func:`ltr2_cmr.odometry.odometry_plausibility`'s."""
+
+    def __init__(self, message: str, report: dict) -> None:
+        super().__init__(message)
+        self.report = report
+
+
 class Stage1PriorConfig(BaseModel):
     """The prior stage 1 registers from: the truth moved by this seeded perturbation."""
 
-    model_config = ConfigDict(extra="forbid")
-    sigma_t_m: float = 0.1
-    sigma_yaw_deg: float = 1.0
-    seed: int = 0
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+    sigma_t_m: float = Field(0.1, ge=0.0)  #: per horizontal axis (0: the exact truth)
+    sigma_yaw_deg: float = Field(1.0, ge=0.0)
+    seed: int = Field(0, ge=0)
 
 
 class TeachConfig(BaseModel):
     """``teach`` section of config/ltr2.yaml."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     odometry: TeachOdometryConfig = Field(default_factory=TeachOdometryConfig)
     selection: str = "adaptive"  #: "adaptive" (Alg. 1) or "fixed:DIST_M,YAW_DEG"
@@ -64,16 +79,34 @@ class TeachConfig(BaseModel):
     checkpoint: str | None = None  #: CMR checkpoint (default: the shipped one)
     node_selection: NodeSelectionConfig = Field(default_factory=NodeSelectionConfig)
     stage1_prior: Stage1PriorConfig = Field(default_factory=Stage1PriorConfig)
-    stage1_confirm: int = 3  #: consecutive failed tests before stage 1 declares (L_i, R_j) failed
+    stage1_confirm: int = Field(3, ge=1)  #: consecutive failed tests before stage 1 declares (L_i, R_j) failed
     #: Beyond the paper: prepare every selected node's scan as the repeat's registration target
     #: and move a node it cannot use (e.g. no LiDAR point inside the radar's field of view on a
     #: ramp's crest) to the nearest usable frame within this many frames, or drop it
     #: (ltr2_gtsam.node_selection.replace_unusable_nodes). 0 leaves the nodes as selected.
     node_target_search_frames: int = Field(10, ge=0)
-    radar_topic_form: str = "pcl"
+    radar_topic_form: Literal["pcl", "pcl2"] = "pcl"
     lidar_topic: str | None = None  #: default: config/sensors LiDAR topic
     radar_topic: str | None = None
     base_frame: str = "base_link"
+
+    @field_validator("selection")
+    @classmethod
+    def _check_selection(cls, v: str) -> str:
+        try:
+            parse_selection(v)
+        except TeachError as exc:
+            raise ValueError(str(exc)) from None
+        return v
+
+    @field_validator("registration_method")
+    @classmethod
+    def _check_method(cls, v: str) -> str:
+        from ltr2_cmr.registration import ALL_METHODS
+
+        if v not in ALL_METHODS:
+            raise ValueError(f"unknown registration method {v!r} (known: {', '.join(ALL_METHODS)})")
+        return v
 
 
 def load_teach_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> TeachConfig:
@@ -95,8 +128,11 @@ def parse_selection(text: str) -> tuple[str, float | None, float | None]:
             d, y = (float(x) for x in text[len("fixed:"):].split(","))
         except ValueError:
             raise TeachError(f"selection {text!r}: expected fixed:DIST_M,YAW_DEG, e.g. fixed:1.0,10") from None
-        if d <= 0 or y <= 0:
-            raise TeachError(f"selection {text!r}: thresholds must be positive")
+        # NaN compares false with everything: "not > 0" refuses it where "<= 0" would let it through
+        if not (math.isfinite(d) and d > 0):
+            raise TeachError(f"selection {text!r}: DIST_M must be a finite number > 0 (metres)")
+        if not (math.isfinite(y) and 0 < y <= 180):
+            raise TeachError(f"selection {text!r}: YAW_DEG must be a finite number > 0 and <= 180 (degrees)")
         return "fixed", d, y
     raise TeachError(f"selection {text!r}: expected 'adaptive' or 'fixed:DIST_M,YAW_DEG'")
 
@@ -147,9 +183,11 @@ def teach_radar_topic(cfg: TeachConfig, sensors: Any) -> str:
 def teach_odometry(bag: Any, cfg: TeachConfig, sensors: Any, T_base_lidar: np.ndarray,
                    progress: Callable[[int, int], None] | None = None) -> OdometryTrack:
     """``T_route_lidar`` of every LiDAR frame of the bag from the configured source, its
-    scale corrected to the teach radar's Doppler when ``odometry.doppler_scale`` is set."""
+    scale corrected to the teach radar's Doppler when ``odometry.doppler_scale`` is set, and
+    checked against that Doppler (:func:`checked_plausibility`: raises
+    :class:`OdometryImplausible` before any route is written)."""
     from ltr2_cmr import bagio
-    from ltr2_cmr.odometry import KissOdometry, OdometryError, odometry_from_topic
+    from ltr2_cmr.odometry import KissOdometry, OdometryError, doppler_scale_correction, odometry_from_topic
 
     lidar_topic = cfg.lidar_topic or sensors.lidar.topic
     stamps = bagio.topic_stamps(bag, lidar_topic, source="header")
@@ -172,9 +210,35 @@ def teach_odometry(bag: Any, cfg: TeachConfig, sensors: Any, T_base_lidar: np.nd
             if progress:
                 progress(k + 1, len(stamps))
         track = odo.track()
+    speeds = teach_doppler_speeds(bag, cfg, sensors, track, T_base_lidar)
     if cfg.odometry.doppler_scale:
-        track = doppler_scaled(bag, cfg, sensors, track, T_base_lidar)
+        track = doppler_scale_correction(track, T_base_lidar, speeds.stamps, speeds.gated_mps, speeds.gated_valid,
+                                         cfg.odometry)
+    track = checked_plausibility(track, T_base_lidar, speeds, cfg.odometry)
     return lidar_attitude_refined(bag, cfg, sensors, track, T_base_lidar)
+
+
+def checked_plausibility(track: OdometryTrack, T_base_lidar: np.ndarray, speeds: DopplerSpeeds,
+                         cfg: TeachOdometryConfig) -> OdometryTrack:
+    """The track with :func:`ltr2_cmr.odometry.odometry_plausibility`'s report attached.
+
+    A failed verdict raises :class:`OdometryImplausible` (``plausibility: refuse``, the
+    default) or, with ``plausibility: warn``, logs a warning and returns the track: the
+    route's metadata then carries the failed report (``odometry_plausibility``).
+    """
+    from dataclasses import replace
+
+    from ltr2_cmr.odometry import odometry_plausibility
+
+    report = odometry_plausibility(track, T_base_lidar, speeds.stamps, speeds.check_mps, speeds.check_valid, cfg)
+    if report["verdict"] == "fail":
+        what = f"teach odometry ({track.source}) disagrees with the radar's Doppler: {'; '.join(report['reasons'])}"
+        if cfg.plausibility == "refuse":
+            raise OdometryImplausible(f"{what}; route refused (--set odometry.plausibility=warn builds it anyway)",
+                                      report)
+        _LOG.warning("ltr2 teach: WARNING: %s; building the route anyway (odometry.plausibility=warn), "
+                     "marked in its metadata (odometry_plausibility)", what)
+    return replace(track, plausibility=report)
 
 
 def lidar_attitude_refined(bag: Any, cfg: TeachConfig, sensors: Any, track: OdometryTrack,
@@ -219,6 +283,23 @@ def lidar_attitude_refined(bag: Any, cfg: TeachConfig, sensors: Any, track: Odom
     return replace(track, T_route_lidar=T_new @ T_bl, attitude_correction=report)
 
 
+@dataclass
+class DopplerSpeeds:
+    """The base's forward speed from every teach radar frame's Doppler ego-velocity.
+
+    ``gated_*``: RANSAC gated around the velocity the odometry implies (the scale
+    correction's input). ``check_*``: the same where that succeeded, else the ungated
+    RANSAC (the plausibility check's input): an odometry far from the truth leaves no
+    hypothesis inside the gate, and the check must not depend on the odometry it judges.
+    """
+
+    stamps: np.ndarray
+    gated_mps: np.ndarray
+    gated_valid: np.ndarray
+    check_mps: np.ndarray
+    check_valid: np.ndarray
+
+
 def doppler_scaled(bag: Any, cfg: TeachConfig, sensors: Any, track: OdometryTrack,
                    T_base_lidar: np.ndarray) -> OdometryTrack:
     """The track rescaled to the base's forward speed from every teach radar frame's Doppler.
@@ -227,6 +308,15 @@ def doppler_scaled(bag: Any, cfg: TeachConfig, sensors: Any, track: OdometryTrac
     repeat's wheel gate does), so a crowd walking beside the robot cannot win the
     consensus; the gate (``doppler.prior_gate_mps``, 0.25 m/s) is far wider than any slip.
     """
+    from ltr2_cmr.odometry import doppler_scale_correction
+
+    s = teach_doppler_speeds(bag, cfg, sensors, track, T_base_lidar)
+    return doppler_scale_correction(track, T_base_lidar, s.stamps, s.gated_mps, s.gated_valid, cfg.odometry)
+
+
+def teach_doppler_speeds(bag: Any, cfg: TeachConfig, sensors: Any, track: OdometryTrack,
+                         T_base_lidar: np.ndarray) -> DopplerSpeeds:
+    """The base's forward speed at every teach radar frame (:class:`DopplerSpeeds`)."""
     from ltr2_cmr import bagio
     from ltr2_cmr.doppler import (
         base_twist_from_radar_velocity,
@@ -234,7 +324,7 @@ def doppler_scaled(bag: Any, cfg: TeachConfig, sensors: Any, track: OdometryTrac
         load_doppler_config,
         radar_velocity_from_base_twist,
     )
-    from ltr2_cmr.odometry import base_increments, doppler_scale_correction, odometry_forward_speed
+    from ltr2_cmr.odometry import base_increments, odometry_forward_speed
 
     topic = teach_radar_topic(cfg, sensors)
     if topic not in bag.topics:
@@ -248,7 +338,7 @@ def doppler_scaled(bag: Any, cfg: TeachConfig, sensors: Any, track: OdometryTrac
     _, D = base_increments(track, T_base_lidar)
     dyaw = np.arctan2(D[:, 1, 0], D[:, 0, 0])  # yaw of each increment (se3.yaw_of, batched)
     w_seg = dyaw / np.diff(track.stamps)
-    stamps, v_fwd, valid = [], [], []
+    stamps, v_fwd, valid, v_chk, valid_chk = [], [], [], [], []
     for frame in bagio.iter_radar(bag, sensors.radar, cfg.radar_topic_form, topic=topic):
         v_o, w_o = float(np.interp(frame.stamp, mid, v_seg)), float(np.interp(frame.stamp, mid, w_seg))
         prior = radar_velocity_from_base_twist([v_o, 0.0, 0.0], [0.0, 0.0, w_o], T_br)
@@ -257,8 +347,12 @@ def doppler_scaled(bag: Any, cfg: TeachConfig, sensors: Any, track: OdometryTrac
         valid.append(ego.valid)
         v_fwd.append(base_twist_from_radar_velocity(ego.velocity, T_br, ego.covariance).v_forward
                      if ego.valid else np.nan)
-    return doppler_scale_correction(track, T_base_lidar, np.array(stamps), np.array(v_fwd), np.array(valid, bool),
-                                    cfg.odometry)
+        free = ego if ego.valid else estimate_ego_velocity(frame, dcfg)
+        valid_chk.append(free.valid)
+        v_chk.append(base_twist_from_radar_velocity(free.velocity, T_br, free.covariance).v_forward
+                     if free.valid else np.nan)
+    return DopplerSpeeds(np.array(stamps, float), np.array(v_fwd, float), np.array(valid, bool),
+                         np.array(v_chk, float), np.array(valid_chk, bool))
 
 
 # ----------------------------------------------------------------------------- selection
@@ -385,14 +479,17 @@ def build_route(bag_path: str | Path, out: str | Path, cfg: TeachConfig | None =
     """Build the route of a teach bag into ``out`` (SQLite); returns the route's info dict.
 
     ``track`` reuses an odometry already computed for this bag (the node benchmark builds
-    several routes from one odometry).
+    several routes from one odometry). ``out`` is checked before the bag is read (an existing
+    file needs ``overwrite``, and only a route or an empty file is replaced); the route is
+    written beside it and renamed onto it when complete, so a failed or interrupted build
+    leaves an earlier route at ``out`` as it was.
     """
     from tqdm import tqdm
 
     from ltr2_cmr import bagio
     from ltr2_cmr.preprocess import CylindricalProjector, load_preprocess_config
     from ltr2_cmr.registration import build_registration, load_registration_config
-    from ltr2_gtsam.route_db import Route, RouteWriter
+    from ltr2_gtsam.route_db import Route, RouteError, RouteWriter, check_route_output
     from ltr2_gtsam.teach_graph import TeachGraph
     from ltr2_sim.config import load_sim_config
 
@@ -401,6 +498,14 @@ def build_route(bag_path: str | Path, out: str | Path, cfg: TeachConfig | None =
     bag_path, out = Path(bag_path), Path(out)
     if not bag_path.exists():
         raise TeachError(f"teach bag not found: {bag_path}")
+    try:  # before minutes of odometry and selection: a refused --out fails now
+        if not out.parent.exists():
+            out.parent.mkdir(parents=True)
+        check_route_output(out, overwrite)
+    except OSError as exc:
+        raise TeachError(f"route {out}: cannot create folder {out.parent} ({exc.strerror or exc})") from None
+    except RouteError as exc:
+        raise TeachError(str(exc)) from None
     kind, _, _ = parse_selection(cfg.selection)
     sensors = load_sim_config()
     lidar_topic = cfg.lidar_topic or sensors.lidar.topic
@@ -484,6 +589,7 @@ def build_route(bag_path: str | Path, out: str | Path, cfg: TeachConfig | None =
             "odometry_source": track.source,
             "odometry_scale_correction": track.scale_correction,
             "odometry_attitude_correction": track.attitude_correction,
+            "odometry_plausibility": track.plausibility,
             "registration_method": method.name if method else None,
             "checkpoint": str(getattr(method, "checkpoint", "")) if method else None,
             "checkpoint_hash": getattr(method, "config_hash", None) if method else None,
@@ -497,7 +603,6 @@ def build_route(bag_path: str | Path, out: str | Path, cfg: TeachConfig | None =
         }
         say(f"writing {len(nodes)} nodes to {out}")
         bar = tqdm(total=len(nodes), desc="route", unit="node", disable=not progress, leave=False)
-        out.parent.mkdir(parents=True, exist_ok=True)
         with RouteWriter.create(out, meta, overwrite=overwrite) as writer:
             writer.set_odometry(track.stamps, track.T_route_lidar)
             kinds = _node_kinds(nodes, report)
