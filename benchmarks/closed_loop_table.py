@@ -43,12 +43,17 @@ def _complete(route: Path) -> bool:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--scenarios", nargs="+", required=True)
-    ap.add_argument("--methods", nargs="+", default=["cmr"])
-    ap.add_argument("--seed", type=int, default=100)
-    ap.add_argument("--length", type=float, default=300.0, help="route length of newly recorded teach bags, m")
-    ap.add_argument("--odometry", default=None, help="teach odometry source (default: config)")
+    from ltr2_core.validate import OneLineParser
+    from ltr2_ros.cli_repeat import repeat_methods
+    from ltr2_ros.cli_tools import odometry_source, scenario_name
+    from ltr2_sim.cli import ROUTE_LENGTH, SEED
+
+    ap = OneLineParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--scenarios", nargs="+", type=scenario_name, required=True)
+    ap.add_argument("--methods", nargs="+", default=["cmr"], choices=repeat_methods())
+    ap.add_argument("--seed", type=SEED, default=100)
+    ap.add_argument("--length", type=ROUTE_LENGTH, default=300.0, help="route length of newly recorded teach bags, m")
+    ap.add_argument("--odometry", type=odometry_source, default=None, help="teach odometry source (default: config)")
     ap.add_argument("--out", type=Path, default=Path("runs/bench/closed_loop"))
     ap.add_argument("--keep-bags", action="store_true")
     args = ap.parse_args()

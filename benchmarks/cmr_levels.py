@@ -30,7 +30,6 @@ Writes the JSON (config included) and, beside it, a PNG of the per-level transla
 
 from __future__ import annotations
 
-import argparse
 import json
 import time
 from pathlib import Path
@@ -178,19 +177,25 @@ def plot(results: list[dict], path: Path) -> None:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--checkpoint", action="append", required=True)
-    ap.add_argument("--data", nargs="+", required=True, help="teach/repeat bags or directories (held out)")
+    from ltr2_core.validate import OneLineParser, existing_file, number
+    from ltr2_ros.cli_tools import existing_path
+
+    ap = OneLineParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--checkpoint", action="append", type=existing_file, required=True)
+    ap.add_argument("--data", nargs="+", type=existing_path, required=True,
+                    help="teach/repeat bags or directories (held out)")
     ap.add_argument("--cache", default="runs/train/cache")
-    ap.add_argument("--pairs", type=int, default=120)
-    ap.add_argument("--extra-refinements", type=int, default=None,
+    ap.add_argument("--pairs", type=number(int, ge=1), default=120)
+    ap.add_argument("--extra-refinements", type=number(int, ge=0, le=16), default=None,
                     help="build each network with this many extra refinement levels; those its checkpoint "
                          "lacks are copies of its finest level (untrained)")
-    ap.add_argument("--pair-offsets", type=float, nargs=2, default=None, metavar=("LO", "HI"),
+    ap.add_argument("--pair-offsets", type=number(float, ge=-100.0, le=100.0), nargs=2, default=None,
+                    metavar=("LO", "HI"),
                     help="pair every checkpoint's data with the LiDAR frame LO..HI m ahead of the radar "
                          "(negative: behind) instead of its own train.data.pair_ahead_m")
     ap.add_argument("--out", type=Path, default=Path("runs/bench/cmr_levels.json"))
     args = ap.parse_args()
+    args.data, args.checkpoint = [str(p) for p in args.data], [str(p) for p in args.checkpoint]
     if args.pair_offsets is not None and args.pair_offsets[0] >= args.pair_offsets[1]:
         ap.error(f"--pair-offsets: LO ({args.pair_offsets[0]}) must be below HI ({args.pair_offsets[1]})")
     torch.set_num_threads(1)

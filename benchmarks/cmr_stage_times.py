@@ -28,7 +28,6 @@ run's own outputs.
 
 from __future__ import annotations
 
-import argparse
 import functools
 import json
 import time
@@ -145,21 +144,24 @@ def plot(stages: dict[str, dict[str, float]], title: str, path: Path) -> None:
 
 
 def main() -> None:
-    from ltr2_ros.cli_tools import parse_set
+    from ltr2_core.validate import OneLineParser, existing_file, number
+    from ltr2_ros.cli_tools import parse_set, scenario_name
     from ltr2_ros.openloop import OpenLoopConfig, run_openloop
+    from ltr2_sim.cli import ROUTE_LENGTH, SEED
 
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--scenario", default="smoke")
-    ap.add_argument("--seed", type=int, default=100)
-    ap.add_argument("--length", type=float, default=300.0)
-    ap.add_argument("--stride", type=int, default=10)
-    ap.add_argument("--max-pairs", type=int, default=None)
+    ap = OneLineParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--scenario", type=scenario_name, default="smoke")
+    ap.add_argument("--seed", type=SEED, default=100)
+    ap.add_argument("--length", type=ROUTE_LENGTH, default=300.0)
+    ap.add_argument("--stride", type=number(int, ge=1), default=10)
+    ap.add_argument("--max-pairs", type=number(int, ge=1), default=None)
     ap.add_argument("--bag-dir", default=None, help="where the bags are recorded or reused (default OUT/bags)")
-    ap.add_argument("--checkpoint", default=None, help="CMR checkpoint (default: the shipped one)")
+    ap.add_argument("--checkpoint", type=existing_file, default=None, help="CMR checkpoint (default: the shipped one)")
     ap.add_argument("--set", dest="overrides", type=parse_set, action="append", default=[], metavar="KEY=VALUE",
                     help="registration override, e.g. --set cmr_plane.iterations=2")
     ap.add_argument("--out", type=Path, required=True)
     args = ap.parse_args()
+    args.checkpoint = str(args.checkpoint) if args.checkpoint else None
 
     timer = StageTimer()
     install(timer)

@@ -11,7 +11,6 @@ deployed default is 3), as the ``cmr`` method runs them.
 
 from __future__ import annotations
 
-import argparse
 import math
 import statistics
 import time
@@ -46,12 +45,15 @@ def synthetic_pair(H: int, W: int, M: int, seed: int = 0) -> dict[str, torch.Ten
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser()
+    from ltr2_core.validate import OneLineParser, number
+
+    ap = OneLineParser()
     ap.add_argument("--config", default="small")
-    ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--points", type=int, default=300)
-    ap.add_argument("--iters", type=int, default=30)
-    ap.add_argument("--plane", type=int, default=0, metavar="N", help="point-to-plane steps after the network")
+    ap.add_argument("--threads", type=number(int, ge=1, le=1024), default=2)
+    ap.add_argument("--points", type=number(int, ge=1, le=100_000), default=300)
+    ap.add_argument("--iters", type=number(int, ge=1), default=30)
+    ap.add_argument("--plane", type=number(int, ge=0, le=100), default=0, metavar="N",
+                    help="point-to-plane steps after the network")
     args = ap.parse_args()
     plane = None
     if args.plane > 0:

@@ -182,17 +182,21 @@ def tables(results: list[dict[str, Any]], configs: list[str]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    from ltr2_core.validate import OneLineParser, existing_file, number
+
+    ap = OneLineParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--case", action="append", default=[], metavar="SCENARIO:SEED:LENGTH")
     ap.add_argument("--control", action="append", default=[], metavar="SCENARIO:SEED:LENGTH")
     ap.add_argument("--configs", nargs="+", default=list(CONFIGS), choices=list(CONFIGS))
-    ap.add_argument("--checkpoint", default=None, help="the pre-trained checkpoint (default: the shipped one)")
-    ap.add_argument("--max-rounds", type=int, default=2)
-    ap.add_argument("--epochs", type=int, default=None)
+    ap.add_argument("--checkpoint", type=existing_file, default=None,
+                    help="the pre-trained checkpoint (default: the shipped one)")
+    ap.add_argument("--max-rounds", type=number(int, ge=1), default=2)
+    ap.add_argument("--epochs", type=number(int, ge=1), default=None)
     ap.add_argument("--supervised", action="store_true", help="add a supervised drive before the first evaluation")
     ap.add_argument("--doc", type=Path, default=None, help="also write the tables here (e.g. docs/finetune_results.md)")
     ns = ap.parse_args(argv)
+    ns.checkpoint = str(ns.checkpoint) if ns.checkpoint else None
     if not ns.case and not ns.control:
         ap.error("give at least one --case or --control")
     ns.out.mkdir(parents=True, exist_ok=True)

@@ -24,14 +24,17 @@ from typing import Any
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--route", type=Path, required=True)
+    from ltr2_core.validate import OneLineParser, existing_file, number
+
+    ap = OneLineParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--route", type=existing_file, required=True)
     ap.add_argument("--out", type=Path, required=True)
-    ap.add_argument("--lambdas", type=float, nargs="+", default=[0.0, 0.5, 1.0])
-    ap.add_argument("--anchors", type=float, nargs="+", default=[1.0],
+    ap.add_argument("--lambdas", type=number(float, ge=0.0, le=1.0), nargs="+", default=[0.0, 0.5, 1.0])
+    ap.add_argument("--anchors", type=number(float, ge=0.0), nargs="+", default=[1.0],
                     help="anchor weights beta; with more than one, each is run at the first lambda")
-    ap.add_argument("--epochs", type=int, default=None)
-    ap.add_argument("--checkpoint", default=None, help="start from (default: the route's active checkpoint)")
+    ap.add_argument("--epochs", type=number(int, ge=1), default=None)
+    ap.add_argument("--checkpoint", type=existing_file, default=None,
+                    help="start from (default: the route's active checkpoint)")
     ns = ap.parse_args(argv)
 
     from ltr2_cmr.finetune.config import load_finetune_config

@@ -19,7 +19,6 @@ Writes the JSON and, beside it, a PNG of the forward bias per bin.
 
 from __future__ import annotations
 
-import argparse
 import json
 from pathlib import Path
 
@@ -103,8 +102,11 @@ def plot(results: list[dict], path: Path) -> None:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("runs", type=Path, nargs="+", help="output directories of ltr2 bench openloop")
+    from ltr2_core.validate import OneLineParser
+    from ltr2_ros.cli_tools import existing_path
+
+    ap = OneLineParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("runs", type=existing_path, nargs="+", help="output directories of ltr2 bench openloop")
     ap.add_argument("--out", type=Path, default=Path("runs/bench/openloop_bias.json"))
     args = ap.parse_args()
     missing = [str(r) for r in args.runs if not (r / "pairs.npz").is_file() or not (r / "results.json").is_file()]

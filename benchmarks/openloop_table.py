@@ -7,7 +7,6 @@
 from __future__ import annotations
 
 import json
-import sys
 
 
 def table(path: str) -> str:
@@ -31,5 +30,14 @@ def table(path: str) -> str:
     return head + "\n".join(lines)
 
 
+def main(argv: list[str] | None = None) -> None:
+    from ltr2_core.validate import OneLineParser, existing_file
+
+    ap = OneLineParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("results", type=existing_file, nargs="+", help="results.json files of ltr2 bench openloop")
+    args = ap.parse_args(argv)
+    print("\n\n".join(table(str(p)) for p in args.results))
+
+
 if __name__ == "__main__":
-    print("\n\n".join(table(p) for p in sys.argv[1:]))
+    main()

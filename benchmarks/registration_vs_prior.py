@@ -81,9 +81,12 @@ def plot(path: Path, runs: list[Path], results: list[dict], last_nodes: int | No
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("runs", nargs="+", type=Path, help="ltr2 repeat --out directories")
-    ap.add_argument("--last-nodes", type=int, default=None)
+    from ltr2_core.validate import OneLineParser, number
+    from ltr2_ros.cli_tools import existing_path
+
+    ap = OneLineParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("runs", nargs="+", type=existing_path, help="ltr2 repeat --out directories")
+    ap.add_argument("--last-nodes", type=number(int, ge=1), default=None)
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args()
     results = [analyse(d, args.last_nodes) for d in args.runs]

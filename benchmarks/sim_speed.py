@@ -39,11 +39,14 @@ def sim_only(scenario: str, seed: int, length: float, phase: str, cfg) -> tuple[
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    from ltr2_core.validate import OneLineParser
+    from ltr2_sim.cli import ROUTE_LENGTH, SEED
+
+    ap = OneLineParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scenarios", default="campus-long,pedestrians,corridor,smoke",
                     help="comma-separated scenario names, or 'all'")
-    ap.add_argument("--length", type=float, default=100.0, help="route length per scenario (m)")
-    ap.add_argument("--seed", type=int, default=100)
+    ap.add_argument("--length", type=ROUTE_LENGTH, default=100.0, help="route length per scenario (m)")
+    ap.add_argument("--seed", type=SEED, default=100)
     ap.add_argument("--compression", choices=["none", "lz4"], default="none")
     ap.add_argument("--out", type=Path, default=Path("runs/bench/sim_speed"))
     ap.add_argument("--keep", action="store_true", help="keep the bags")

@@ -6,8 +6,8 @@
 # Output: models/cmr_small_v4_af.pt (docs/finetune.md, "Pre-training without the test worlds").
 #
 # The default models/cmr_small_v4.pt is the earlier chain (scripts/train_shipped.sh), trained on campus-long,
-# pedestrians, parked-cars, corridor, slopes and change-1 (seed 1; docs/measured.md and the
-# README's CMR section tell its steps); it stays the default because the A-F network is
+# pedestrians, parked-cars, corridor, slopes and change-1 (seed 1; docs/measured.md and
+# docs/cmr.md tell its steps); it stays the default because the A-F network is
 # measurably worse open loop (docs/finetune.md).
 #
 # The chain, each step from the one before (train.init_from), one core:

@@ -301,7 +301,7 @@ def test_extra_refinements_start_as_the_finest_level_applied_again(full_resoluti
 
 def test_cached_lidar_xyz_is_laid_out_row_per_pixel():
     """The levels gather pixel rows of the cached xyz every radar frame; a channel-strided
-    layout gives the same numbers at ~20x the cost of that gather (README, latency)."""
+    layout gives the same numbers at ~20x the cost of that gather (docs/measured.md, latency)."""
     model = build_model(tiny_cfg(full_resolution_levels=[1, 2], full_resolution_search_window=(3, 5))).eval()
     with torch.no_grad():
         feats = model.encode_lidar(synthetic_batch())

@@ -204,7 +204,7 @@ def test_single_bag_poses_from_lidar_odometry_agree_with_ground_truth(bags, cach
     ground-truth topic's to centimetres, where no motion at all would be off by the robot's
     motion between the paired stamps (median ~4 cm here). The points 0.4 m below the LiDAR are
     dropped: on the simulator's smooth ground kiss-icp otherwise stalls (1.4 of 14.7 m here;
-    README, teach odometry drift)."""
+    docs/measured.md, teach odometry drift)."""
     base = {**DATA, "radar_per_lidar": 2}
     truth = build_cache(Source("single", (bags / "tiny_teach.bag",)), DataConfig(**base), cache_dir)
     kiss_cfg = DataConfig(**base, single_poses="kiss-icp", odom_topic="/not_in_the_bag",

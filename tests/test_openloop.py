@@ -166,13 +166,13 @@ def test_exact_prior_is_the_true_pose():
 def test_bench_cli_rejects_negative_prior_sigmas(tmp_path):
     out = subprocess.run([sys.executable, "-m", "ltr2_ros.cli", "bench", "openloop", "--scenario", "smoke",
                           "--prior-sigma-t", "-0.1", "--out", str(tmp_path)], capture_output=True, text=True)
-    assert out.returncode == 2 and "prior sigmas must be >= 0" in out.stderr
+    assert out.returncode == 2 and "argument --prior-sigma-t: -0.1 must be >= 0" in out.stderr
 
 
 def test_bench_cli_rejects_negative_torch_threads(tmp_path):
     out = subprocess.run([sys.executable, "-m", "ltr2_ros.cli", "bench", "openloop", "--scenario", "smoke",
                           "--torch-threads", "-1", "--out", str(tmp_path)], capture_output=True, text=True)
-    assert out.returncode == 2 and "--torch-threads must be >= 0" in out.stderr
+    assert out.returncode == 2 and "argument --torch-threads: -1 must be >= 0" in out.stderr
     assert not (tmp_path / "results.json").exists()
 
 
@@ -194,7 +194,7 @@ def test_bench_cli_rejects_unknown_methods(tmp_path):
     out = subprocess.run([sys.executable, "-m", "ltr2_ros.cli", "bench", "openloop", "--scenario", "smoke",
                           "--methods", "icp,magic", "--out", str(tmp_path)], capture_output=True, text=True)
     assert out.returncode == 2
-    assert out.stderr.strip().startswith("ltr2: error: unknown method(s) magic")
+    assert out.stderr.strip().startswith("ltr2: error: argument --methods: unknown method(s) magic")
 
 
 def test_viz_frame_cli_draws_both_figures(short_run, tmp_path):

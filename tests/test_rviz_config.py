@@ -1,4 +1,4 @@
-"""The rviz config parses and shows what the README promises (clouds, robot, path)."""
+"""The rviz config parses and shows what docs/simulator.md promises (clouds, robot, path)."""
 
 from pathlib import Path
 

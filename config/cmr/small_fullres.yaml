@@ -1,7 +1,7 @@
 # The small network with its refinement levels on the full-resolution LiDAR pixels
 # (model.full_resolution_levels, beyond the paper), fine-tuned from the shipped v2 small
 # checkpoint (train.init_from; every tensor has small.yaml's shapes) with half of the training
-# priors tracking-sized (train.augment.tracking_fraction). See README, "The CMR network".
+# priors tracking-sized (train.augment.tracking_fraction). See docs/cmr.md.
 # Only what differs from small.yaml is written here (base:).
 name: small_fullres
 base: small

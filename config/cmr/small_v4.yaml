@@ -1,8 +1,8 @@
 # v4, the shipped default (models/cmr_small_v4.pt): small_fullres.yaml's network fine-tuned
 # 3 more epochs from models/cmr_small_fullres.pt with a fifth of the training priors
 # tracking-sized instead of half. With half, the network followed a drifting prior's yaw on
-# `slopes` seed 101's first ramp and was lost; with a fifth it finished that route (README,
-# "The CMR network" and Repeat). Only what differs from small_fullres.yaml is written here.
+# `slopes` seed 101's first ramp and was lost; with a fifth it finished that route (docs/cmr.md and
+# docs/repeat.md). Only what differs from small_fullres.yaml is written here.
 name: small_v4
 base: small_fullres
 train:

@@ -2,7 +2,7 @@
 # (model.extra_refinements, beyond the paper), each starting as a copy of v4's finest level
 # (train.init_from fills them), and only those three trained (train.trainable), so v4's own
 # levels stay as they were. Untrained, the copies already take v4's open-loop error on the
-# validation route from 0.227 to 0.170 m (README, "The CMR network"; extend_checkpoint makes them);
+# validation route from 0.227 to 0.170 m (docs/cmr_trials.md; extend_checkpoint makes them);
 # a fine-tune of every weight at lr 1e-4 lost that gain after its first epoch.
 # Only what differs from small_v4.yaml is written here.
 name: small_v5

@@ -34,7 +34,7 @@ __all__ = ["DegeneracyConfig", "Degeneracy", "analyse_scan", "remap_translation"
 class DegeneracyConfig(BaseModel):
     """``repeat.degeneracy`` of config/ltr2.yaml."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     enabled: bool = True
     voxel_m: float = Field(0.3, gt=0)  #: downsampling before the normals (even weight per surface area)
@@ -55,7 +55,7 @@ class DegeneracyConfig(BaseModel):
     #: the prior's, so the factor adds no information of its own, but it must still hold the
     #: estimate: at 10 m the axis was so free that millimetre residuals across it (e.g. the height
     #: against the terrain prior, through the Pose3 chart's rotation-translation coupling) slid
-    #: the corridor's estimate 0.36-0.67 m along it within 500 frames; at 1 m, 0.08 m (README, Repeat)
+    #: the corridor's estimate 0.36-0.67 m along it within 500 frames; at 1 m, 0.08 m (docs/repeat.md, degeneracy)
     sigma_degenerate_m: float = Field(1.0, gt=0)
     #: a registration against a node with ``observed`` at or above this fixes the position along
     #: the node's weak direction; below, the repeat counts the distance as dead reckoning along

@@ -40,7 +40,7 @@ class DopplerConfig(BaseModel):
     γ_doppler); the rest are this implementation's guards.
     """
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     min_sample: int = Field(3, ge=3)  #: M, points per RANSAC hypothesis
     confidence: float = Field(0.99, gt=0.0, lt=1.0)  #: p

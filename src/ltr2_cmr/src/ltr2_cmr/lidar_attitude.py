@@ -44,7 +44,7 @@ __all__ = ["LidarAttitudeConfig", "is_planar", "keyframe_indices", "register_pai
 class LidarAttitudeConfig(BaseModel):
     """``teach.odometry.lidar_attitude`` of config/ltr2.yaml."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     #: auto: only when the odometry is planar (z, roll and pitch all zero); on: always; off: never
     mode: Literal["auto", "on", "off"] = "auto"

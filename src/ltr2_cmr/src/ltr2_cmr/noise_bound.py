@@ -37,7 +37,7 @@ from scipy.special import ellipe
 class RadarNoise(BaseModel):
     """One detection's position noise (1 σ) in the radar's spherical coordinates."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     range_m: float = Field(gt=0.0)
     azimuth_deg: float = Field(ge=0.0)
@@ -52,7 +52,7 @@ class RadarNoise(BaseModel):
 
 
 class BoundConfig(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     k: int = Field(20, ge=3)  #: LiDAR neighbours per radar point for its plane
     radius_m: float = Field(1.5, gt=0.0)  #: all k within this, or the point has no plane

@@ -17,7 +17,7 @@ class CmrPlaneConfig(BaseModel):
     road; a least-squares step weighs each direction by the surfaces that constrain it.
     ``iterations: 0`` gives the network's pose unchanged. Weight-free: any checkpoint takes it."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     iterations: int = Field(0, ge=0)
     huber_m: float = Field(0.05, gt=0.0)  #: point-to-plane residuals beyond are down-weighted

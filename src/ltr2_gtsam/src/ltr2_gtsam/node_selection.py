@@ -41,7 +41,7 @@ _YAW_TOL_RAD = 1e-12  # slack on the fixed yaw threshold
 class NodeSelectionConfig(BaseModel):
     """Parameters of the two-stage node selection; defaults are the paper's table of parameters."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     hermite_speed_mps: float = Field(1.2, gt=0.0)  #: v_i, tangent magnitude of the Hermite curve at every node
     w_pos: float = Field(1.0, ge=0.0)  #: w_pos, weight of the position error (m per m)
@@ -347,7 +347,7 @@ def replace_unusable_nodes(
 
     Beyond the paper. Stage 1's confirmation and reach cap and stage 2's insertions can all
     place a node on a frame never registered as a target itself, and a sweep can leave the
-    radar's sector nearly empty (a ramp's crest: ``slopes`` seed 101, README): every repeat
+    radar's sector nearly empty (a ramp's crest: ``slopes`` seed 101, docs/teach.md): every repeat
     frame that targets such a node fails. ``why_unusable(i)``
     is ``None`` for a usable frame i and the reason otherwise. Each unusable node moves to the
     nearest usable frame at most ``search_frames`` away (the earlier one on a tie) strictly

@@ -56,7 +56,7 @@ Motion = tuple[np.ndarray, np.ndarray | None]  # (D = T_r(m-1)_rm, cov GTSAM ord
 class RepeatGraphConfig(BaseModel):
     """Noise models, robust kernel and smoother of the repeat graph (angles in degrees where named)."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     lag_s: PositiveFloat = 3.0
     registration_sigma_t_m: PositiveFloat = 0.10

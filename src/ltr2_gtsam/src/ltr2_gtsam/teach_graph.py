@@ -43,7 +43,7 @@ from ltr2_gtsam.se3 import invert
 class TeachGraphConfig(BaseModel):
     """Noise and solver settings of the teach graph (sigmas in rad and m, GTSAM order)."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     prior_sigma_rot_rad: PositiveFloat = 1e-6
     prior_sigma_trans_m: PositiveFloat = 1e-6

@@ -3,6 +3,11 @@
 Each subcommand is a thin wrapper over a library function of its package; known
 failures (bad scenario, unwritable path, interrupted recording, ...) end with a
 one-line ``ltr2: error: ...`` and a non-zero exit, never a traceback.
+
+Every flag and ``--set`` value is checked before any work starts: a flag that argparse
+refuses (a number out of its range, an unknown method, a missing file) ends with one line
+``ltr2 SUBCOMMAND: error: argument --FLAG: ...`` and exit status 2; a ``--set`` value that
+the config refuses, or a checkpoint that cannot be loaded, with ``ltr2: error: ...`` and 2.
 """
 
 from __future__ import annotations
@@ -11,6 +16,7 @@ import argparse
 import sys
 
 from ltr2_cmr.frames import FrameError
+from ltr2_core.validate import OneLineParser
 from ltr2_ros.cli_finetune import add_finetune_parser
 from ltr2_ros.cli_repeat import add_repeat_parser
 from ltr2_ros.cli_route import add_route_parsers
@@ -36,8 +42,7 @@ Subcommands:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="ltr2", description=DESCRIPTION,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = OneLineParser(prog="ltr2", description=DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     add_sim_parser(sub)
     add_bench_parser(sub)

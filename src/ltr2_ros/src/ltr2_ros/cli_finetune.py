@@ -7,7 +7,8 @@ import argparse
 import json
 from pathlib import Path
 
-from ltr2_ros.cli_tools import ToolError, parse_set
+from ltr2_core.validate import ConfigError, check_config, existing_file
+from ltr2_ros.cli_tools import COUNT, ToolError, check_checkpoint_arg, concrete_device, config_path, parse_set
 
 DESCRIPTION = """Fine-tune the CMR network to a route's static changes (paper Sec. III-E, Alg. 2).
 
@@ -24,8 +25,9 @@ route's active checkpoint unless --checkpoint is given. Outputs go to --out (def
 
 def _common(p: argparse.ArgumentParser, route: bool = True) -> None:
     if route:
-        p.add_argument("--route", type=Path, required=True)
-    p.add_argument("--config", type=Path, default=None, help="YAML file or config dir (default: config/ltr2.yaml)")
+        p.add_argument("--route", type=existing_file, required=True)
+    p.add_argument("--config", type=config_path, default=None,
+                   help="YAML file or config dir (default: config/ltr2.yaml)")
     p.add_argument("--out", type=Path, default=None, help="output directory (default ROUTE.db.finetune/)")
     p.add_argument("--set", dest="overrides", type=parse_set, action="append", default=[],
                    metavar="finetune.KEY=VALUE", help="override a finetune setting, e.g. --set train.epochs=5")
@@ -33,19 +35,19 @@ def _common(p: argparse.ArgumentParser, route: bool = True) -> None:
 
 
 def _train_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--checkpoint", default=None,
+    p.add_argument("--checkpoint", type=existing_file, default=None,
                    help="fine-tune from this checkpoint (default: the route's active one)")
-    p.add_argument("--device", default="cpu", help="cpu or cuda[:N]")
-    p.add_argument("--epochs", type=int, default=None)
+    p.add_argument("--device", type=concrete_device, default="cpu", help="cpu or cuda[:N]")
+    p.add_argument("--epochs", type=COUNT, default=None, help="training epochs, >= 1 (default: finetune.train.epochs)")
 
 
 def add_finetune_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("finetune", help="evaluate a repeat and fine-tune the CMR network to the route",
                        description=DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--route", type=Path, default=None)
-    p.add_argument("--run", type=int, default=None, help="recorded run id (default: the newest complete one)")
+    p.add_argument("--route", type=existing_file, default=None)
+    p.add_argument("--run", type=COUNT, default=None, help="recorded run id, >= 1 (default: the newest complete one)")
     p.add_argument("--force", action="store_true", help="train even when the rule does not fire")
-    p.add_argument("--config", type=Path, default=None)
+    p.add_argument("--config", type=config_path, default=None)
     p.add_argument("--out", type=Path, default=None)
     p.add_argument("--set", dest="overrides", type=parse_set, action="append", default=[], metavar="finetune.KEY=VALUE")
     p.add_argument("--quiet", action="store_true")
@@ -54,7 +56,7 @@ def add_finetune_parser(sub: argparse._SubParsersAction) -> None:
     fsub = p.add_subparsers(dest="finetune_command", metavar="STEP")
     e = fsub.add_parser("evaluate", help="self-assessed drift of a run, decision, library update")
     _common(e)
-    e.add_argument("--run", type=int, default=None)
+    e.add_argument("--run", type=COUNT, default=None, help="recorded run id, >= 1 (default: the newest complete one)")
     e.add_argument("--dry-run", action="store_true", help="do not add samples to the library")
     e.set_defaults(func=cmd_evaluate)
     t = fsub.add_parser("train", help="fine-tune on the route's library, gate and promote")
@@ -62,10 +64,10 @@ def add_finetune_parser(sub: argparse._SubParsersAction) -> None:
     _train_args(t)
     t.set_defaults(func=cmd_train_ft)
     r = fsub.add_parser("rollback", help="re-activate the checkpoint active before the current one")
-    r.add_argument("--route", type=Path, required=True)
+    r.add_argument("--route", type=existing_file, required=True)
     r.set_defaults(func=cmd_rollback)
     h = fsub.add_parser("history", help="checkpoint history, library and recorded runs")
-    h.add_argument("--route", type=Path, required=True)
+    h.add_argument("--route", type=existing_file, required=True)
     h.set_defaults(func=cmd_history)
     b = fsub.add_parser("fit-boundary", help="fit a, b of the window classifier on labelled runs")
     _common(b, route=False)
@@ -74,17 +76,26 @@ def add_finetune_parser(sub: argparse._SubParsersAction) -> None:
     b.set_defaults(func=cmd_fit_boundary)
 
 
+def finetune_config_from_args(args: argparse.Namespace):
+    """The finetune section with the ``--set`` overrides, checked whole (one line naming the
+    override or the config file's entry)."""
+    from ltr2_cmr.finetune.config import FinetuneConfig, load_finetune_config
+
+    source = f"config {args.config}" if args.config else "config config/ltr2.yaml"
+    try:
+        return check_config(lambda o: load_finetune_config(args.config, o), args.overrides, model=FinetuneConfig,
+                            section="finetune", source=source)
+    except ConfigError as exc:
+        raise ToolError(str(exc)) from None
+
+
 def _pipeline(args: argparse.Namespace):
     from ltr2_cmr.finetune import FinetuneError
-    from ltr2_cmr.finetune.config import load_finetune_config
     from ltr2_cmr.finetune.pipeline import FinetunePipeline
 
-    try:
-        cfg = load_finetune_config(args.config, dict(args.overrides))
-    except (KeyError, ValueError) as exc:
-        raise ToolError(" ".join(str(exc).split())) from None
-    if getattr(args, "epochs", None) is not None and args.epochs < 1:
-        raise ToolError(f"--epochs must be at least 1, got {args.epochs}")
+    cfg = finetune_config_from_args(args)
+    if getattr(args, "checkpoint", None) is not None:
+        check_checkpoint_arg(args.checkpoint, "cmr")
     log = (lambda m: None) if args.quiet else (lambda m: print(m, flush=True))
     try:
         return FinetunePipeline(args.route, cfg, args.out, device=getattr(args, "device", "cpu"), log=log,
@@ -157,9 +168,8 @@ def cmd_history(args: argparse.Namespace) -> int:
 
 def cmd_fit_boundary(args: argparse.Namespace) -> int:
     from ltr2_cmr.finetune.boundary import fit_boundary_from_runs
-    from ltr2_cmr.finetune.config import load_finetune_config
 
-    cfg = load_finetune_config(args.config, dict(args.overrides))
+    cfg = finetune_config_from_args(args)
     runs = []
     for spec in args.runs:
         parts = spec.rsplit(":", 2)

@@ -8,7 +8,16 @@ from pathlib import Path
 
 import numpy as np
 
-from ltr2_ros.cli_tools import ToolError, parse_set
+from ltr2_core.validate import ConfigError, check_config, existing_file
+from ltr2_ros.cli_tools import (
+    ToolError,
+    check_checkpoint_arg,
+    config_path,
+    odometry_source,
+    parse_set,
+    registration_methods,
+    selection_spec,
+)
 
 TEACH_DESCRIPTION = """Build a route database from a teach bag (LiDAR + radar + /tf_static).
 
@@ -17,9 +26,11 @@ TEACH_DESCRIPTION = """Build a route database from a teach bag (LiDAR + radar + 
 
 Teach odometry (kiss-icp on the LiDAR, or an odometry topic of the bag), node selection
 (the paper's two stages with the CMR, or a fixed distance/yaw rule), the teach graph in
-GTSAM, and the route written in transactions (an interrupted build stays readable and is
-marked incomplete; run the command again to rebuild). The effective config is stored in
-the route's metadata."""
+GTSAM, and the route written in transactions into .ROUTE.db.partial beside --out, renamed
+onto --out when complete: an interrupted build leaves an earlier route untouched and its own
+work readable there, marked incomplete; run the command again to rebuild. An existing --out
+is replaced only with --overwrite (and only a route or an empty file). The effective config
+is stored in the route's metadata."""
 
 
 def add_route_parsers(sub: argparse._SubParsersAction) -> None:
@@ -27,11 +38,14 @@ def add_route_parsers(sub: argparse._SubParsersAction) -> None:
                        formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--bag", type=Path, required=True, help="teach bag (LiDAR, radar, /tf_static)")
     p.add_argument("--out", type=Path, required=True, help="route database to write (.db)")
-    p.add_argument("--odometry", default=None, help="kiss-icp (default) or topic:/odom_topic")
-    p.add_argument("--selection", default=None, help="adaptive (default) or fixed:DIST_M,YAW_DEG")
-    p.add_argument("--method", default=None, help="registration method of stage 1 (default cmr)")
-    p.add_argument("--checkpoint", default=None, help="CMR checkpoint (default models/cmr_small_v4.pt)")
-    p.add_argument("--config", type=Path, default=None, help="config file (default config/ltr2.yaml)")
+    p.add_argument("--odometry", type=odometry_source, default=None, help="kiss-icp (default) or topic:/odom_topic")
+    p.add_argument("--selection", type=selection_spec, default=None,
+                   help="adaptive (default) or fixed:DIST_M,YAW_DEG (DIST_M > 0, 0 < YAW_DEG <= 180)")
+    p.add_argument("--method", default=None, choices=registration_methods(), metavar="METHOD",
+                   help=f"registration method of stage 1 (default cmr; {', '.join(registration_methods())})")
+    p.add_argument("--checkpoint", type=existing_file, default=None,
+                   help="CMR checkpoint (default models/cmr_small_v4.pt)")
+    p.add_argument("--config", type=config_path, default=None, help="config file (default config/ltr2.yaml)")
     p.add_argument("--set", dest="overrides", type=parse_set, action="append", default=[], metavar="teach.KEY=VALUE",
                    help="override a teach setting, e.g. --set node_selection.stage1_stride=4")
     p.add_argument("--overwrite", action="store_true", help="replace an existing route file")
@@ -53,29 +67,40 @@ def add_route_parsers(sub: argparse._SubParsersAction) -> None:
 
 
 def teach_config_from_args(args: argparse.Namespace):
-    from ltr2_ros.teach import load_teach_config
+    """The teach config with the flags and ``--set`` overrides, checked whole before any work
+    (one line naming the override or the config file's entry), and the checkpoint of its
+    registration method loaded once to prove it can be."""
+    from ltr2_ros.teach import TeachConfig, load_teach_config
 
-    overrides = dict(args.overrides)
+    overrides = list(args.overrides)
     for key, value in (("odometry.source", args.odometry), ("selection", args.selection),
                        ("registration_method", args.method), ("checkpoint", args.checkpoint)):
         if value is not None:
-            overrides[key] = value
+            overrides.append((key, str(value)))
+    source = f"config {args.config}" if args.config else "config config/ltr2.yaml"
     try:
-        return load_teach_config(args.config, overrides)
-    except KeyError as exc:
-        raise ToolError(f"teach config: {exc.args[0]}") from exc
-    except ValueError as exc:  # pydantic: name the first bad field in one line
-        raise ToolError("teach config: " + " ".join(str(exc).split())) from exc
+        cfg = check_config(lambda o: load_teach_config(args.config, o), overrides, model=TeachConfig, section="teach",
+                           source=source)
+    except ConfigError as exc:
+        raise ToolError(str(exc)) from None
+    flag = "--checkpoint" if args.checkpoint is not None else "teach.checkpoint"
+    check_checkpoint_arg(cfg.checkpoint, cfg.registration_method, flag)
+    return cfg
 
 
 def cmd_teach(args: argparse.Namespace) -> int:
     from ltr2_gtsam.route_db import RouteError
-    from ltr2_ros.teach import TeachError, build_route
+    from ltr2_ros.teach import OdometryImplausible, TeachError, build_route
 
     cfg = teach_config_from_args(args)
     try:
         info = build_route(args.bag, args.out, cfg, overwrite=args.overwrite, progress=not args.quiet,
                            log=None if args.quiet else print)
+    except OdometryImplausible as exc:  # a verdict on the data, not a usage error: exit status 1
+        import sys
+
+        print(f"ltr2: error: {exc}", file=sys.stderr)
+        return 1
     except (TeachError, RouteError) as exc:
         raise ToolError(str(exc)) from exc
     print(_format_info(args.out, info))

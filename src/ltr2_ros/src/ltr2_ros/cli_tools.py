@@ -3,34 +3,165 @@
 from __future__ import annotations
 
 import argparse
+import math
+import re
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+
+from ltr2_core.validate import ConfigError, Override, check_config, existing_file, number, override
+from ltr2_sim.cli import ROUTE_LENGTH, SEED
 
 
 class ToolError(RuntimeError):
     """A known failure of a tool subcommand (one-line message for the CLI)."""
 
 
-def parse_set(text: str) -> tuple[str, object]:
-    """``--set KEY=VALUE`` (repeatable): the value is YAML (numbers, lists, null), else a string."""
-    import yaml
+def parse_set(text: str) -> Override:
+    """``--set KEY=VALUE`` (repeatable): the value is YAML (numbers, lists, null), else a string
+    (:func:`ltr2_core.validate.override`; the pair remembers its text for the error that refuses it)."""
+    return override(text)
 
-    if "=" not in text:
-        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
-    key, value = text.split("=", 1)
+
+# ----------------------------------------------------------------------------- argparse types
+
+#: ``--torch-threads``: torch CPU threads; 0 (documented per flag) leaves torch's default, all cores
+TORCH_THREADS = number(int, ge=0, le=1024)
+#: ``--stride``, ``--max-pairs``, ``--epochs`` ...: a count of at least one
+COUNT = number(int, ge=1)
+#: a torch device name as ``torch.device`` takes it on this project's machines
+DEVICE_RE = re.compile(r"^(auto|cpu|cuda(:\d+)?)$")
+
+
+def device_name(text: str) -> str:
+    """An argparse type: ``auto``, ``cpu``, ``cuda`` or ``cuda:N``."""
+    name = text.strip().lower()
+    if not DEVICE_RE.match(name):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a device (auto, cpu, cuda or cuda:N)")
+    return name
+
+
+def concrete_device(text: str) -> str:
+    """An argparse type: ``cpu``, ``cuda`` or ``cuda:N`` (a device torch opens as named)."""
+    name = device_name(text)
+    if name == "auto":
+        raise argparse.ArgumentTypeError(f"{text!r} is not a device here (cpu, cuda or cuda:N)")
+    return name
+
+
+def scenario_name(text: str) -> str:
+    """An argparse type: a scenario of the simulated campus (``ltr2 sim scenarios``)."""
+    from ltr2_sim.scenarios import SCENARIOS
+
+    if text not in SCENARIOS:
+        raise argparse.ArgumentTypeError(f"unknown scenario {text!r} (known: {', '.join(SCENARIOS)})")
+    return text
+
+
+def existing_path(text: str) -> Path:
+    """An argparse type: an existing file or directory (bags, or folders of bags)."""
+    p = Path(text)
+    if not p.exists():
+        raise argparse.ArgumentTypeError(f"{text}: no such file or directory")
+    return p
+
+
+def config_path(text: str) -> Path:
+    """An argparse type: an ``ltr2.yaml`` file or the directory that holds one."""
+    p = Path(text)
+    if p.is_dir():
+        if not (p / "ltr2.yaml").is_file():
+            raise argparse.ArgumentTypeError(f"{text}: the directory holds no ltr2.yaml")
+        return p
+    return existing_file(text)
+
+
+def odometry_source(text: str) -> str:
+    """An argparse type: ``kiss-icp`` or ``topic:/name`` (the teach odometry)."""
+    if text != "kiss-icp" and not (text.startswith("topic:/") and len(text) > len("topic:/")):
+        raise argparse.ArgumentTypeError(f"{text!r} is not an odometry source (kiss-icp or topic:/odom_topic)")
+    return text
+
+
+def selection_spec(text: str) -> str:
+    """An argparse type: ``adaptive`` or ``fixed:DIST_M,YAW_DEG`` with finite, positive thresholds."""
+    from ltr2_ros.teach import TeachError, parse_selection
+
     try:
-        parsed = yaml.safe_load(value) if value.strip() else None
-    except yaml.YAMLError:
-        parsed = value
-    return key.strip(), parsed
+        parse_selection(text)
+    except TeachError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return text
+
+
+def registration_methods() -> tuple[str, ...]:
+    """Every method ``ltr2_cmr.registration.build_registration`` takes (``--method`` choices)."""
+    from ltr2_cmr.registration import ALL_METHODS
+
+    return tuple(ALL_METHODS)
+
+
+def method_list(text: str) -> list[str]:
+    """An argparse type: comma-separated registration methods, each known, at least one."""
+    methods = [m.strip() for m in text.split(",") if m.strip()]
+    known = registration_methods()
+    unknown = [m for m in methods if m not in known]
+    if unknown:
+        raise argparse.ArgumentTypeError(f"unknown method(s) {', '.join(unknown)} (known: {', '.join(known)})")
+    if not methods:
+        raise argparse.ArgumentTypeError("give at least one method")
+    return methods
 
 
 def _floats(text: str) -> list[float]:
+    """Comma-separated yaw noise levels in degrees: finite, 0 to 180."""
     try:
-        return [float(x) for x in text.split(",") if x.strip()]
+        values = [float(x) for x in text.split(",") if x.strip()]
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got '{text}'") from None
+    if not values:
+        raise argparse.ArgumentTypeError("give at least one level, e.g. 0,15")
+    bad = [v for v in values if not (math.isfinite(v) and 0.0 <= v <= 180.0)]
+    if bad:
+        raise argparse.ArgumentTypeError(f"{text}: every level must be a finite number >= 0 and <= 180 (degrees)")
+    return values
+
+
+# ----------------------------------------------------------------------------- checks before work
+
+
+def check_checkpoint_arg(path: str | Path | None, method: str, flag: str = "--checkpoint") -> None:
+    """Refuse a checkpoint the learned ``method`` cannot load, before any work (one line naming
+    ``flag``). ``None`` checks the method's shipped checkpoint; a classical method takes none."""
+    from ltr2_cmr.registration import LEARNED_METHODS
+
+    if method not in LEARNED_METHODS:
+        return
+    from ltr2_cmr.cmr.train import TrainError, check_checkpoint
+    from ltr2_cmr.registration.cmr import SHIPPED_CHECKPOINT
+
+    target = Path(path) if path else SHIPPED_CHECKPOINT.with_name(LEARNED_METHODS[method])
+    what = f"{flag} {target}" if path else f"{method}'s shipped checkpoint {target}"
+    if not target.is_file():
+        raise ToolError(f"{what}: no such file")
+    try:
+        check_checkpoint(target, use_intensity=False if method == "cmr-no-intensity" else None)
+    except TrainError as exc:
+        msg = str(exc)
+        raise ToolError(f"{flag} {msg}" if path else f"{method}'s shipped checkpoint {msg}") from None
+
+
+def checked_registration_config(overrides: list[Any], source: str = "config config/ltr2.yaml") -> Any:
+    """The registration config with ``--set`` overrides (keys relative to ``registration`` or
+    with its prefix), every refusal one line naming the override."""
+    from ltr2_cmr.registration import RegistrationConfig, load_registration_config
+
+    try:
+        return check_config(lambda o: load_registration_config(overrides=o), overrides, model=RegistrationConfig,
+                            section="registration", source=source)
+    except ConfigError as exc:
+        raise ToolError(str(exc)) from None
 
 
 def add_bench_parser(sub: argparse._SubParsersAction) -> None:
@@ -46,23 +177,25 @@ def add_bench_parser(sub: argparse._SubParsersAction) -> None:
                     "LiDAR frame nearest ahead within 3 m, give every method the same perturbed ground-truth "
                     "prior and measure RTE, RYE, success rate and time per frame; plus the Doppler ego-speed "
                     "error. Writes DIR/results.json, DIR/tables.md and DIR/errors.png.")
-    ol.add_argument("--scenario", required=True)
-    ol.add_argument("--seed", type=int, default=100, help="benchmark seed (default 100; training uses others)")
-    ol.add_argument("--length", type=float, default=None, help="route length in metres (default: scenario's)")
-    ol.add_argument("--methods", default=",".join(DEFAULT_METHODS),
+    ol.add_argument("--scenario", required=True, type=scenario_name)
+    ol.add_argument("--seed", type=SEED, default=100, help="benchmark seed (default 100; training uses others)")
+    ol.add_argument("--length", type=ROUTE_LENGTH, default=None, help="route length in metres (default: scenario's)")
+    ol.add_argument("--methods", type=method_list, default=list(DEFAULT_METHODS),
                     help="comma-separated registration methods (icp, gicp, ndt, gicp_sg, vgicp, adpgicp, cmr, "
-                         "cmr-no-intensity)")
-    ol.add_argument("--checkpoint", type=Path, default=None,
+                         "cmr-no-intensity, cmr-gicp)")
+    ol.add_argument("--checkpoint", type=existing_file, default=None,
                     help="checkpoint of the cmr method (default: the shipped models/cmr_small_v4.pt)")
-    ol.add_argument("--checkpoint-no-intensity", type=Path, default=None,
+    ol.add_argument("--checkpoint-no-intensity", type=existing_file, default=None,
                     help="checkpoint of cmr-no-intensity (default: models/cmr_small_v4_no_intensity.pt)")
     ol.add_argument("--yaw-noise-deg", type=_floats, default=[0.0, 5.0, 15.0, 30.0],
                     help="extra prior yaw noise levels, degrees (default 0,5,15,30)")
-    ol.add_argument("--prior-sigma-t", type=float, default=0.25,
-                    help="prior noise per horizontal axis, metres (default 0.25; 0 with --prior-sigma-yaw 0 and "
-                         "--yaw-noise-deg 0 gives every method the exact pose)")
-    ol.add_argument("--prior-sigma-yaw", type=float, default=2.0, help="nominal prior yaw noise, degrees (default 2)")
-    ol.add_argument("--pair-ahead", type=float, nargs=2, default=None, metavar=("LO", "HI"),
+    ol.add_argument("--prior-sigma-t", type=number(float, ge=0.0, le=10.0), default=0.25,
+                    help="prior noise per horizontal axis, metres, 0 to 10 (default 0.25; 0 with --prior-sigma-yaw 0 "
+                         "and --yaw-noise-deg 0 gives every method the exact pose)")
+    ol.add_argument("--prior-sigma-yaw", type=number(float, ge=0.0, le=180.0), default=2.0,
+                    help="nominal prior yaw noise, degrees, 0 to 180 (default 2)")
+    ol.add_argument("--pair-ahead", type=number(float, ge=-100.0, le=100.0), nargs=2, default=None,
+                    metavar=("LO", "HI"),
                     help="pair each radar frame with the teach LiDAR frame nearest to a distance drawn from LO..HI m "
                          "ahead (negative: behind), as the CMR trains, instead of the nearest one ahead")
     ol.add_argument("--set", dest="overrides", type=parse_set, action="append", default=[],
@@ -71,10 +204,10 @@ def add_bench_parser(sub: argparse._SubParsersAction) -> None:
     ol.add_argument("--bound", action="store_true",
                     help="also compute each pair's radar-noise Cramér-Rao bound of x, y and yaw "
                          "(ltr2_cmr.noise_bound): the floor of an estimator that knew each point's teach surface")
-    ol.add_argument("--torch-threads", type=int, default=1, metavar="N",
+    ol.add_argument("--torch-threads", type=TORCH_THREADS, default=1, metavar="N",
                     help="torch CPU threads for cmr (default 1, as the repeat node; 0: torch's default, all cores)")
-    ol.add_argument("--stride", type=int, default=5, help="evaluate every N-th repeat radar frame (default 5)")
-    ol.add_argument("--max-pairs", type=int, default=None, help="stop after this many pairs")
+    ol.add_argument("--stride", type=COUNT, default=5, help="evaluate every N-th repeat radar frame (default 5)")
+    ol.add_argument("--max-pairs", type=COUNT, default=None, help="stop after this many pairs (>= 1)")
     ol.add_argument("--bag-dir", type=Path, default=None, help="where bags are recorded or reused (DIR/bags)")
     ol.add_argument("--out", type=Path, required=True)
     ol.add_argument("--quiet", action="store_true")
@@ -88,13 +221,14 @@ def add_bench_parser(sub: argparse._SubParsersAction) -> None:
                     "and report nodes, storage_mb, ate_m, yae_deg, ewa_ate, ewa_yae per selection (from the "
                     "closed-loop repeats; --open-loop-only: from the open loop). Writes DIR/results.json and "
                     "DIR/storage.png.")
-    nd.add_argument("--scenario", default="campus-long")
-    nd.add_argument("--seed", type=int, default=100)
-    nd.add_argument("--length", type=float, default=600.0)
-    nd.add_argument("--odometry", default=None, help="teach odometry source (default: config teach.odometry)")
+    nd.add_argument("--scenario", type=scenario_name, default="campus-long")
+    nd.add_argument("--seed", type=SEED, default=100)
+    nd.add_argument("--length", type=ROUTE_LENGTH, default=600.0)
+    nd.add_argument("--odometry", type=odometry_source, default=None,
+                    help="teach odometry source: kiss-icp or topic:/odom (default: config teach.odometry)")
     nd.add_argument("--selections", default=None, help="comma-separated list separated by ';' (default: all)")
-    nd.add_argument("--stride", type=int, default=10)
-    nd.add_argument("--checkpoint", default=None)
+    nd.add_argument("--stride", type=COUNT, default=10)
+    nd.add_argument("--checkpoint", type=existing_file, default=None, help="CMR checkpoint (default: the shipped one)")
     nd.add_argument("--bag-dir", type=Path, default=None)
     loop = nd.add_mutually_exclusive_group()
     loop.add_argument("--closed-loop", dest="closed_loop", action="store_true", default=True,
@@ -119,6 +253,10 @@ def cmd_bench_nodes(args: argparse.Namespace) -> int:
     try:
         for s in cfg.selections:
             parse_selection(s)
+    except TeachError as exc:
+        raise ToolError(f"--selections: {exc}") from None
+    check_checkpoint_arg(args.checkpoint, "cmr")
+    try:
         res = run_node_benchmark(cfg, args.out, progress=not args.quiet)
     except TeachError as exc:
         raise ToolError(str(exc)) from exc
@@ -127,30 +265,21 @@ def cmd_bench_nodes(args: argparse.Namespace) -> int:
 
 
 def cmd_bench_openloop(args: argparse.Namespace) -> int:
-    from ltr2_cmr.registration import ALL_METHODS, load_registration_config
     from ltr2_ros.openloop import OpenLoopConfig, run_openloop
 
-    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
-    unknown = [m for m in methods if m not in ALL_METHODS]
-    if unknown:
-        raise ToolError(f"unknown method(s) {', '.join(unknown)} (known: {', '.join(ALL_METHODS)})")
-    if args.stride < 1:
-        raise ToolError(f"--stride must be at least 1, got {args.stride}")
-    if args.prior_sigma_t < 0 or args.prior_sigma_yaw < 0:
-        raise ToolError(f"prior sigmas must be >= 0, got {args.prior_sigma_t} m and {args.prior_sigma_yaw} deg")
-    if args.torch_threads < 0:
-        raise ToolError(f"--torch-threads must be >= 0 (0: torch's default), got {args.torch_threads}")
-    from pydantic import ValidationError
-
-    try:  # an override naming no setting, or a value it refuses, before any bag is recorded
-        load_registration_config(overrides=dict(args.overrides))
-    except KeyError as exc:
-        raise ToolError(f"--set: {exc.args[0] if exc.args else exc}") from exc
-    except ValidationError as exc:
-        raise ToolError("--set: " + "; ".join(f"registration.{'.'.join(map(str, e['loc']))}: {e['msg']}"
-                                             for e in exc.errors())) from exc
+    methods = list(args.methods)
+    # an override naming no setting, or a value it refuses, before any bag is recorded
+    checked_registration_config(args.overrides)
     if args.pair_ahead is not None and args.pair_ahead[0] >= args.pair_ahead[1]:
         raise ToolError(f"--pair-ahead: LO ({args.pair_ahead[0]:g}) must be below HI ({args.pair_ahead[1]:g})")
+    # a checkpoint that cannot load fails now, not after the recordings (a given one even when
+    # no method of --methods uses it: the user meant it to be used)
+    for flag, path, method in (("--checkpoint", args.checkpoint, "cmr"),
+                               ("--checkpoint-no-intensity", args.checkpoint_no_intensity, "cmr-no-intensity")):
+        if path is not None or method in methods:
+            check_checkpoint_arg(path, method, flag)
+    if "cmr-gicp" in methods:  # the shipped network
+        check_checkpoint_arg(None, "cmr-gicp")
     checkpoints = {k: str(v) for k, v in (("cmr", args.checkpoint), ("cmr-no-intensity", args.checkpoint_no_intensity))
                    if v is not None}
     cfg = OpenLoopConfig(args.scenario, args.seed, args.length, methods, args.yaw_noise_deg,
@@ -173,8 +302,8 @@ def add_viz_parser(sub: argparse._SubParsersAction) -> None:
         description="Take the K-th LiDAR frame of a bag and the radar frame nearest in time, project both "
                     "cylindrically with the extrinsic prior from /tf_static, and draw the paper's 'Data "
                     "preprocessing' figure (F.png) and the 'intensity vs distance' heatmaps (F_intensity.png).")
-    fr.add_argument("--bag", type=Path, required=True)
-    fr.add_argument("--index", type=int, default=0, help="LiDAR message index (negative: from the end)")
+    fr.add_argument("--bag", type=existing_file, required=True)
+    fr.add_argument("--index", type=number(int), default=0, help="LiDAR message index (negative: from the end)")
     fr.add_argument("--out", type=Path, required=True)
     fr.set_defaults(func=cmd_viz_frame)
 

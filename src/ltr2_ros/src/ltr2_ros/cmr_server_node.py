@@ -20,9 +20,16 @@ Private parameters (``launch/cmr_server.launch``):
 ``~cache_nodes``       ``0``        prepared node targets kept; ``0``: ``repeat.target_cache_nodes``
 ``~prefetch_nodes``    ``-1``       after a request for node n, prepare n+1.. in the background;
                                     ``-1``: ``repeat.prefetch_nodes``
-``~device``            ``cpu``      torch device of the CMR (``cuda`` on a GPU host)
-``~torch_threads``     ``1``        torch CPU threads (1: no oversubscription on a shared CPU)
+``~device``            ``cpu``      torch device of the CMR (``cpu``, ``cuda`` or ``cuda:N``)
+``~torch_threads``     ``1``        torch CPU threads (1: no oversubscription on a shared CPU;
+                                    0: torch's default, all cores)
 =====================  ===========  ==========================================================
+
+Parameters are checked at start (:class:`CmrServerParams`): an unknown method, a device
+torch does not name, a number that is not finite or out of its range, or a ``~checkpoint``
+that is missing or cannot be loaded ends the node at once with one ``logfatal`` line naming
+the parameter (and a ``failed`` ``~status``), exit status 2. A route that is missing or
+incomplete is not a bad parameter: it is waited for, then reported to every client (below).
 
 Checkpoint: the repeat node's rule (:func:`ltr2_ros.repeat_node.choose_checkpoint`): an
 explicit ``~checkpoint``, the route's active (fine-tuned) one, the config's, the shipped one.
@@ -42,15 +49,81 @@ one-line ``message``; ``T_l_r`` is then the prior (identity when the prior is un
 from __future__ import annotations
 
 import json
+import re
+import sys
 import threading
 import time
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from ltr2_cmr.registration.base import check_rigid
+from ltr2_core.validate import one_line, param_number
 
 IDENTITY16 = [float(v) for v in np.eye(4).reshape(16)]
+DEVICE_RE = re.compile(r"^(cpu|cuda(:\d+)?)$")
+
+
+@dataclass
+class CmrServerParams:
+    """The node's parameters (module doc), checked on construction: ValueError (one line,
+    naming the parameter) for a value the server cannot run with."""
+
+    route: str = ""
+    method: str = "cmr"
+    checkpoint: str = ""
+    config: str = ""
+    device: str = "cpu"
+    cache_nodes: int = 0
+    prefetch_nodes: int = -1
+    wait_for_route_s: float = 0.0
+    torch_threads: int = 1
+
+    def __post_init__(self) -> None:
+        from ltr2_cmr.registration import ALL_METHODS
+
+        self.route, self.checkpoint, self.config = (str(v or "").strip() for v in
+                                                    (self.route, self.checkpoint, self.config))
+        self.method = str(self.method or "").strip()  # "": the repeat config's method
+        if self.method and self.method not in ALL_METHODS:
+            raise ValueError(f"~method must be one of {', '.join(ALL_METHODS)}, got {self.method!r}")
+        self.device = str(self.device or "").strip().lower()
+        if not DEVICE_RE.match(self.device):
+            raise ValueError(f"~device must be cpu, cuda or cuda:N, got {self.device!r}")
+        self.cache_nodes = int(param_number("~cache_nodes", self.cache_nodes, int, ge=1, le=100_000, off=0,
+                                            off_means="repeat.target_cache_nodes"))
+        self.prefetch_nodes = int(param_number("~prefetch_nodes", self.prefetch_nodes, int, ge=0, le=1000, off=-1,
+                                               off_means="repeat.prefetch_nodes"))
+        self.wait_for_route_s = float(param_number("~wait_for_route_s", self.wait_for_route_s, ge=0.0, le=86400.0))
+        self.torch_threads = int(param_number("~torch_threads", self.torch_threads, int, ge=0, le=1024))
+
+    def check_checkpoint(self) -> None:
+        """An explicit ``~checkpoint`` must load for the method (before the route is waited for)."""
+        from ltr2_cmr.registration import LEARNED_METHODS
+
+        if not self.checkpoint:
+            return
+        from pathlib import Path
+
+        from ltr2_cmr.cmr.train import TrainError, check_checkpoint
+
+        if not Path(self.checkpoint).is_file():
+            raise ValueError(f"~checkpoint {self.checkpoint}: no such file")
+        if (self.method or "cmr") in LEARNED_METHODS:
+            try:
+                check_checkpoint(self.checkpoint, use_intensity=False if self.method == "cmr-no-intensity" else None)
+            except TrainError as exc:
+                raise ValueError(f"~checkpoint {exc}") from None
+
+    @classmethod
+    def from_ros(cls) -> CmrServerParams:
+        import rospy
+
+        d = cls()
+        return cls(**{name: rospy.get_param(f"~{name}", getattr(d, name)) for name in (
+            "route", "method", "checkpoint", "config", "device", "cache_nodes", "prefetch_nodes",
+            "wait_for_route_s", "torch_threads")})
 
 
 class RegistrationServer:
@@ -265,20 +338,25 @@ def main() -> None:
 
     status_pub = rospy.Publisher("~status", String, queue_size=1, latch=True)
 
-    threads = int(rospy.get_param("~torch_threads", 1))
-    if threads > 0:
+    try:
+        params = CmrServerParams.from_ros()
+        params.check_checkpoint()
+    except ValueError as exc:  # a bad parameter: one line, before anything is loaded
+        msg = one_line(exc)
+        rospy.logfatal("ltr2 cmr_server: %s", msg)
+        status_pub.publish(String(data=json.dumps(RegistrationServer(None, None, error=msg).status())))
+        time.sleep(1.0)  # let the latched status reach its subscribers
+        rospy.signal_shutdown("bad parameters")
+        sys.exit(2)
+    if params.torch_threads > 0:
         import torch
 
-        torch.set_num_threads(threads)
-    route = str(rospy.get_param("~route", ""))
-    method = str(rospy.get_param("~method", "cmr"))
-    device = str(rospy.get_param("~device", "cpu"))
-    wait_s = float(rospy.get_param("~wait_for_route_s", 0.0))
+        torch.set_num_threads(params.torch_threads)
+    route, method, device, wait_s = params.route, params.method, params.device, params.wait_for_route_s
     t0 = time.monotonic()
     while True:
-        server = load_server(route, method, str(rospy.get_param("~checkpoint", "") or ""),
-                             str(rospy.get_param("~config", "") or ""), int(rospy.get_param("~cache_nodes", 0)),
-                             int(rospy.get_param("~prefetch_nodes", -1)), device)
+        server = load_server(route, method, params.checkpoint, params.config, params.cache_nodes,
+                             params.prefetch_nodes, device)
         # a route still being built (or copied) appears later: only a missing/incomplete one is waited for
         waiting = "RouteError" in server.error and ("not found" in server.error or "incomplete" in server.error)
         if not waiting or time.monotonic() - t0 >= wait_s or rospy.is_shutdown():

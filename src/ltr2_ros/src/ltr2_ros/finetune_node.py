@@ -44,7 +44,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Any
 
-from ltr2_ros.repeat_node import _as_bool  # the nodes' one reading of a boolean parameter
+from ltr2_core.validate import as_bool, param_number  # the nodes' one reading of a parameter
 
 NODE_NAME = "finetune"
 DEVICE_RE = re.compile(r"^(cpu|cuda(:\d+)?)$")
@@ -90,8 +90,9 @@ class FinetuneNodeParams:
         self.device = str(self.device).strip().lower()
         if not DEVICE_RE.match(self.device):
             raise ValueError(f"~device must be cpu, cuda or cuda:N (got {self.device!r})")
-        if self.epochs < 0:
-            raise ValueError(f"~epochs must be >= 0 (0: the config's; got {self.epochs})")
+        self.epochs = int(param_number("~epochs", self.epochs, int, ge=1, off=0, off_means="the config's"))
+        self.force = as_bool(self.force, "~force")
+        self.wait_for_route_s = float(param_number("~wait_for_route_s", self.wait_for_route_s, ge=0.0, le=86400.0))
         self.overrides = flatten_overrides(self.overrides, what="finetune.* keys")
 
     @classmethod
@@ -103,9 +104,9 @@ class FinetuneNodeParams:
 
         return cls(route=str(get("route", "") or ""), run=get("run", "latest"),
                    config=str(get("config", "") or ""), device=str(get("device", "cpu") or "cpu"),
-                   epochs=int(get("epochs", 0) or 0), force=_as_bool(get("force", False)),
+                   epochs=get("epochs", 0) or 0, force=get("force", False),
                    out=str(get("out", "") or ""), overrides=get("overrides", {}),
-                   wait_for_route_s=float(get("wait_for_route_s", 0.0)))
+                   wait_for_route_s=get("wait_for_route_s", 0.0))  # checked by __post_init__
 
     def finetune_overrides(self) -> dict[str, Any]:
         """``~overrides`` with ``~epochs`` (which wins) as ``train.epochs``."""
@@ -258,19 +259,18 @@ class FinetuneNode:
 
     def _config(self) -> Any:
         """The ``finetune:`` config with the overrides; ValueError (one line) when refused."""
-        from pydantic import ValidationError
+        from ltr2_cmr.finetune.config import FinetuneConfig, load_finetune_config
+        from ltr2_core.validate import ConfigError, check_config
 
-        from ltr2_cmr.finetune.config import load_finetune_config
-
+        source = f"config {self.p.config}" if self.p.config else "config config/ltr2.yaml"
         try:
-            return load_finetune_config(self.p.config or None, self.p.finetune_overrides())
-        except KeyError as exc:
-            raise ValueError(f"~overrides: {exc.args[0] if exc.args else exc}") from None
-        except ValidationError as exc:
-            errs = "; ".join(f"{'.'.join(str(x) for x in e['loc'])}: {e['msg']}" for e in exc.errors())
-            raise ValueError(f"finetune config: {errs}") from None
-        except (OSError, ValueError) as exc:
-            raise ValueError(f"config: {exc}") from None
+            return check_config(lambda o: load_finetune_config(self.p.config or None, o),
+                                self.p.finetune_overrides(), model=FinetuneConfig, section="finetune",
+                                source=source, flag="~overrides")
+        except ConfigError as exc:
+            raise ValueError(str(exc)) from None
+        except OSError as exc:
+            raise ValueError(f"~config {self.p.config}: {exc.strerror or exc}") from None
 
     def _wait_for_route(self) -> bool:
         """True when the route is ready (or no wait was asked: the pipeline reports what is missing)."""

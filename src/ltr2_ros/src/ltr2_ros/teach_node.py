@@ -86,6 +86,8 @@ import rospy
 from std_msgs.msg import String
 from std_srvs.srv import Trigger, TriggerResponse
 
+from ltr2_core.validate import as_bool, param_number
+
 NODE_NAME = "ltr2_teach"
 DEFAULT_TOPICS = [
     "/rslidar_points",  # LiDAR (rslidar_sdk)
@@ -102,17 +104,6 @@ LAUNCH_FILE = "launch/teach.launch"
 
 class TeachNodeError(RuntimeError):
     """A failure the node reports in one line (state ``failed``)."""
-
-
-def _as_bool(v: Any) -> bool:
-    if isinstance(v, str):
-        s = v.strip().lower()
-        if s in ("1", "true", "yes", "on"):
-            return True
-        if s in ("0", "false", "no", "off", ""):
-            return False
-        raise ValueError(f"not a boolean: {v!r}")
-    return bool(v)
 
 
 def _topic_list(v: Any) -> list[str]:
@@ -213,12 +204,14 @@ class TeachNodeParams:
             raise ValueError(f"~topics: private names are not supported ({', '.join(private)})")
         if self.compression not in COMPRESSIONS:
             raise ValueError(f"~compression must be one of {', '.join(COMPRESSIONS)} (got {self.compression!r})")
-        if not self.idle_finish_s >= 0.0:
-            raise ValueError(f"~idle_finish_s must be >= 0 (got {self.idle_finish_s})")
-        if self.min_frames < 2:
-            raise ValueError(f"~min_frames must be >= 2 (got {self.min_frames}); the teach needs 2 frames")
-        if self.startup_timeout_s <= 0.0 or self.stop_timeout_s <= 0.0:
-            raise ValueError("~startup_timeout_s and ~stop_timeout_s must be > 0")
+        # finite and in range: NaN passes every "< bound" test, inf waits forever
+        self.idle_finish_s = float(param_number("~idle_finish_s", self.idle_finish_s, ge=0.0, le=86400.0))
+        self.min_frames = int(param_number("~min_frames", self.min_frames, int, ge=2))
+        self.startup_timeout_s = float(param_number("~startup_timeout_s", self.startup_timeout_s, gt=0.0,
+                                                    le=86400.0))
+        self.stop_timeout_s = float(param_number("~stop_timeout_s", self.stop_timeout_s, gt=0.0, le=86400.0))
+        for name in ("rebuild_only", "overwrite", "exit_on_done"):
+            setattr(self, name, as_bool(getattr(self, name), f"~{name}"))
 
     @classmethod
     def from_ros(cls) -> TeachNodeParams:
@@ -232,14 +225,15 @@ class TeachNodeParams:
             selection=str(rospy.get_param("~selection", "") or ""),
             checkpoint=str(rospy.get_param("~checkpoint", "") or ""),
             overrides=flatten_overrides(rospy.get_param("~overrides", {})),
-            idle_finish_s=float(rospy.get_param("~idle_finish_s", d.idle_finish_s)),
-            min_frames=int(rospy.get_param("~min_frames", d.min_frames)),
-            rebuild_only=_as_bool(rospy.get_param("~rebuild_only", d.rebuild_only)),
-            overwrite=_as_bool(rospy.get_param("~overwrite", d.overwrite)),
-            exit_on_done=_as_bool(rospy.get_param("~exit_on_done", d.exit_on_done)),
+            # numbers and booleans are checked (named, finite, in range) by __post_init__
+            idle_finish_s=rospy.get_param("~idle_finish_s", d.idle_finish_s),
+            min_frames=rospy.get_param("~min_frames", d.min_frames),
+            rebuild_only=rospy.get_param("~rebuild_only", d.rebuild_only),
+            overwrite=rospy.get_param("~overwrite", d.overwrite),
+            exit_on_done=rospy.get_param("~exit_on_done", d.exit_on_done),
             compression=str(rospy.get_param("~compression", d.compression)).strip().lower(),
-            startup_timeout_s=float(rospy.get_param("~startup_timeout_s", d.startup_timeout_s)),
-            stop_timeout_s=float(rospy.get_param("~stop_timeout_s", d.stop_timeout_s)),
+            startup_timeout_s=rospy.get_param("~startup_timeout_s", d.startup_timeout_s),
+            stop_timeout_s=rospy.get_param("~stop_timeout_s", d.stop_timeout_s),
         )
 
     def teach_overrides(self) -> dict[str, Any]:
@@ -271,6 +265,56 @@ class TeachNodeParams:
             launch.append("overwrite:=true")
             cli.append("--overwrite")
         return [shlex.join(launch), shlex.join(cli)]
+
+
+def checked_teach_config(params: TeachNodeParams) -> Any:
+    """The teach config of the node's parameters, checked whole before anything is recorded,
+    and the checkpoint of its registration method loaded once to prove it can be. Refusals
+    are one-line ValueErrors naming the parameter (``~overrides``, ``~selection``, ...)."""
+    from ltr2_core.validate import ConfigError, Override, check_config
+    from ltr2_ros.teach import TeachConfig, load_teach_config
+
+    source = f"config {params.config}" if params.config else "config config/ltr2.yaml"
+
+    def load(overrides: dict[str, Any]) -> Any:
+        return load_teach_config(params.config or None, overrides)
+
+    base = list(params.overrides.items())
+    try:
+        check_config(load, base, model=TeachConfig, section="teach", source=source, flag="~overrides")
+        # the dedicated parameters win over ~overrides; each is named in its own refusal
+        for key, name, value in (("odometry.source", "~odometry", params.odometry),
+                                 ("selection", "~selection", params.selection),
+                                 ("checkpoint", "~checkpoint", params.checkpoint)):
+            if value.strip():
+                check_config(load, [*base, Override(key, value.strip(), value.strip())], model=TeachConfig,
+                             section="teach", source=source, flag=name)
+        cfg = load(params.teach_overrides())
+    except ConfigError as exc:
+        raise ValueError(str(exc)) from None
+    except OSError as exc:
+        raise ValueError(f"~config {params.config}: {exc.strerror or exc}") from None
+    _check_teach_checkpoint(cfg, "~checkpoint" if params.checkpoint.strip() else "teach.checkpoint")
+    return cfg
+
+
+def _check_teach_checkpoint(cfg: Any, name: str) -> None:
+    """A learned stage-1 method's checkpoint must load (``ltr2_cmr.cmr.train.check_checkpoint``)."""
+    from ltr2_cmr.registration import LEARNED_METHODS
+
+    if cfg.registration_method not in LEARNED_METHODS:
+        return
+    from ltr2_cmr.cmr.train import TrainError, check_checkpoint
+    from ltr2_cmr.registration.cmr import SHIPPED_CHECKPOINT
+
+    path = Path(cfg.checkpoint) if cfg.checkpoint else SHIPPED_CHECKPOINT.with_name(
+        LEARNED_METHODS[cfg.registration_method])
+    if not path.is_file():
+        raise ValueError(f"{name} {path}: no such file")
+    try:
+        check_checkpoint(path, use_intensity=False if cfg.registration_method == "cmr-no-intensity" else None)
+    except TrainError as exc:
+        raise ValueError(f"{name} {exc}") from None
 
 
 # ---------------------------------------------------------------------------------- recorder
@@ -386,7 +430,7 @@ class TeachNode:
     """Records while the person drives, then builds the route (see the module docstring)."""
 
     def __init__(self, params: TeachNodeParams) -> None:
-        from ltr2_ros.teach import load_teach_config, teach_radar_topic
+        from ltr2_ros.teach import teach_radar_topic
         from ltr2_sim.config import load_sim_config
 
         self.p = params
@@ -405,12 +449,7 @@ class TeachNode:
         self.recorder: BagRecorder | None = None
         self._build_started = False
 
-        try:
-            self.cfg = load_teach_config(params.config or None, params.teach_overrides())
-        except KeyError as exc:
-            raise ValueError(f"teach config: {exc.args[0]}") from None
-        except (ValueError, OSError) as exc:
-            raise ValueError("teach config: " + " ".join(str(exc).split())) from None
+        self.cfg = checked_teach_config(params)
         self._check_selection()
         sensors = load_sim_config()
         self.lidar_topic = self.cfg.lidar_topic or sensors.lidar.topic

@@ -35,7 +35,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 class TrackingConfig(BaseModel):
     """Parameters of the path tracker (``tracking:`` in ``config/ltr2.yaml``)."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     speed_mps: float = Field(1.2, gt=0.0)  #: v_i, the expected speed (paper)
     lookahead_m: float = Field(1.5, gt=0.0)  #: arc length ahead of the projection at speed_mps

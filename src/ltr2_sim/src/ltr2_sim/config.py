@@ -13,13 +13,21 @@ from typing import Any, Literal
 
 import numpy as np
 import yaml
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from ltr2_gtsam.se3 import from_xyz_rpy
 
+#: the shortest and the longest route the simulator drives (``--length``): the scenarios'
+#: paths need 10 m; 100 km is twenty times the large-scale scenario, and a bag of it with the
+#: LiDAR would take over a terabyte
+MIN_ROUTE_LENGTH_M = 10.0
+MAX_ROUTE_LENGTH_M = 100_000.0
+
 
 class _Model(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    """Every simulator setting refuses unknown keys, NaN and infinities."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
 
 class LidarFieldNames(_Model):
@@ -47,26 +55,32 @@ class LidarConfig(_Model):
     name: str
     topic: str = "/rslidar_points"
     frame_id: str = "rslidar"
-    layout: str = "XYZIRT"
+    layout: Literal["XYZIRT", "XYZI"] = "XYZIRT"  #: ltr2_sim.layouts.LIDAR_LAYOUTS
     width_is_rings: bool = True
-    rate_hz: float = 10.0
-    columns: int = 1800
-    min_range_m: float = 0.4
-    max_range_m: float = 150.0
-    range_noise_m: float = 0.02
-    ring_elevations_deg: list[float]
-    intensity_scale: float = 2500.0
-    atmospheric_alpha_per_km: float = 0.03
-    dropout_probability: float = 0.01
-    min_detectable_intensity: float = 0.05
-    smoke_extinction_per_m: float = 0.6
-    smoke_early_return_probability: float = 0.7
-    smoke_return_intensity: float = 4.0
+    rate_hz: float = Field(10.0, gt=0.0)
+    columns: int = Field(1800, ge=1)
+    min_range_m: float = Field(0.4, ge=0.0)
+    max_range_m: float = Field(150.0, gt=0.0)
+    range_noise_m: float = Field(0.02, ge=0.0)  #: 1-sigma range noise (0: exact ranges)
+    ring_elevations_deg: list[float] = Field(min_length=1)
+    intensity_scale: float = Field(2500.0, gt=0.0)
+    atmospheric_alpha_per_km: float = Field(0.03, ge=0.0)
+    dropout_probability: float = Field(0.01, ge=0.0, le=1.0)
+    min_detectable_intensity: float = Field(0.05, ge=0.0)
+    smoke_extinction_per_m: float = Field(0.6, ge=0.0)
+    smoke_early_return_probability: float = Field(0.7, ge=0.0, le=1.0)
+    smoke_return_intensity: float = Field(4.0, ge=0.0)
     # driver adapter (ltr2_cmr.adapters); the simulator does not read these
     field_names: LidarFieldNames = LidarFieldNames()
     timestamp_mode: Literal["absolute", "relative", "auto"] = "absolute"
-    timestamp_scale: float = 1.0
+    timestamp_scale: float = Field(1.0, gt=0.0)
     check_frame_id: bool = True
+
+    @model_validator(mode="after")
+    def _ranges(self) -> LidarConfig:
+        if self.min_range_m >= self.max_range_m:
+            raise ValueError(f"min_range_m ({self.min_range_m:g}) must be below max_range_m ({self.max_range_m:g})")
+        return self
 
 
 class RadarConfig(_Model):
@@ -74,34 +88,47 @@ class RadarConfig(_Model):
     topic: str = "/radar_enhanced_pcl"
     topic_pcl2: str = "/radar_enhanced_pcl2"
     frame_id: str = "oculii"
-    rate_hz: float = 14.0
-    doppler_sign: float = 1.0
-    fov_azimuth_deg: float = 113.0
-    fov_elevation_deg: float = 45.0
-    max_range_m: float = 120.0
-    min_range_m: float = 1.0
-    range_resolution_m: float = 0.86
-    azimuth_resolution_deg: float = 0.5
-    elevation_resolution_deg: float = 1.0
-    ray_azimuth_step_deg: float = 0.6
-    ray_elevation_step_deg: float = 1.2
-    points_budget: int = 320
-    antenna_rolloff_db: float = 10.0
+    rate_hz: float = Field(14.0, gt=0.0)
+    doppler_sign: float = 1.0  #: +1 or -1: the driver's sign of a closing target's Doppler
+    fov_azimuth_deg: float = Field(113.0, gt=0.0, le=360.0)
+    fov_elevation_deg: float = Field(45.0, gt=0.0, le=180.0)
+    max_range_m: float = Field(120.0, gt=0.0)
+    min_range_m: float = Field(1.0, ge=0.0)
+    range_resolution_m: float = Field(0.86, gt=0.0)
+    azimuth_resolution_deg: float = Field(0.5, gt=0.0)
+    elevation_resolution_deg: float = Field(1.0, gt=0.0)
+    ray_azimuth_step_deg: float = Field(0.6, gt=0.0)
+    ray_elevation_step_deg: float = Field(1.2, gt=0.0)
+    points_budget: int = Field(320, ge=1)
+    antenna_rolloff_db: float = Field(10.0, ge=0.0)  #: power lost at the field of view's edge
     power_constant_db: float = 95.0
     detection_threshold_db: float = 8.0
-    fading_sigma_db: float = 4.0
-    doppler_noise_mps: float = 0.03
-    position_noise_fraction: float = 0.3
-    ground_ghost_probability: float = 0.12
-    ground_ghost_loss_db: float = 6.0
-    wall_ghost_probability: float = 0.25
-    wall_ghost_loss_db: float = 8.0
-    clutter_points_mean: float = 12.0
-    pedestrian_transmission: float = 0.5
+    fading_sigma_db: float = Field(4.0, ge=0.0)  #: 1-sigma log-normal fading (0: none)
+    doppler_noise_mps: float = Field(0.03, ge=0.0)
+    position_noise_fraction: float = Field(0.3, ge=0.0)  #: 1-sigma position noise per resolution cell
+    ground_ghost_probability: float = Field(0.12, ge=0.0, le=1.0)
+    ground_ghost_loss_db: float = Field(6.0, ge=0.0)
+    wall_ghost_probability: float = Field(0.25, ge=0.0, le=1.0)
+    wall_ghost_loss_db: float = Field(8.0, ge=0.0)
+    clutter_points_mean: float = Field(12.0, ge=0.0)
+    pedestrian_transmission: float = Field(0.5, ge=0.0, le=1.0)
     # driver adapter (ltr2_cmr.adapters); the simulator does not read these
     field_names: RadarFieldNames = RadarFieldNames()
     power_kind: Literal["snr_db", "rcs_dbsm"] = "snr_db"
     check_frame_id: bool = True
+
+    @field_validator("doppler_sign")
+    @classmethod
+    def _sign(cls, v: float) -> float:
+        if v not in (-1.0, 1.0):
+            raise ValueError(f"doppler_sign must be 1 or -1, got {v:g}")
+        return v
+
+    @model_validator(mode="after")
+    def _ranges(self) -> RadarConfig:
+        if self.min_range_m >= self.max_range_m:
+            raise ValueError(f"min_range_m ({self.min_range_m:g}) must be below max_range_m ({self.max_range_m:g})")
+        return self
 
 
 class MountConfig(_Model):
@@ -121,44 +148,52 @@ class BaseConfig(_Model):
     name: str
     cmd_vel_topic: str = "/cmd_vel"
     odom_topic: str = "/odom"
-    odom_rate_hz: float = 50.0
+    odom_rate_hz: float = Field(50.0, gt=0.0)
     base_frame: str = "base_link"
     odom_frame: str = "odom"
-    max_linear_mps: float = 1.5
-    max_angular_radps: float = 0.5235
-    max_linear_accel_mps2: float = 1.0
-    max_angular_accel_radps2: float = 1.5
-    wheel_base_m: float = 0.498
-    body_height_m: float = 0.35
-    yaw_slip_fraction: float = 0.04
-    yaw_slip_noise: float = 0.02
-    linear_slip_fraction: float = 0.01
-    linear_noise_mps: float = 0.01
-    cmd_timeout_s: float = 0.5
+    max_linear_mps: float = Field(1.5, gt=0.0)
+    max_angular_radps: float = Field(0.5235, gt=0.0)
+    max_linear_accel_mps2: float = Field(1.0, gt=0.0)
+    max_angular_accel_radps2: float = Field(1.5, gt=0.0)
+    wheel_base_m: float = Field(0.498, gt=0.0)
+    body_height_m: float = Field(0.35, ge=0.0)
+    #: the base turns (drives) this fraction less than its wheels say; negative: more
+    yaw_slip_fraction: float = Field(0.04, gt=-1.0, lt=1.0)
+    yaw_slip_noise: float = Field(0.02, ge=0.0)
+    linear_slip_fraction: float = Field(0.01, gt=-1.0, lt=1.0)
+    linear_noise_mps: float = Field(0.01, ge=0.0)
+    cmd_timeout_s: float = Field(0.5, gt=0.0)
     extrinsics: ExtrinsicsConfig
 
 
 class PilotConfig(_Model):
-    cruise_speed_mps: float = 1.2
-    speed_variation_mps: float = 0.15
-    lateral_wobble_m: float = 0.12
-    wobble_wavelength_m: float = 14.0
-    lookahead_m: float = 1.6
-    max_lateral_accel_mps2: float = 0.6
-    stops_per_100m: float = 0.6
-    stop_duration_s: tuple[float, float] = (1.5, 4.0)
-    end_tolerance_m: float = 0.5
+    cruise_speed_mps: float = Field(1.2, gt=0.0)
+    speed_variation_mps: float = Field(0.15, ge=0.0)
+    lateral_wobble_m: float = Field(0.12, ge=0.0)
+    wobble_wavelength_m: float = Field(14.0, gt=0.0)
+    lookahead_m: float = Field(1.6, gt=0.0)
+    max_lateral_accel_mps2: float = Field(0.6, gt=0.0)
+    stops_per_100m: float = Field(0.6, ge=0.0)
+    stop_duration_s: tuple[float, float] = (1.5, 4.0)  #: (shortest, longest) stop, drawn uniformly
+    end_tolerance_m: float = Field(0.5, gt=0.0)
+
+    @field_validator("stop_duration_s")
+    @classmethod
+    def _durations(cls, v: tuple[float, float]) -> tuple[float, float]:
+        if not 0.0 <= v[0] <= v[1]:
+            raise ValueError(f"stop_duration_s must be (shortest, longest) with 0 <= shortest <= longest, got {v}")
+        return v
 
 
 class WorldConfig(_Model):
-    terrain_cell_m: float = 2.0
-    terrain_margin_m: float = 60.0
-    path_clearance_m: float = 1.4
+    terrain_cell_m: float = Field(2.0, gt=0.0)
+    terrain_margin_m: float = Field(60.0, ge=0.0)
+    path_clearance_m: float = Field(1.4, ge=0.0)
 
 
 class SimConfig(_Model):
-    physics_dt_s: float = 0.01
-    ground_truth_rate_hz: float = 50.0
+    physics_dt_s: float = Field(0.01, gt=0.0)  #: the base's integration step
+    ground_truth_rate_hz: float = Field(50.0, gt=0.0)
     lidar: LidarConfig
     radar: RadarConfig
     base: BaseConfig

@@ -85,6 +85,8 @@ from sensor_msgs.msg import PointCloud, PointCloud2
 from std_msgs.msg import Header, String
 from tf2_msgs.msg import TFMessage
 
+from ltr2_core.validate import as_bool, param_number
+
 from . import ros_messages as rm
 from .types import SIM_EPOCH, RadarScan
 
@@ -119,16 +121,17 @@ class SimNodeParams:
     wall_stamps: bool | None = None
 
     def __post_init__(self) -> None:
+        """Every parameter checked (type, finite, range); a ValueError of one line names it."""
         if self.driver not in DRIVERS:
             raise ValueError(f"~driver must be one of pilot, cmd_vel (got {self.driver!r})")
-        if not self.rate >= 0.0:
-            raise ValueError(f"~rate must be >= 0 (got {self.rate})")
-        if not self.clock_hz > 0.0:
-            raise ValueError(f"~clock_hz must be > 0 (got {self.clock_hz})")
-        if self.lockstep_timeout_s <= 0.0:
-            raise ValueError(f"~lockstep_timeout_s must be > 0 (got {self.lockstep_timeout_s})")
-        if self.length_m is not None and self.length_m <= 0.0:
-            self.length_m = None
+        self.seed = param_number("~seed", self.seed, int, ge=0)
+        self.rate = param_number("~rate", self.rate, ge=0.0, le=1000.0)  # 0: as fast as possible
+        self.clock_hz = param_number("~clock_hz", self.clock_hz, gt=0.0, le=10000.0)
+        self.lockstep_timeout_s = param_number("~lockstep_timeout_s", self.lockstep_timeout_s, gt=0.0, le=3600.0)
+        self.lockstep_startup_s = param_number("~lockstep_startup_s", self.lockstep_startup_s, ge=0.0, le=3600.0)
+        self.lockstep_settle_s = param_number("~lockstep_settle_s", self.lockstep_settle_s, ge=0.0, le=10.0)
+        if self.length_m is not None:  # 0 or absent: the scenario's own length
+            self.length_m = param_number("~length", self.length_m, ge=0.0, le=100_000.0) or None
 
     @classmethod
     def from_ros(cls) -> SimNodeParams:
@@ -137,36 +140,25 @@ class SimNodeParams:
         wall = rospy.get_param("~wall_stamps", None)
         return cls(
             scenario=str(rospy.get_param("~scenario", d.scenario)),
-            seed=int(rospy.get_param("~seed", d.seed)),
-            length_m=float(rospy.get_param("~length", 0.0)),
+            seed=rospy.get_param("~seed", d.seed),
+            length_m=rospy.get_param("~length", 0.0),
             phase=str(rospy.get_param("~phase", d.phase)),
             driver=str(rospy.get_param("~driver", d.driver)),
-            rate=float(rospy.get_param("~rate", d.rate)),
-            lockstep=_as_bool(rospy.get_param("~lockstep", d.lockstep)),
-            lockstep_timeout_s=float(rospy.get_param("~lockstep_timeout_s", d.lockstep_timeout_s)),
-            lockstep_startup_s=float(rospy.get_param("~lockstep_startup_s", d.lockstep_startup_s)),
-            lockstep_settle_s=float(rospy.get_param("~lockstep_settle_s", d.lockstep_settle_s)),
-            exit_on_finish=_as_bool(rospy.get_param("~exit_on_finish", d.exit_on_finish)),
-            stream_after_finish=_as_bool(
-                rospy.get_param("~stream_after_finish", d.stream_after_finish)
-            ),
-            hold_on_finish=_as_bool(rospy.get_param("~hold_on_finish", d.hold_on_finish)),
-            clock_hz=float(rospy.get_param("~clock_hz", d.clock_hz)),
+            rate=rospy.get_param("~rate", d.rate),
+            lockstep=as_bool(rospy.get_param("~lockstep", d.lockstep), "~lockstep"),
+            lockstep_timeout_s=rospy.get_param("~lockstep_timeout_s", d.lockstep_timeout_s),
+            lockstep_startup_s=rospy.get_param("~lockstep_startup_s", d.lockstep_startup_s),
+            lockstep_settle_s=rospy.get_param("~lockstep_settle_s", d.lockstep_settle_s),
+            exit_on_finish=as_bool(rospy.get_param("~exit_on_finish", d.exit_on_finish), "~exit_on_finish"),
+            stream_after_finish=as_bool(rospy.get_param("~stream_after_finish", d.stream_after_finish),
+                                        "~stream_after_finish"),
+            hold_on_finish=as_bool(rospy.get_param("~hold_on_finish", d.hold_on_finish), "~hold_on_finish"),
+            clock_hz=rospy.get_param("~clock_hz", d.clock_hz),
             lidar_layout=str(rospy.get_param("~lidar_layout", d.lidar_layout)),
-            lidar_width_is_rings=None if width in (None, "") else _as_bool(width),
-            use_sim_time=_as_bool(rospy.get_param("/use_sim_time", False)),
-            wall_stamps=None if wall in (None, "") else _as_bool(wall),
+            lidar_width_is_rings=None if width in (None, "") else as_bool(width, "~lidar_width_is_rings"),
+            use_sim_time=as_bool(rospy.get_param("/use_sim_time", False), "/use_sim_time"),
+            wall_stamps=None if wall in (None, "") else as_bool(wall, "~wall_stamps"),
         )
-
-
-def _as_bool(v: Any) -> bool:
-    if isinstance(v, str):
-        if v.strip().lower() in ("1", "true", "yes", "on"):
-            return True
-        if v.strip().lower() in ("0", "false", "no", "off", ""):
-            return False
-        raise ValueError(f"not a boolean: {v!r}")
-    return bool(v)
 
 
 def _default_simulator_factory(**kwargs: Any) -> Any:

@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, PositiveInt, model_validator
 
 __all__ = ["CMRModelConfig", "load_cmr_config", "default_cmr_config_path"]
 
@@ -25,13 +25,14 @@ class CMRModelConfig(BaseModel):
     the finer ones.
     """
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
-    image_size: tuple[int, int] = (32, 675)  #: (H, W) of the cylindrical images; checked on input
-    patch_size: tuple[int, int] = (2, 4)  #: initial patch embedding (rows, cols) downsampling
-    channels: list[int] = Field(default_factory=lambda: [16, 32, 48, 64])  #: per Swin stage
-    depths: list[int] = Field(default_factory=lambda: [2, 2, 2, 2])  #: blocks per stage (W-MSA, SW-MSA, ...)
-    heads: list[int] = Field(default_factory=lambda: [1, 2, 2, 4])  #: attention heads per stage
+    image_size: tuple[PositiveInt, PositiveInt] = (32, 675)  #: (H, W) of the cylindrical images; checked on input
+    patch_size: tuple[PositiveInt, PositiveInt] = (2, 4)  #: initial patch embedding (rows, cols) downsampling
+    channels: list[PositiveInt] = Field(default_factory=lambda: [16, 32, 48, 64])  #: per Swin stage
+    #: blocks per stage (W-MSA, SW-MSA, ...)
+    depths: list[PositiveInt] = Field(default_factory=lambda: [2, 2, 2, 2])
+    heads: list[PositiveInt] = Field(default_factory=lambda: [1, 2, 2, 4])  #: attention heads per stage
     window: int = Field(4, ge=1)  #: Swin window (paper: 4); clipped to a stage's height when taller
     shift: int = Field(2, ge=0)  #: SW-MSA shift (paper: 2)
     mlp_ratio: float = Field(2.0, gt=0.0)
@@ -42,12 +43,13 @@ class CMRModelConfig(BaseModel):
 
     n_scales: int = Field(4, ge=1)  #: pose levels (association + refinements), <= len(channels)
     pose_head: Literal["regress", "procrustes"] = "regress"
-    assoc_dim: list[int] | None = None  #: attention width per level (coarse->fine); None: stage channels
+    assoc_dim: list[PositiveInt] | None = None  #: attention width per level (coarse->fine); None: stage channels
     assoc_heads: int = Field(2, ge=1)
     k_neighbours: int = Field(8, ge=1)  #: LiDAR pixels each radar point attends to (3-D nearest in the window)
-    search_window: tuple[int, int] = (3, 7)  #: (rows, cols) of the image search window around a radar pixel
+    #: (rows, cols) of the image search window around a radar pixel
+    search_window: tuple[PositiveInt, PositiveInt] = (3, 7)
     radar_neighbours: int = Field(8, ge=1)  #: radar points each gathered LiDAR pixel attends to
-    patch_grid: tuple[int, int] = (2, 4)  #: (rows, cols) pixels of a refinement patch at its stage
+    patch_grid: tuple[PositiveInt, PositiveInt] = (2, 4)  #: (rows, cols) pixels of a refinement patch at its stage
     cross_patch_heads: int = Field(2, ge=1)
     detach_between_levels: bool = False  #: stop gradients through the pose used to warp the next level
     #: beyond the paper: these refinement levels (1 .. n_scales - 1) register to the full-
@@ -57,7 +59,7 @@ class CMRModelConfig(BaseModel):
     #: ranges averaged into one point; from an exact prior those levels moved the small
     #: network's estimate 0.12 -> 0.18 m off (benchmarks/cmr_levels.py).
     full_resolution_levels: list[int] = Field(default_factory=list)
-    full_resolution_search_window: tuple[int, int] = (5, 15)  #: (rows, cols) full-resolution pixels
+    full_resolution_search_window: tuple[PositiveInt, PositiveInt] = (5, 15)  #: (rows, cols) full-resolution pixels
     #: beyond the paper: refinement levels after the finest one, each on the finest stage (and
     #: at full resolution when the finest level is) with the finest level's width and its own
     #: weights. One level removes only part of a large prior's error (from the 0.25 m / 5 deg

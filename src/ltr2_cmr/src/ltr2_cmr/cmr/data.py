@@ -84,7 +84,7 @@ class DataError(RuntimeError):
 
 
 class _Model(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
 
 class AugmentConfig(_Model):
@@ -113,15 +113,15 @@ class LidarOdometrySettings(_Model):
     where a scale error of a few per cent is under a centimetre. The LiDAR attitude: it gives a
     planar (wheel) odometry its roll and pitch, which kiss-icp estimates itself."""
 
-    max_range_m: float = 80.0
-    min_range_m: float = 1.0
-    voxel_size_m: float = 0.5
+    max_range_m: float = Field(80.0, gt=0.0)
+    min_range_m: float = Field(1.0, ge=0.0)
+    voxel_size_m: float = Field(0.5, gt=0.0)
     deskew: bool = True
-    max_points_per_voxel: int = 20
-    max_threads: int = 1
+    max_points_per_voxel: int = Field(20, ge=1)
+    max_threads: int = Field(1, ge=0)  #: 0: all cores
     min_height_m: float | None = None
-    max_frame_translation_m: float = 1.0
-    max_gap_s: float = 0.5
+    max_frame_translation_m: float = Field(1.0, gt=0.0)
+    max_gap_s: float = Field(0.5, gt=0.0)
 
 
 class DataConfig(_Model):

@@ -16,7 +16,7 @@ from ltr2_sim.config import apply_overrides, read_section  # shared config I/O
 
 
 class _Model(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
 
 class SsimConfig(_Model):

@@ -51,7 +51,7 @@ from ltr2_sim.config import apply_overrides, default_config_dir, read_section  #
 
 
 class _Model(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
 
 class IcpConfig(_Model):
@@ -128,7 +128,7 @@ class RegistrationConfig(_Model):
     min_target_points: int = Field(20, ge=3)
     #: CMR: LiDAR pixels of a target inside the radar's widened field of view. A route node's
     #: scan has 3400-6000 there (seven routes, measured); on a ramp's crest or beside parked
-    #: cars a sweep can leave that sector empty but for a few dozen (README, Teach)
+    #: cars a sweep can leave that sector empty but for a few dozen (docs/teach.md)
     min_target_pixels_in_view: int = Field(500, ge=1)
     min_fitness: float = Field(0.3, ge=0.0, le=1.0)
     max_correction_m: float = Field(2.0, gt=0.0)

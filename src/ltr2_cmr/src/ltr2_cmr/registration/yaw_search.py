@@ -47,7 +47,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 class YawSearchConfig(BaseModel):
     """``registration.yaw_search``: the correlative search in front of every method."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     enabled: bool = False
     range_deg: float = Field(45.0, gt=0.0, le=180.0)  #: headings searched on each side of the prior
