@@ -16,6 +16,7 @@ Pure Python: no ROS, no numpy.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 from collections.abc import Callable, Iterator
@@ -113,8 +114,6 @@ def write_json(path: str | os.PathLike[str], obj: Any, *, overwrite: bool = True
 
 def file_digest(path: str | os.PathLike[str], *, chunk: int = 1 << 20) -> str:
     """SHA-256 of a file's bytes (hex); what derived caches record to know they are stale."""
-    import hashlib
-
     h = hashlib.sha256()
     with open(path, "rb") as f:
         while block := f.read(chunk):

@@ -10,7 +10,6 @@ equal total weight so a long unchanged route does not drown a short change): the
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any
 
@@ -19,6 +18,7 @@ from scipy.optimize import minimize
 
 from ltr2_cmr.finetune import FinetuneError
 from ltr2_cmr.finetune.config import FinetuneConfig
+from ltr2_core.atomic import write_json
 
 LABELS = ("none", "pedestrians", "parked-cars", "static-change")
 
@@ -70,7 +70,7 @@ def fit_boundary_from_runs(runs: list[tuple[Path, int, str]], cfg: FinetuneConfi
                        for k, v in arrays.items()},
            "runs": [[str(r), i, lab] for r, i, lab in runs], "config": cfg.model_dump(mode="json"),
            "paper_defaults": {"a": 0.3, "b": 0.245}}
-    (out / "boundary.json").write_text(json.dumps(res, indent=2))
+    write_json(out / "boundary.json", res)
     plot_classes(out / "boundary.png", arrays, a, b, f"window drift classes; fitted mu = {a:.3f} sigma + {b:.3f} "
                                                   f"(accuracy {acc:.2f})")
     return res

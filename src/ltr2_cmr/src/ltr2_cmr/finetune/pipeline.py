@@ -31,6 +31,7 @@ from ltr2_cmr.finetune.checkpoints import (
 from ltr2_cmr.finetune.config import FinetuneConfig
 from ltr2_cmr.finetune.drift import evaluate_frames, window_stats
 from ltr2_cmr.finetune.library import library_counts, library_keys, load_library
+from ltr2_core.atomic import write_json
 
 
 def _git_revision() -> str:
@@ -177,7 +178,7 @@ class FinetunePipeline:
             }
         self.out.mkdir(parents=True, exist_ok=True)
         stem = f"evaluation_run{run['id']}"
-        (self.out / f"{stem}.json").write_text(json.dumps(result, indent=2))
+        write_json(self.out / f"{stem}.json", result)
         np.savez_compressed(self.out / f"{stem}.npz", s=ev.s, drift=ev.drift, frame=frames.idx[ev.rows],
                             true_error=ev.true_error if ev.true_error is not None else np.zeros(0))
         from ltr2_cmr.finetune.plots import plot_drift
@@ -254,7 +255,7 @@ class FinetunePipeline:
                   "gate": verdict, "promoted": verdict["passed"], "checkpoint": entry,
                   "seconds": round(time.perf_counter() - t_start, 1), "device": self.device,
                   "date_utc": datetime.now(UTC).isoformat(timespec="seconds")}
-        (self.out / f"finetune_{k}.json").write_text(json.dumps(result, indent=2))
+        write_json(self.out / f"finetune_{k}.json", result)
         from ltr2_cmr.finetune.plots import plot_curves
 
         plot_curves(self.out / f"curves_{k}.png", result["history"], f"{self.route_path.name}: fine-tune {k}")

@@ -8,6 +8,8 @@ from typing import Any
 
 import numpy as np
 
+from ltr2_core.atomic import atomic_path
+
 
 def _plt() -> Any:
     import matplotlib
@@ -40,7 +42,7 @@ def plot_drift(path: Path, ev: Any, title: str) -> None:
     ax.set_title(title[:140], fontsize=9)
     ax.legend(loc="upper left", fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    _save(fig, path)
     plt.close(fig)
 
 
@@ -55,7 +57,7 @@ def plot_curves(path: Path, history: list[dict[str, Any]], title: str) -> None:
     ax.set_title(title, fontsize=9)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    _save(fig, path)
     plt.close(fig)
 
 
@@ -86,5 +88,11 @@ def plot_classes(path: Path, classes: dict[str, np.ndarray], a: float, b: float,
     ax.set_title(title, fontsize=9)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    _save(fig, path)
     plt.close(fig)
+
+
+def _save(fig: Any, path: Path) -> None:
+    """Write the figure through a temporary file renamed into place (a reader never sees half a PNG)."""
+    with atomic_path(path, overwrite=True) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
