@@ -11,7 +11,7 @@ help:
 	@echo "make test          setup, then ruff, launch-file check, pytest, rostest"
 	@echo "make demo          setup, then ltr2 demo --out runs/demo"
 	@echo "make fuzz          setup, then 60 s of corrupted bags and routes fed to their readers (runs/fuzz/)"
-	@echo "make lint          ruff check ."
+	@echo "make lint          ruff check . and the import contract (.importlinter)"
 	@echo "make check-launch  static check of launch/*.launch and tests/rostest/*.test"
 	@echo "make clean         remove build/, devel/, caches and stamps (keeps .venv)"
 	@echo "make distclean     clean, and remove .venv too"
@@ -25,6 +25,7 @@ test: setup
 
 lint: setup
 	@$(ENV) ruff check .
+	@$(ENV) scripts/lint_imports.sh
 
 check-launch: setup
 	@$(ENV) python3 scripts/check_launch.py

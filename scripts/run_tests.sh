@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # The whole LTR2 test suite, fail-fast, in the workspace environment (scripts/env.sh):
-#   1. ruff check .
+#   1. ruff check ., then the import contract (scripts/lint_imports.sh, .importlinter)
 #   2. scripts/check_launch.py   (every launch/*.launch, src/*/launch/*.launch, tests/rostest/*.test)
-#   3. pytest -q tests/          (exit 5, "no tests collected", is a failure)
+#   3. pytest -q --durations=15 tests/   (the 15 slowest printed; exit 5, "no tests collected", is a failure)
 #   4. rostest, one tests/rostest/*.test after another (each starts its own master), then the
 #      variants in ROSTEST_VARIANTS (a .test with roslaunch arguments)
 # Called by `make test` after `make setup`. Extra arguments go to pytest.
@@ -40,6 +40,15 @@ else
     finish 1
 fi
 
+# 1b. import contract -----------------------------------------------------------------------
+step "lint-imports (.importlinter: package floors, no circles, who imports the simulator)"
+if "$ENV" scripts/lint_imports.sh 2>&1 | tee "$LOGS/lint_imports.log"; then
+    summary+=("imports:      $(grep -E '^Contracts: ' "$LOGS/lint_imports.log" | tail -n1)")
+else
+    summary+=("imports:      FAILED (an upward arrow or a circle: see build/test_logs/lint_imports.log)")
+    finish 1
+fi
+
 # 2. launch files ---------------------------------------------------------------------------
 step "check_launch (launch/, src/*/launch/, tests/rostest/)"
 if "$ENV" python3 scripts/check_launch.py 2>&1 | tee "$LOGS/check_launch.log"; then
@@ -50,9 +59,9 @@ else
 fi
 
 # 3. pytest ---------------------------------------------------------------------------------
-step "pytest -q tests/ $*"
+step "pytest -q --durations=15 tests/ $*"
 set +e
-"$ENV" python3 -m pytest -q tests/ "$@" 2>&1 | tee "$LOGS/pytest.log"
+"$ENV" python3 -m pytest -q --durations=15 tests/ "$@" 2>&1 | tee "$LOGS/pytest.log"
 rc=${PIPESTATUS[0]}
 set -e
 # pytest's closing line, e.g. "123 passed, 2 skipped in 45.67s"
