@@ -23,9 +23,10 @@ import sys
 import time
 from pathlib import Path
 
+from ltr2_core.provenance import git_revision
 from ltr2_ros.closed_loop import RADAR_TEACH_METHODS, ClosedLoopConfig, run_closed_loop, teach_ground_truth
 from ltr2_ros.teach import build_route, load_teach_config
-from ltr2_sim.record import git_revision, record
+from ltr2_sim.record import record
 from ltr2_sim.scenarios import validate
 
 FIELDS = ("success", "route_length_m", "max_run_distance_m", "ate_m", "ate_std_m", "yae_deg", "yae_std_deg",

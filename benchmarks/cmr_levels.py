@@ -21,7 +21,7 @@ checkpoint's data at offsets drawn from LO..HI m ahead (negative: the LiDAR fram
 instead of its own ``train.data.pair_ahead_m``, binned per metre: how the bias depends on an
 offset the network was or was not trained on.
 
-  scripts/env.sh python3 benchmarks/cmr_levels.py --checkpoint models/cmr_small.pt [--checkpoint B.pt ...] \\
+  scripts/env.sh python3 benchmarks/cmr_levels.py --checkpoint A.pt [--checkpoint B.pt ...] \\
       --data runs/val_bags --cache runs/train/cache [--pairs 120] [--extra-refinements N] \\
       [--pair-offsets -3 5] --out runs/bench/cmr_levels.json
 
@@ -47,9 +47,9 @@ REGIMES = {  # name: (sigma_t_m per horizontal axis, sigma_yaw_deg, sigma_z_m, s
 def load_network(checkpoint: str, extra_refinements: int | None = None):
     """The checkpoint's network; with ``extra_refinements``, built with that many extra levels,
     those it lacks filled with copies of its finest level (``extra_level_init``), untrained."""
+    from ltr2_cmr.cmr.checkpoint import load_checkpoint, load_model
     from ltr2_cmr.cmr.export import extended_network
     from ltr2_cmr.cmr.model import build_model
-    from ltr2_cmr.cmr.train import load_checkpoint, load_model
 
     if extra_refinements is None:
         return load_model(checkpoint)
@@ -100,7 +100,7 @@ def level_errors(checkpoint: str, data: list[str], cache: str, pairs: int, seed:
     from ltr2_cmr.cmr.data import AugmentConfig, CMRDataset, DataConfig, build_cache, collate, discover_sources
     from ltr2_cmr.cmr.geometry import pose_to_matrix
     from ltr2_cmr.cmr.loss import CMRLoss
-    from ltr2_gtsam.metrics import relative_pose_error, signed_translation_error
+    from ltr2_core.metrics import relative_pose_error, signed_translation_error
 
     model, ck = load_network(checkpoint, extra_refinements)
     data_cfg = dict(ck["config"]["train"]["data"])

@@ -201,7 +201,7 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("give at least one --case or --control")
     ns.out.mkdir(parents=True, exist_ok=True)
     results = [run_case(c, ns.out, False, ns) for c in ns.case] + [run_case(c, ns.out, True, ns) for c in ns.control]
-    from ltr2_sim.record import git_revision
+    from ltr2_core.provenance import git_revision
 
     doc = {"benchmark": "finetune_experiment", "args": {k: str(v) for k, v in vars(ns).items()},
            "git_revision": git_revision(), "results": results}

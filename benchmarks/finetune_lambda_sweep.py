@@ -39,7 +39,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from ltr2_cmr.finetune.config import load_finetune_config
     from ltr2_cmr.finetune.pipeline import FinetunePipeline
-    from ltr2_sim.record import git_revision
+    from ltr2_core.provenance import git_revision
 
     settings = [(lam, ns.anchors[0]) for lam in ns.lambdas] + [(ns.lambdas[0], b) for b in ns.anchors[1:]]
     rows: list[dict[str, Any]] = []

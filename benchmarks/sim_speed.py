@@ -24,8 +24,9 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
+from ltr2_core.provenance import git_revision  # noqa: E402
 from ltr2_sim.config import load_sim_config  # noqa: E402
-from ltr2_sim.record import git_revision, record  # noqa: E402
+from ltr2_sim.record import record  # noqa: E402
 from ltr2_sim.scenarios import PHASES, SCENARIOS  # noqa: E402
 from ltr2_sim.simulator import Simulator  # noqa: E402
 

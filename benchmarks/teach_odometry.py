@@ -22,10 +22,10 @@ from pathlib import Path
 import numpy as np
 
 from ltr2_cmr import bagio
-from ltr2_gtsam.se3 import invert
+from ltr2_core.provenance import git_revision
+from ltr2_core.se3 import invert
 from ltr2_ros.teach import load_teach_config, teach_odometry
 from ltr2_sim.config import load_sim_config
-from ltr2_sim.record import git_revision
 
 #: the benchmark measures every source's drift, a stalled one too: its plausibility check warns
 #: (and the report says so) instead of refusing the teach

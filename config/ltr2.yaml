@@ -172,7 +172,7 @@ teach:                 # Sec. III-C, Alg. 1; read by ltr2_ros.teach.TeachConfig
       planar_sigma_z_m: 0.5
   selection: adaptive           # adaptive (two-stage, Alg. 1) | fixed:DIST_M,YAW_DEG (e.g. fixed:1.0,10)
   registration_method: cmr      # what stage 1 registers with
-  checkpoint: null              # null: models/cmr_small_v4.pt
+  checkpoint: null              # null: the method's shipped one (ltr2_cmr.registration.LEARNED_METHODS)
   node_selection:               # ltr2_gtsam.node_selection.NodeSelectionConfig
     hermite_speed_mps: 1.2      # v_i
     w_pos: 1.0                  # w_pos
@@ -202,7 +202,7 @@ teach:                 # Sec. III-C, Alg. 1; read by ltr2_ros.teach.TeachConfig
 
 repeat:                # Sec. III-D; read by ltr2_ros.repeat.RepeatConfig
   method: cmr                   # cmr | cmr-gicp | cmr-no-intensity | icp | gicp | ndt | gicp_sg | vgicp | adpgicp
-  checkpoint: null              # null: models/cmr_small_v4.pt
+  checkpoint: null              # null: the method's shipped one (ltr2_cmr.registration.LEARNED_METHODS)
   switch_delta_m: 0.12          # delta: keep the target node while the base offset >= delta
   switch_when_behind: true      # beyond the paper: switch once the node is behind the robot
   max_switch_per_frame: 2       # a heading error must not make the target skip down the route

@@ -21,7 +21,7 @@
   <arg name="config" default="$(dirname)/../config/ltr2.yaml" doc="ltr2.yaml with the teach section"/>
   <arg name="odometry" default="" doc="kiss-icp or topic:/odom; empty: the config's teach.odometry.source"/>
   <arg name="selection" default="" doc="adaptive or fixed:DIST_M,YAW_DEG; empty: the config's teach.selection"/>
-  <arg name="checkpoint" default="" doc="CMR checkpoint of stage 1; empty: the config's (models/cmr_small_v4.pt)"/>
+  <arg name="checkpoint" default="" doc="CMR checkpoint of stage 1; empty: the config's teach.checkpoint, else the shipped one"/>
   <arg name="overrides" default="{}" doc="teach settings as YAML, e.g. {node_selection: {stage1_stride: 4}}"/>
   <arg name="idle_finish_s" default="0" doc="finish when the LiDAR is silent this long (wall s); 0: off"/>
   <arg name="min_frames" default="10" doc="refuse to build from fewer LiDAR frames"/>

@@ -3,9 +3,9 @@
 # test worlds of the closed-loop and fine-tuning experiments (slopes = G, change-1, change-2 =
 # Finetune1/2, smoke) are never trained on. Training bags: seed 1, 80 m of each of A-F (teach +
 # repeat); validation: seed 2 of campus-long and smoke; the benchmarks use seeds >= 100.
-# Output: models/cmr_small_v4_af.pt (docs/finetune.md, "Pre-training without the test worlds").
+# Output: $OUT/cmr_small_v4_af.pt (docs/finetune.md, "Pre-training without the test worlds").
 #
-# The default models/cmr_small_v4.pt is the earlier chain (scripts/train_shipped.sh), trained on campus-long,
+# The default network (v4) is the earlier chain (scripts/train_shipped.sh), trained on campus-long,
 # pedestrians, parked-cars, corridor, slopes and change-1 (seed 1; docs/measured.md and
 # docs/cmr.md tell its steps); it stays the default because the A-F network is
 # measurably worse open loop (docs/finetune.md).
@@ -14,7 +14,7 @@
 #   small          16 epochs of a 30-epoch schedule               (~40 min)
 #   small_fullres   6 epochs, refinements on full-res pixels      (~25 min)
 #   small_v4        3 epochs, a fifth of the priors tracking-sized (~12 min)
-# and the last epoch of small_v4 is exported (slim) to models/cmr_small_v4_af.pt.
+# and the last epoch of small_v4 is exported (slim) to $OUT/cmr_small_v4_af.pt.
 #
 #   scripts/train_af.sh [EPOCHS [STOP_AFTER]]        (default 30 16)
 #   LTR2_TRAIN_OUT=runs/train_af   where the runs go (default)
@@ -59,4 +59,4 @@ slim "$OUT/small/best.pt" "$OUT/small.pt"
 step small_fullres "$OUT/small.pt"
 slim "$OUT/small_fullres/last.pt" "$OUT/small_fullres.pt"
 step small_v4 "$OUT/small_fullres.pt"
-slim "$OUT/small_v4/last.pt" models/cmr_small_v4_af.pt
+slim "$OUT/small_v4/last.pt" "$OUT/cmr_small_v4_af.pt"

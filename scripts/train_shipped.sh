@@ -1,15 +1,13 @@
 #!/usr/bin/env bash
 # Reproduce the shipped CMR checkpoints: record the training and validation bags from the
-# simulator (seeds 1 and 2; the benchmarks use seed 100), train v2 (models/cmr_small.pt) and
-# its no-intensity ablation (models/cmr_small_no_intensity.pt) side by side (one core each on
+# simulator (seeds 1 and 2; the benchmarks use seed 100), train v2 (runs/train/cmr_small.pt) and
+# its no-intensity ablation (runs/train/cmr_small_no_intensity.pt) side by side (one core each on
 # a 2-core machine, ~35 min) and export the best epoch of each as a slim checkpoint; both ran
 # the first 16 epochs of a 30-epoch schedule (validation RTE flat from epoch 11 on). Then the
 # two fine-tunes that lead to the default, each from the one before (train.init_from):
-# models/cmr_small_fullres.pt (6 epochs, ~30 min) and models/cmr_small_v4.pt (3 epochs, ~10 min),
-# and beside them the same chain without intensity (models/cmr_small_v4_no_intensity.pt).
-# Last, v5 and its ablation side by side: v4 and v4 without intensity with three extra
-# refinement levels, copies of their finest level, only those trained (3 epochs, ~5 min each):
-# models/cmr_small_v5.pt, models/cmr_small_v5_no_intensity.pt.
+# runs/train/cmr_small_fullres.pt (6 epochs, ~30 min) and models/cmr_small_v4.pt (3 epochs,
+# ~10 min), and beside them the same chain without intensity (models/cmr_small_v4_no_intensity.pt).
+# Only the last step of each chain ships in models/; the steps before it stay under runs/train/.
 #   scripts/train_shipped.sh [EPOCHS [STOP_AFTER]]        (default 30 16)
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -43,7 +41,7 @@ for cfg in small small_no_intensity; do
 done
 for pid in "${pids[@]}"; do wait "$pid"; done
 for cfg in small small_no_intensity; do
-    $ENV python3 -c "from ltr2_cmr.cmr.export import slim_checkpoint as s; print(s('runs/train/$cfg/best.pt', 'models/cmr_$cfg.pt'))"
+    $ENV python3 -c "from ltr2_cmr.cmr.export import slim_checkpoint as s; print(s('runs/train/$cfg/best.pt', 'runs/train/cmr_$cfg.pt'))"
 done
 # the fine-tunes, each chain from the one before (train.init_from), the network and its
 # no-intensity ablation side by side (one core each). small_fullres (its best was epoch 1 of
@@ -55,14 +53,10 @@ finetune() {
         --val runs/val_bags --out "runs/train/$cfg" --cache runs/train/cache --set train.num_workers=0 \
         --quiet > "runs/train/$cfg.log" 2>&1
 }
-export_last() {
-    $ENV python3 -c "from ltr2_cmr.cmr.export import slim_checkpoint as s; print(s('runs/train/$1/last.pt', 'models/cmr_$1.pt'))"
+export_last() { # export_last CONFIG DIR: the last epoch of CONFIG, slim, as DIR/cmr_CONFIG.pt
+    $ENV python3 -c "from ltr2_cmr.cmr.export import slim_checkpoint as s; print(s('runs/train/$1/last.pt', '$2/cmr_$1.pt'))"
 }
-(finetune small_fullres && export_last small_fullres && finetune small_v4 && export_last small_v4) &
+(finetune small_fullres && export_last small_fullres runs/train && finetune small_v4 && export_last small_v4 models) &
 chain=$!
-finetune small_fullres_no_intensity && finetune small_v4_no_intensity && export_last small_v4_no_intensity
-wait "$chain"
-(finetune small_v5 && export_last small_v5) &
-chain=$!
-finetune small_v5_no_intensity && export_last small_v5_no_intensity
+finetune small_fullres_no_intensity && finetune small_v4_no_intensity && export_last small_v4_no_intensity models
 wait "$chain"

@@ -1,20 +1,12 @@
-"""Shared pytest setup: make every package's pure-Python core importable from the tree, and
-the simulated frames several CMR test modules register."""
+"""Shared pytest fixtures: the simulated frames several CMR test modules register, and a tiny
+route. The packages are imported as installed (editable, ``make setup``)."""
 
 from __future__ import annotations
 
-import sys
+import gc
 from pathlib import Path
 
-_ROOT = Path(__file__).resolve().parents[1]
-for _src in sorted((_ROOT / "src").glob("*/src"), reverse=True):
-    if str(_src) not in sys.path:
-        sys.path.insert(0, str(_src))
-
-
-import gc  # noqa: E402
-
-import pytest  # noqa: E402
+import pytest
 
 
 @pytest.fixture(autouse=True)

@@ -34,8 +34,9 @@ from ltr2_cmr.adapters import (
     vod_T_lidar_radar,
 )
 from ltr2_cmr.frames import FrameError
+from ltr2_core.sensors import LidarConfig, RadarConfig
 from ltr2_sim.bagwriter import SimBagWriter
-from ltr2_sim.config import LidarConfig, RadarConfig, load_sim_config
+from ltr2_sim.config import load_sim_config
 from ltr2_sim.layouts import lidar_scan_to_cloud, radar_scan_to_channels, radar_scan_to_cloud2
 from ltr2_sim.types import SIM_EPOCH, Extrinsics, GroundTruthSample, LidarScan, OdomSample, RadarScan
 

@@ -22,17 +22,15 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from ltr2_sim.bagwriter import DEFAULT_TOPICS, SimBagWriter, stamp_to_ns
-from ltr2_sim.layouts import (
+from ltr2_core.layouts import (
     OCULII_PCL2_FIELDS,
     RSLIDAR_XYZI_FIELDS,
     RSLIDAR_XYZIRT_FIELDS,
     channels_to_structured,
     cloud_to_structured,
-    lidar_scan_to_cloud,
-    radar_scan_to_channels,
-    radar_scan_to_cloud2,
 )
+from ltr2_sim.bagwriter import DEFAULT_TOPICS, SimBagWriter, stamp_to_ns
+from ltr2_sim.layouts import lidar_scan_to_cloud, radar_scan_to_channels, radar_scan_to_cloud2
 from ltr2_sim.types import (
     SIM_EPOCH,
     Extrinsics,

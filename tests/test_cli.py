@@ -88,6 +88,7 @@ def _start_recording(bag: Path) -> subprocess.Popen:
     raise AssertionError("recording wrote nothing within 120 s")
 
 
+@pytest.mark.integration
 def test_sigint_closes_the_bag_cleanly(tmp_path):
     """Ctrl-C closes the bag with its index under its staging name; the destination stays free."""
     rosbag = pytest.importorskip("rosbag")
@@ -106,6 +107,7 @@ def test_sigint_closes_the_bag_cleanly(tmp_path):
     assert meta["interrupted"] is True and meta["complete"] is False
 
 
+@pytest.mark.integration
 def test_sigkill_leaves_a_bag_rosbag_reindex_repairs(tmp_path):
     rosbag = pytest.importorskip("rosbag")
     bag = tmp_path / "kill.bag"

@@ -16,7 +16,8 @@ from test_cmr_model import H, W, synthetic_batch, tiny_cfg  # noqa: E402
 
 from ltr2_cmr.cmr import build_model, load_cmr_config  # noqa: E402
 from ltr2_cmr.cmr.grouped import GroupedSparseSwin  # noqa: E402
-from ltr2_cmr.cmr.model import SwinEncoder, radar_knn  # noqa: E402
+from ltr2_cmr.cmr.model import radar_knn  # noqa: E402
+from ltr2_cmr.cmr.swin import SwinEncoder  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 torch.set_num_threads(1)
@@ -176,7 +177,7 @@ GOLDEN = {
 
 @pytest.mark.parametrize("config, checkpoint", list(GOLDEN))
 def test_shipped_network_gives_the_pose_it_gave_before_the_fast_paths(config, checkpoint):
-    from ltr2_cmr.cmr.train import load_checkpoint
+    from ltr2_cmr.cmr.checkpoint import load_checkpoint
 
     _, cfg, _ = load_cmr_config(config)
     model = build_model(cfg).eval()

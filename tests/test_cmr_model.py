@@ -26,7 +26,7 @@ from ltr2_cmr.cmr import (  # noqa: E402
     window_partition,
     window_reverse,
 )
-from ltr2_cmr.cmr.model import SwinBlock  # noqa: E402
+from ltr2_cmr.cmr.swin import SwinBlock  # noqa: E402
 
 torch.set_num_threads(1)
 
@@ -195,7 +195,7 @@ def test_blank_keys_do_not_leak():
 def test_sparse_encoder_matches_dense(density):
     """The radar branch runs the Swin encoder on its valid pixels only: same numbers as dense."""
     torch.manual_seed(0)
-    from ltr2_cmr.cmr.model import SwinEncoder
+    from ltr2_cmr.cmr.swin import SwinEncoder
 
     cfg = tiny_cfg(channels=[8, 8, 16], depths=[2, 2, 2], heads=[2, 1, 2], window=4, shift=2)
     enc = SwinEncoder(3, cfg).eval()

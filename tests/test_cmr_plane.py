@@ -111,14 +111,15 @@ def test_plane_steps_through_the_networks_image_neighbours_and_the_registration(
     the steps from 0.15 m / 1 deg off it with the image kNN find it again. Through the
     registration interface the steps are on with ``registration.cmr_plane.iterations`` > 0
     and change the network's pose; at 0 they are off."""
+    from ltr2_cmr.cmr.checkpoint import config_hash
     from ltr2_cmr.cmr.config import load_cmr_config
     from ltr2_cmr.cmr.data import load_data_preprocess_config
     from ltr2_cmr.cmr.model import build_model
-    from ltr2_cmr.cmr.train import TrainConfig, config_hash
+    from ltr2_cmr.cmr.train import TrainConfig
     from ltr2_cmr.frames import RadarFrame
     from ltr2_cmr.preprocess import CylindricalProjector
     from ltr2_cmr.registration import build_registration, load_registration_config
-    from ltr2_gtsam.se3 import from_xyz_yaw
+    from ltr2_core.se3 import from_xyz_yaw
 
     lidar, _, T_nom = campus_sim_frames
     name, model_cfg, train = load_cmr_config("config/cmr/small_v4.yaml")

@@ -18,6 +18,7 @@ import torch
 import yaml
 from pydantic import ValidationError
 
+from ltr2_cmr.cmr.checkpoint import config_hash, load_checkpoint
 from ltr2_cmr.cmr.data import (
     AugmentConfig,
     CMRDataset,
@@ -29,8 +30,8 @@ from ltr2_cmr.cmr.data import (
     discover_sources,
     pair_to_tensors,
 )
-from ltr2_cmr.cmr.train import TrainConfig, TrainError, config_hash, load_checkpoint, train
-from ltr2_gtsam.metrics import relative_pose_error
+from ltr2_cmr.cmr.train import TrainConfig, TrainError, train
+from ltr2_core.metrics import relative_pose_error
 
 COLS = 90
 DATA = {"radar_stride": 3, "max_pairs_per_source": 16, "preprocess_overrides": {"image_cols": COLS}}
@@ -86,6 +87,7 @@ def test_sources_pair_teach_and_repeat_by_prefix(tmp_path):
         discover_sources([tmp_path / "empty"])
 
 
+@pytest.mark.integration
 def test_cache_holds_prior_independent_pairs_and_is_reused(bags, cache, cache_dir):
     m = cache.meta
     assert m["kind"] == "teach_repeat" and m["pairs"] == 16 and m["image_shape"] == [32, COLS]
@@ -100,6 +102,7 @@ def test_cache_holds_prior_independent_pairs_and_is_reused(bags, cache, cache_di
     assert other.path != cache.path and len(other) == 4
 
 
+@pytest.mark.integration
 def test_batch_follows_the_model_contract(cache):
     ds = CMRDataset([cache], AugmentConfig())
     samples = [ds[i] for i in range(3)]
@@ -122,6 +125,7 @@ def test_batch_follows_the_model_contract(cache):
     assert torch.allclose(T_true, batch["T_true"].double(), atol=1e-4)
 
 
+@pytest.mark.integration
 def test_radar_side_equals_preprocess_pair_with_the_same_prior(bags, cache):
     from ltr2_cmr import bagio
     from ltr2_cmr.preprocess import preprocess_pair
@@ -141,6 +145,7 @@ def test_radar_side_equals_preprocess_pair_with_the_same_prior(bags, cache):
         assert torch.allclose(ref[key].float(), sample[key].float(), atol=1e-4), key
 
 
+@pytest.mark.integration
 def test_priors_are_fresh_per_epoch_for_training_and_fixed_for_validation(cache):
     aug = AugmentConfig(sigma_t_m=0.25, sigma_yaw_deg=5.0, max_yaw_deg=12.0)
     tr = CMRDataset([cache], aug, train=True, seed=3)
@@ -162,6 +167,7 @@ def test_priors_are_fresh_per_epoch_for_training_and_fixed_for_validation(cache)
     assert errs[:, 1].max() <= 12.0 + 1e-6 and errs[:, 0].mean() > 0.1 and errs[:, 1].mean() > 1.0
 
 
+@pytest.mark.integration
 def test_tracking_fraction_draws_tracking_sized_training_priors_only(cache):
     """``augment.tracking_fraction``: that share of the training priors has the tracking sigmas
     (the closed loop's regime); validation priors keep the nominal ones."""
@@ -184,6 +190,7 @@ def test_tracking_fraction_draws_tracking_sized_training_priors_only(cache):
     assert np.mean(v_err) > 0.15
 
 
+@pytest.mark.integration
 def test_single_bag_pairs_by_time_with_odometry(bags, cache_dir):
     cfg = DataConfig(**{**DATA, "max_pairs_per_source": 6, "radar_per_lidar": 2})
     c = build_cache(Source("single", (bags / "tiny_repeat.bag",)), cfg, cache_dir)
@@ -198,6 +205,7 @@ def test_single_bag_pairs_by_time_with_odometry(bags, cache_dir):
                     cache_dir)
 
 
+@pytest.mark.integration
 def test_single_bag_poses_from_lidar_odometry_agree_with_ground_truth(bags, cache_dir):
     """``single_poses: kiss-icp``: a robot bag without a usable odometry topic gets its relative
     poses from LiDAR odometry over its own LiDAR stream. On the same pairs they agree with the
@@ -231,6 +239,7 @@ def test_lidar_odometry_settings_default_to_the_teachs_and_an_unknown_pose_sourc
         DataConfig(single_poses="wheels")
 
 
+@pytest.mark.integration
 def test_lost_lidar_odometry_is_refused_with_its_reason(bags, cache_dir):
     cfg = DataConfig(**DATA, single_poses="kiss-icp", lidar_odometry={"max_frame_translation_m": 1e-4})
     with pytest.raises(DataError, match=r"tiny_teach: LiDAR odometry \(kiss-icp\) failed: .*track lost"):
@@ -247,6 +256,7 @@ def short_run(bags, cache, cache_dir, tiny_config, tmp_path_factory):
     return out, first
 
 
+@pytest.mark.integration
 def test_short_run_writes_its_outputs(short_run, tiny_config):
     out, first = short_run
     for name in ("last.pt", "best.pt", "history.json", "curves.png", "train.log", "config.json"):
@@ -258,6 +268,7 @@ def test_short_run_writes_its_outputs(short_run, tiny_config):
     assert cfg["model"]["channels"] == [8, 8] and cfg["train"]["batch_size"] == 2 and cfg["pairs"]["train"] == 4
 
 
+@pytest.mark.integration
 def test_resume_continues_from_the_saved_epoch(short_run, bags, cache_dir, tiny_config):
     out, _ = short_run
     before = load_checkpoint(out / "last.pt")
@@ -270,6 +281,7 @@ def test_resume_continues_from_the_saved_epoch(short_run, bags, cache_dir, tiny_
     assert "loss.s_q" not in after["model"] and set(after["loss"]) >= {"s_q", "s_t"}
 
 
+@pytest.mark.integration
 def test_stop_after_epoch_keeps_the_schedule_and_resumes(bags, cache_dir, tiny_config, tmp_path):
     """A run stopped early with ``train.stop_after_epoch`` is the first epochs of the full
     schedule (its lr has not decayed to lr_min), and ``--resume`` finishes that schedule."""
@@ -286,6 +298,7 @@ def test_stop_after_epoch_keeps_the_schedule_and_resumes(bags, cache_dir, tiny_c
     assert [h["epoch"] for h in hist] == [1, 2, 3] and hist[-1]["lr"] == pytest.approx(lr_min, rel=0.05)
 
 
+@pytest.mark.integration
 def test_checkpoint_round_trips_with_weights_only_and_refuses_another_config(short_run, bags, cache_dir,
                                                                              tmp_path):
     from ltr2_cmr.cmr.config import CMRModelConfig
@@ -304,6 +317,7 @@ def test_checkpoint_round_trips_with_weights_only_and_refuses_another_config(sho
         train(other_cfg, [bags], out, resume=True, cache_dir=cache_dir, progress=False)
 
 
+@pytest.mark.integration
 def test_init_from_starts_from_a_checkpoints_weights_and_refuses_other_shapes(short_run, bags, cache_dir,
                                                                                tiny_config, tmp_path):
     """``train.init_from``: a new run (fresh optimiser and schedule) starts from a trained
@@ -323,6 +337,7 @@ def test_init_from_starts_from_a_checkpoints_weights_and_refuses_other_shapes(sh
     assert "\n" not in str(exc.value)
 
 
+@pytest.mark.integration
 def test_init_from_fills_extra_refinement_levels_with_the_finest_level(short_run, bags, cache_dir, tmp_path):
     """A network with ``extra_refinements`` fine-tuned from one without: the shared tensors are
     the checkpoint's, and each extra level starts as a copy of its finest level."""
@@ -338,6 +353,7 @@ def test_init_from_fills_extra_refinement_levels_with_the_finest_level(short_run
     assert all(torch.allclose(state[k], v, atol=1e-6) for k, v in init["model"].items())
 
 
+@pytest.mark.integration
 def test_trainable_fits_only_the_named_levels_and_refuses_a_prefix_that_names_nothing(short_run, bags,
                                                                                     cache_dir, tmp_path):
     """``train.trainable``: an extra level fitted onto a trained network moves only its own
@@ -363,11 +379,12 @@ def test_trainable_fits_only_the_named_levels_and_refuses_a_prefix_that_names_no
         TrainConfig(trainable=[])
 
 
+@pytest.mark.integration
 def test_extend_checkpoint_applies_the_finest_level_again_with_its_own_hash(short_run, cache, tmp_path):
     """``extend_checkpoint``: a loadable checkpoint (strict, weights_only) whose first levels
     give the source network's poses, with its own config hash and what it came from."""
+    from ltr2_cmr.cmr.checkpoint import load_model
     from ltr2_cmr.cmr.export import extend_checkpoint
-    from ltr2_cmr.cmr.train import load_model
 
     out, _ = short_run
     dst = extend_checkpoint(out / "best.pt", tmp_path / "x2.pt", 2)
@@ -401,6 +418,7 @@ def _ddp_worker(rank, world, port, cfg_path, bags, out, cache_dir):
                os.path.join(out, f"rank{rank}.params"))
 
 
+@pytest.mark.integration
 def test_two_process_gloo_ddp_step_keeps_ranks_identical(bags, cache, cache_dir, tiny_config, tmp_path):
     import torch.multiprocessing as mp
 
@@ -429,6 +447,7 @@ def _cli(argv):
     return args.func(args)
 
 
+@pytest.mark.integration
 def test_cli_reports_bad_input_in_one_line(tmp_path, bags, tiny_config, cache_dir):
     from ltr2_ros.cli_tools import ToolError
 

@@ -11,9 +11,9 @@ import pytest
 from test_repeat_pipeline import T_BL, T_BR, TruthRegistration, _drive, _route_poses, _write_route
 
 from ltr2_cmr.degeneracy import DegeneracyConfig, analyse_scan, registration_covariance, remap_translation
+from ltr2_core.se3 import from_xyz_rpy, from_xyz_yaw, invert, make_transform
 from ltr2_gtsam.noise import gaussian_from_covariance
 from ltr2_gtsam.route_db import Route
-from ltr2_gtsam.se3 import from_xyz_rpy, from_xyz_yaw, invert, make_transform
 from ltr2_ros.repeat import RepeatConfig, RepeatPipeline
 
 

@@ -26,8 +26,9 @@ from ltr2_cmr.finetune.drift import (
     sliding_windows,
 )
 from ltr2_cmr.finetune.losses import anchor_loss, geometric_loss, ssim_loss
+from ltr2_cmr.registration import LEARNED_METHODS
+from ltr2_core.se3 import from_xyz_yaw, invert
 from ltr2_gtsam.route_db import Route, RouteWriter, RunRecorder
-from ltr2_gtsam.se3 import from_xyz_yaw, invert
 
 # ------------------------------------------------------------------------------ analytic
 
@@ -265,6 +266,7 @@ def _state(path):
         return r.checkpoints(), [(s["kind"], s["data"]) for s in r.samples()]
 
 
+@pytest.mark.integration
 def test_recorded_run_reads_back_and_leaves_the_teach_content_untouched(sim_route):
     with Route.open(sim_route, require_complete=True) as r:  # the digests of the teach content still hold
         runs = r.runs()
@@ -275,6 +277,7 @@ def test_recorded_run_reads_back_and_leaves_the_teach_content_untouched(sim_rout
         assert pts.shape[1] == 5 and len(pts) > 20
 
 
+@pytest.mark.integration
 def test_a_killed_recording_keeps_what_it_committed(route_copy):
     rec = RunRecorder.start(route_copy, {"kind": "test"}, commit_every=5)
     for i in range(12):
@@ -286,6 +289,7 @@ def test_a_killed_recording_keeps_what_it_committed(route_copy):
         assert not run["complete"] and run["frames"] == 10  # two commits of 5; the last 2 frames were buffered
 
 
+@pytest.mark.integration
 def test_a_v1_route_gets_the_run_tables(route_copy):
     conn = sqlite3.connect(route_copy)
     conn.execute("DROP TABLE run_frames")
@@ -300,6 +304,7 @@ def test_a_v1_route_gets_the_run_tables(route_copy):
         assert r.schema_version == 2 and len(r.runs()) == 1
 
 
+@pytest.mark.integration
 def test_evaluation_finds_the_changed_stretch_and_fills_the_library(route_copy, tmp_path):
     p = _pipeline(route_copy, tmp_path)
     ev = p.evaluate()
@@ -315,6 +320,7 @@ def test_evaluation_finds_the_changed_stretch_and_fills_the_library(route_copy, 
     assert again["library_added"] == {"negative": 0, "positive": 0} and again["library"] == ev["library"]
 
 
+@pytest.mark.integration
 def test_gradients_reach_the_radar_branch_not_the_cached_lidar_features(route_copy, tmp_path):
     from ltr2_cmr.finetune.library import load_library
     from ltr2_cmr.finetune.trainer import Finetuner
@@ -343,6 +349,7 @@ def _shipped():
     return SHIPPED_CHECKPOINT
 
 
+@pytest.mark.integration
 def test_gate_refuses_a_worse_checkpoint_and_rollback_restores_the_previous(route_copy, tmp_path):
     from ltr2_cmr.finetune.checkpoints import resolve_checkpoint, rollback
 
@@ -384,6 +391,7 @@ def test_gate_refuses_a_worse_checkpoint_and_rollback_restores_the_previous(rout
         assert choice.source == "route" and choice.history_id == active_before
 
 
+@pytest.mark.integration
 def test_bad_input_one_line_errors_and_nothing_changes(route_copy, tmp_path):
     p = _pipeline(route_copy, tmp_path)
     with pytest.raises(FinetuneError, match="no fine-tuning samples"):
@@ -393,7 +401,7 @@ def test_bad_input_one_line_errors_and_nothing_changes(route_copy, tmp_path):
     p.evaluate()
     before = _state(route_copy)
     # a checkpoint of another network config than the runs were recorded with
-    other = _shipped().with_name("cmr_small_v4_no_intensity.pt")
+    other = _shipped().with_name(LEARNED_METHODS["cmr-no-intensity"])
     p_other = _pipeline(route_copy, tmp_path)
     p_other.checkpoint = other
     with pytest.raises(FinetuneError, match="another network config") as err:
@@ -427,6 +435,7 @@ def test_bad_input_one_line_errors_and_nothing_changes(route_copy, tmp_path):
         p.evaluate(1)
 
 
+@pytest.mark.integration
 def test_a_missing_or_changed_active_checkpoint_is_refused(route_copy, tmp_path):
     from ltr2_cmr.finetune.checkpoints import resolve_checkpoint
 

@@ -50,6 +50,7 @@ def inputs(tmp_path_factory) -> tuple[Path, Path, Path]:
     return workdir, bag, route
 
 
+@pytest.mark.integration
 def test_a_fixed_seed_run_has_no_failures(inputs, tmp_path, capsys):
     workdir, _, _ = inputs
     out = tmp_path / "summary.json"
@@ -68,6 +69,7 @@ def test_a_fixed_seed_run_has_no_failures(inputs, tmp_path, capsys):
     assert "fuzz_readers: 600 cases in" in capsys.readouterr().out
 
 
+@pytest.mark.integration
 def test_a_case_replays_from_its_seed(inputs, tmp_path):
     workdir, _, _ = inputs
     runs = []
@@ -119,6 +121,7 @@ def topics(inputs) -> dict[str, int]:
     return ids
 
 
+@pytest.mark.integration
 def test_an_unknown_connection_id_in_the_index_is_an_error_not_an_empty_topic(inputs, tmp_path, topics):
     from ltr2_cmr import bagio
 
@@ -132,6 +135,7 @@ def test_an_unknown_connection_id_in_the_index_is_an_error_not_an_empty_topic(in
     assert "\n" not in str(exc.value)
 
 
+@pytest.mark.integration
 def test_rosbags_errors_while_reading_are_bag_errors(inputs, tmp_path, topics):
     from ltr2_cmr import bagio
     from ltr2_sim.config import load_sim_config
@@ -148,6 +152,7 @@ def test_rosbags_errors_while_reading_are_bag_errors(inputs, tmp_path, topics):
             list(bagio.iter_lidar(b, load_sim_config().lidar))
 
 
+@pytest.mark.integration
 def test_a_message_naming_another_connection_is_an_error(inputs, tmp_path, topics):
     from ltr2_cmr import bagio
 
@@ -165,6 +170,7 @@ def test_a_message_naming_another_connection_is_an_error(inputs, tmp_path, topic
         assert len(list(b.raw_messages("/tf"))) == 92  # the other topic is intact
 
 
+@pytest.mark.integration
 def test_a_message_claiming_more_bytes_than_its_record_is_an_error(inputs, tmp_path):
     from ltr2_cmr import bagio
 
@@ -178,6 +184,7 @@ def test_a_message_claiming_more_bytes_than_its_record_is_an_error(inputs, tmp_p
             list(b.raw_messages("/tf"))
 
 
+@pytest.mark.integration
 @pytest.mark.parametrize("topic", ["/tf_static", "/odom"])
 def test_a_zero_quaternion_is_a_bag_error(inputs, tmp_path, topic):
     """The pose's quaternion zeroed in place (serialised again, the same length)."""
@@ -203,6 +210,7 @@ def test_a_zero_quaternion_is_a_bag_error(inputs, tmp_path, topic):
             bagio.read_odometry(path, topic)
 
 
+@pytest.mark.integration
 def test_a_definition_that_fails_to_parse_is_one_line(inputs, tmp_path, topics):
     from ltr2_cmr import bagio
     from ltr2_sim.config import load_sim_config
@@ -219,6 +227,7 @@ def test_a_definition_that_fails_to_parse_is_one_line(inputs, tmp_path, topics):
     assert "\n" not in str(exc.value) and len(str(exc.value)) < 400
 
 
+@pytest.mark.integration
 def test_a_meta_key_damaged_in_the_table_does_not_change_the_route(inputs, tmp_path):
     """The key lives twice: in the table's row (with its value) and in the key's index."""
     from ltr2_gtsam.route_db import Route, RouteError
@@ -240,6 +249,7 @@ def test_a_meta_key_damaged_in_the_table_does_not_change_the_route(inputs, tmp_p
         assert "damaged" in str(exc) and "\n" not in str(exc)
 
 
+@pytest.mark.integration
 def test_the_judge_tells_unprotected_bytes_from_a_silent_acceptance(inputs, tmp_path):
     """A message whose bytes changed where a corruption overwrote them is what the format
     cannot protect; the same change with no corruption there, or with the message's bytes
@@ -270,6 +280,7 @@ def test_the_judge_tells_unprotected_bytes_from_a_silent_acceptance(inputs, tmp_
     assert fuzz.judge_bag(original, copy.deepcopy(original), data, [], layout)[0] == "accepted_identical"
 
 
+@pytest.mark.integration
 def test_the_layout_parser_reads_the_recorded_bag(inputs, topics):
     """What the unprotected-bytes judgement relies on: every message's data span."""
     from ltr2_cmr import bagio

@@ -136,7 +136,7 @@ def test_stale_sensor_stops_with_the_gap_and_resumes_degraded():
     assert mon.check_stale(t + 0.3).state is HealthState.OK
     st = mon.check_stale(t + 0.62)
     assert st.state is HealthState.STOPPED and not st.may_drive and st.speed_scale == 0.0
-    assert st.reason == "stale radar: no frame for 0.62 s"
+    assert st.reason == "stale radar: no accepted frame for 0.62 s"
     assert not st.reset_required and not st.request_relocalization
     st = _good(mon, t + 0.7)  # frames resume: drive again, slowly, until OK is re-earned
     assert st.state is HealthState.DEGRADED and st.may_drive

@@ -19,7 +19,7 @@ from ltr2_cmr.lidar_attitude import (
     propagate_corrections,
     register_pair,
 )
-from ltr2_gtsam.se3 import from_xyz_rpy, invert
+from ltr2_core.se3 import from_xyz_rpy, invert
 
 
 def ramp_truth(n: int = 400, step_m: float = 0.1) -> np.ndarray:

@@ -9,6 +9,7 @@ import pytest
 from pydantic import ValidationError
 from scipy.spatial.transform import Rotation
 
+from ltr2_core.se3 import from_xyz_yaw
 from ltr2_gtsam.node_selection import (
     FIXED_THRESHOLDS,
     NodeSelectionConfig,
@@ -23,7 +24,6 @@ from ltr2_gtsam.node_selection import (
     select_stage1,
     select_two_stage,
 )
-from ltr2_gtsam.se3 import from_xyz_yaw
 
 SPEED = 1.2  # m/s, the teach speed of the synthetic routes
 STEP = 0.12  # m between LiDAR frames (10 Hz at 1.2 m/s)

@@ -15,7 +15,7 @@ from ltr2_cmr.noise_bound import (
     planar_bound,
     planar_information,
 )
-from ltr2_gtsam.se3 import from_xyz_yaw
+from ltr2_core.se3 import from_xyz_yaw
 
 NOISE = RadarNoise(range_m=0.26, azimuth_deg=0.15, elevation_deg=0.3)
 

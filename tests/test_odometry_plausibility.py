@@ -21,7 +21,7 @@ import pytest
 from pydantic import ValidationError
 
 from ltr2_cmr.odometry import OdometryTrack, TeachOdometryConfig, odometry_plausibility
-from ltr2_gtsam.se3 import from_xyz_yaw, invert
+from ltr2_core.se3 import from_xyz_yaw, invert
 
 T_BASE_LIDAR = from_xyz_yaw(0.2, 0.0, 0.5, 0.0)
 FIXED = "fixed:1.0,10"
@@ -168,6 +168,7 @@ def metadata(path: Path) -> dict:
         return route.metadata
 
 
+@pytest.mark.integration
 def test_the_wheel_odometry_passes_with_its_report_in_the_metadata(teach_bag, tmp_path, capsys):
     bag, distance = teach_bag
     assert teach(bag, tmp_path / "wheel.db", "--odometry", "topic:/odom") == 0
@@ -179,6 +180,7 @@ def test_the_wheel_odometry_passes_with_its_report_in_the_metadata(teach_bag, tm
     assert rep["doppler_length_m"] == pytest.approx(distance, rel=0.03)
 
 
+@pytest.mark.integration
 def test_kiss_icp_that_tracks_passes(teach_bag, tmp_path, capsys):
     """kiss-icp with the ground rings dropped (docs/teach.md: the smooth ground stalls it otherwise)."""
     bag, distance = teach_bag
@@ -190,6 +192,7 @@ def test_kiss_icp_that_tracks_passes(teach_bag, tmp_path, capsys):
     assert rep["odometry_length_m"] == pytest.approx(distance, rel=0.05)
 
 
+@pytest.mark.integration
 def test_an_eight_times_short_kiss_icp_is_refused_and_the_earlier_route_kept(teach_bag, tmp_path, capsys,
                                                                              monkeypatch, tiny_route):
     bag, _ = teach_bag
@@ -212,6 +215,7 @@ def test_an_eight_times_short_kiss_icp_is_refused_and_the_earlier_route_kept(tea
     assert sorted(p.name for p in tmp_path.iterdir()) == ["route.db"]  # no partial file either
 
 
+@pytest.mark.integration
 def test_a_stalled_kiss_icp_is_refused(teach_bag, tmp_path, capsys):
     """kiss-icp on the simulator's smooth ground without ground removal (docs/teach.md: it stalls):
     half the drive's length, most frames stopped; nothing shrunk by the test."""
@@ -223,6 +227,7 @@ def test_a_stalled_kiss_icp_is_refused(teach_bag, tmp_path, capsys):
     assert not out.exists()
 
 
+@pytest.mark.integration
 def test_warn_builds_the_implausible_route_and_marks_it(teach_bag, tmp_path, caplog, monkeypatch):
     """The same refusal with ``plausibility=warn``: the route is what the teach built before
     the check (its scale correction had too few samples inside its 20 % gate and left it
@@ -252,6 +257,7 @@ def test_warn_builds_the_implausible_route_and_marks_it(teach_bag, tmp_path, cap
     assert rep["stopped_odometry_samples"] >= 0.9 * rep["moving_samples"]
 
 
+@pytest.mark.integration
 def test_a_bound_out_of_range_is_one_line(teach_bag, tmp_path, capsys):
     bag, _ = teach_bag
     assert teach(bag, tmp_path / "x.db", "--set", "odometry.plausibility_max_length_error=nan") == 2

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from ltr2_cmr.odometry import OdometryTrack, TeachOdometryConfig, doppler_scale_correction, odometry_forward_speed
-from ltr2_gtsam.se3 import from_xyz_yaw, invert
+from ltr2_core.se3 import from_xyz_yaw, invert
 
 # LiDAR 0.2 m ahead of the base and 0.5 m up, as on the Scout
 T_BASE_LIDAR = from_xyz_yaw(0.2, 0.0, 0.5, 0.0)

@@ -9,9 +9,10 @@ import sys
 import numpy as np
 import pytest
 
-from ltr2_gtsam.metrics import relative_pose_error, summarize_errors
-from ltr2_gtsam.se3 import from_xyz_yaw
-from ltr2_ros.openloop import OpenLoopConfig, pair_ahead, pair_at_offsets, perturb_prior, run_openloop
+from ltr2_cmr.pairing import pair_ahead, pair_at_offsets, perturb_prior
+from ltr2_core.metrics import relative_pose_error, summarize_errors
+from ltr2_core.se3 import from_xyz_yaw
+from ltr2_ros.openloop import OpenLoopConfig, run_openloop
 
 
 def test_relative_pose_error_of_a_known_offset():
@@ -73,6 +74,7 @@ def short_run(tmp_path_factory):
     return out, run_openloop(cfg, out, progress=False)
 
 
+@pytest.mark.integration
 def test_short_openloop_run_measures_what_it_says(short_run):
     out, result = short_run
     data = json.loads((out / "results.json").read_text())
@@ -108,6 +110,7 @@ def test_short_openloop_run_measures_what_it_says(short_run):
     assert np.sqrt(np.sum(np.square(nominal["err_rms_xyz_m"]))) >= nominal["rte_m"] - 1e-4  # RMS >= mean
 
 
+@pytest.mark.integration
 def test_pair_ahead_option_pairs_at_the_drawn_offsets_on_the_same_bags(short_run, tmp_path):
     """``pair_ahead_m`` (the CMR's training pairing) instead of the nearest frame ahead: the
     pairs' LiDAR frames lie from behind to ahead of the radar; the option and a registration
@@ -125,6 +128,7 @@ def test_pair_ahead_option_pairs_at_the_drawn_offsets_on_the_same_bags(short_run
     assert saved["registration"]["max_iterations"] == 7  # the overridden registration config is the one saved
 
 
+@pytest.mark.integration
 def test_bound_option_puts_the_radar_noise_floor_beside_the_methods(short_run, tmp_path):
     """``bound``: each pair's Cramér-Rao bound of x, y and yaw from the radar's noise (oracle
     association), summarised beside the methods and kept per pair. A real method on the same
@@ -197,6 +201,7 @@ def test_bench_cli_rejects_unknown_methods(tmp_path):
     assert out.stderr.strip().startswith("ltr2: error: argument --methods: unknown method(s) magic")
 
 
+@pytest.mark.integration
 def test_viz_frame_cli_draws_both_figures(short_run, tmp_path):
     out, result = short_run
     bag = result["bags"]["teach"]

@@ -109,6 +109,7 @@ _TEACH_KILLED_AT_NODE = textwrap.dedent("""
 """)
 
 
+@pytest.mark.integration
 @pytest.mark.parametrize("sig", ["SIGKILL", "SIGINT"])
 def test_teach_overwrite_killed_while_writing_nodes_keeps_the_earlier_route(good_route, teach_bag, tmp_path, sig):
     from ltr2_gtsam.route_db import Route
@@ -138,6 +139,7 @@ def test_teach_overwrite_killed_while_writing_nodes_keeps_the_earlier_route(good
     assert sorted(p.name for p in tmp_path.iterdir()) == ["route.db"]  # no -wal, -shm or staging left
 
 
+@pytest.mark.integration
 def test_teach_refuses_its_out_before_reading_the_bag(good_route, tmp_path):
     """The --out checks come first: a bag that is not one would fail later, when read."""
     route = _copy_route(good_route, tmp_path)
@@ -198,6 +200,7 @@ def test_route_writer_leaves_the_destination_alone_until_finalize(tmp_path, tiny
 # ----------------------------------------------------------------------------- bags
 
 
+@pytest.mark.integration
 def test_sim_record_refuses_an_existing_out(good_route, tmp_path):
     route = _copy_route(good_route, tmp_path)
     rec = ("sim", "record", "--scenario", "smoke", "--length", "10", "--no-lidar", "--quiet", "--out")
@@ -222,6 +225,7 @@ def test_sim_record_refuses_an_existing_out(good_route, tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["r.bag", "r.bag.meta.json", "route.db"]
 
 
+@pytest.mark.integration
 def test_sim_record_interrupted_keeps_the_earlier_bag(tmp_path):
     from ltr2_cmr import bagio
 
@@ -250,6 +254,7 @@ def test_sim_record_interrupted_keeps_the_earlier_bag(tmp_path):
     assert partial_meta["complete"] is False and partial_meta["interrupted"] is True
 
 
+@pytest.mark.integration
 def test_bag_writer_publishes_only_a_finished_bag(tmp_path, good_route):
     from ltr2_core.atomic import OutputError
     from ltr2_sim.bagwriter import SimBagWriter
@@ -276,6 +281,7 @@ def test_bag_writer_publishes_only_a_finished_bag(tmp_path, good_route):
     assert sha(route) == good_route[2]
 
 
+@pytest.mark.integration
 def test_bench_nodes_reuses_only_complete_bags(teach_bag, bag_dir, tmp_path, monkeypatch):
     import ltr2_sim.record as record_module
     from ltr2_ros.bench_nodes import NodeBenchConfig, _bags
@@ -366,6 +372,7 @@ def test_train_refuses_the_out_of_an_existing_run_before_loading_data(tmp_path):
 # ----------------------------------------------------------------------------- the teach truth cache
 
 
+@pytest.mark.integration
 def test_teach_ground_truth_cache_follows_the_route(tmp_path):
     from ltr2_cmr import bagio
     from ltr2_gtsam.route_db import Route, RouteWriter

@@ -305,7 +305,7 @@ def _radar_frame(scan) -> RadarFrame:
 
 @pytest.fixture(scope="module")
 def sim_frames():
-    from ltr2_gtsam.se3 import invert
+    from ltr2_core.se3 import invert
     from ltr2_sim.simulator import Simulator
     from ltr2_sim.types import LidarScan, RadarScan
 

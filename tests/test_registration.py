@@ -23,7 +23,7 @@ from ltr2_cmr.registration import (
     load_registration_config,
     radar_covariances,
 )
-from ltr2_gtsam.metrics import relative_pose_error
+from ltr2_core.metrics import relative_pose_error
 
 ALL = sorted(METHODS)
 ORDER = ["icp", "gicp", "ndt", "gicp_sg", "vgicp", "adpgicp"]

@@ -8,6 +8,7 @@ import gtsam
 import numpy as np
 import pytest
 
+from ltr2_core.se3 import from_xyz_yaw, invert
 from ltr2_gtsam.repeat_graph import (
     RepeatGraph,
     RepeatGraphConfig,
@@ -15,7 +16,6 @@ from ltr2_gtsam.repeat_graph import (
     doppler_motion_covariance,
     repeat_key,
 )
-from ltr2_gtsam.se3 import from_xyz_yaw, invert
 from ltr2_gtsam.teach_graph import chain
 
 RATE_HZ = 14.0

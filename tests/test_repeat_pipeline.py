@@ -13,8 +13,8 @@ import pytest
 from ltr2_cmr.degeneracy import Degeneracy
 from ltr2_cmr.frames import RadarFrame
 from ltr2_cmr.registration.base import RegistrationResult
+from ltr2_core.se3 import from_xyz_rpy, from_xyz_yaw, invert
 from ltr2_gtsam.route_db import CompactScan, Route, RouteWriter
-from ltr2_gtsam.se3 import from_xyz_rpy, from_xyz_yaw, invert
 from ltr2_ros.health import HealthState
 from ltr2_ros.repeat import (
     RepeatConfig,

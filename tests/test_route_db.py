@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from ltr2_core.atomic import partial_path
+from ltr2_core.se3 import from_xyz_rpy, invert, quaternion_xyzw
 from ltr2_gtsam import route_db
 from ltr2_gtsam.route_db import (
     APPLICATION_ID,
@@ -23,7 +24,6 @@ from ltr2_gtsam.route_db import (
     RouteError,
     RouteWriter,
 )
-from ltr2_gtsam.se3 import from_xyz_rpy, invert, quaternion_xyzw
 
 ROWS, COLS = 32, 675
 RADIUS_M = 40.0
@@ -258,7 +258,7 @@ def test_route_round_trip(tmp_path):
         assert info["created_utc"] == meta["created_utc"]
         assert {"sensors", "source_bag", "checkpoint_sha256"} <= set(info["metadata_keys"])
 
-    # The stored odometry really is x y z qx qy qz qw (ROS order, as ltr2_gtsam.se3 writes it).
+    # The stored odometry really is x y z qx qy qz qw (ROS order, as ltr2_core.se3 writes it).
     with sqlite3.connect(path) as conn:
         blob = conn.execute("SELECT pose FROM odometry WHERE idx = 1234").fetchone()[0]
         assert conn.execute("PRAGMA application_id").fetchone()[0] == APPLICATION_ID
@@ -323,7 +323,6 @@ def test_large_odometry_is_quick(tmp_path):
 
 _KILLED_WRITER = textwrap.dedent("""
     import os, sys
-    sys.path.insert(0, sys.argv[2])
     import numpy as np
     from ltr2_gtsam.route_db import CompactScan, RouteWriter
 
@@ -356,8 +355,7 @@ _KILLED_WRITER = textwrap.dedent("""
 
 def test_killed_writer_leaves_an_incomplete_route_with_every_committed_node(tmp_path):
     target = tmp_path / "killed.ltr2"
-    src = str(Path(route_db.__file__).resolve().parents[1])
-    proc = subprocess.run([sys.executable, "-c", _KILLED_WRITER, str(target), src], capture_output=True, text=True,
+    proc = subprocess.run([sys.executable, "-c", _KILLED_WRITER, str(target)], capture_output=True, text=True,
                           timeout=60)
     assert proc.returncode == 1, proc.stderr
     assert not target.exists()  # never finalized: nothing at the destination

@@ -22,8 +22,8 @@ from test_repeat_pipeline import RATE, _drive, _pipeline, _radar_frame
 from ltr2_cmr.adapters import StampError, lidar_from_pointcloud2, radar_from_pointcloud
 from ltr2_cmr.deskew import deskew
 from ltr2_cmr.frames import FrameError, LidarFrame, RadarFrame
+from ltr2_core.se3 import from_xyz_yaw
 from ltr2_core.validate import ConfigError, check_config
-from ltr2_gtsam.se3 import from_xyz_yaw
 from ltr2_ros.health import REJECT_REASONS, HealthConfig, HealthMonitor, HealthState
 from ltr2_ros.repeat import RepeatConfig, load_repeat_config
 from ltr2_ros.repeat_node import ReasonLog, RepeatNodeParams, input_counts, status_dict

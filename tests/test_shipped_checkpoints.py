@@ -3,16 +3,15 @@
 from pathlib import Path
 
 import pytest
-import torch
 
+from ltr2_cmr.cmr.checkpoint import CheckpointError, config_hash, load_checkpoint
 from ltr2_cmr.cmr.config import CMRModelConfig, load_cmr_config
-from ltr2_cmr.cmr.train import TrainError, config_hash, load_checkpoint
+from ltr2_cmr.registration import DEFAULT_CHECKPOINT, LEARNED_METHODS
 
 ROOT = Path(__file__).resolve().parents[1]
-SHIPPED = [("cmr_small.pt", "small.yaml"), ("cmr_small_no_intensity.pt", "small_no_intensity.yaml"),
-           ("cmr_small_fullres.pt", "small_fullres.yaml"), ("cmr_small_v4.pt", "small_v4.yaml"),
-           ("cmr_small_v4_no_intensity.pt", "small_v4_no_intensity.yaml"), ("cmr_small_v5.pt", "small_v5.yaml"),
-           ("cmr_small_v5_no_intensity.pt", "small_v5_no_intensity.yaml")]
+#: each learned method's shipped checkpoint and the config it was trained from
+SHIPPED = [(LEARNED_METHODS["cmr"], "small_v4.yaml"),
+           (LEARNED_METHODS["cmr-no-intensity"], "small_v4_no_intensity.yaml")]
 
 
 @pytest.mark.parametrize("checkpoint, config", SHIPPED)
@@ -25,9 +24,9 @@ def test_shipped_checkpoint_matches_its_config(checkpoint, config):
 
 
 def test_a_checkpoint_of_another_config_is_refused():
-    _, other, _ = load_cmr_config(ROOT / "config" / "cmr" / "small_no_intensity.yaml")
-    with pytest.raises(TrainError, match="trained with another model config"):
-        load_checkpoint(ROOT / "models" / "cmr_small.pt", expected_model_config=other)
+    _, other, _ = load_cmr_config(ROOT / "config" / "cmr" / "small_v4_no_intensity.yaml")
+    with pytest.raises(CheckpointError, match="trained with another model config"):
+        load_checkpoint(DEFAULT_CHECKPOINT, expected_model_config=other)
 
 
 def test_the_default_ablation_is_the_default_network_without_intensity():
@@ -36,17 +35,6 @@ def test_the_default_ablation_is_the_default_network_without_intensity():
     net, ablation = build_registration("cmr"), build_registration("cmr-no-intensity")
     assert net.model.cfg.use_intensity and not ablation.model.cfg.use_intensity
     assert ablation.model.cfg.model_copy(update={"use_intensity": True}) == net.model.cfg
-
-
-def test_v5_is_v4_with_its_own_levels_unchanged():
-    """v5 trained only its three extra levels (``train.trainable``): every other tensor is v4's,
-    bit for bit, so its first four levels give v4's poses."""
-    for v5, v4 in (("cmr_small_v5.pt", "cmr_small_v4.pt"),
-                   ("cmr_small_v5_no_intensity.pt", "cmr_small_v4_no_intensity.pt")):
-        new, old = load_checkpoint(ROOT / "models" / v5)["model"], load_checkpoint(ROOT / "models" / v4)["model"]
-        assert set(new) - set(old) == {k for k in new if k.split(".")[:2] in (["levels", "4"], ["levels", "5"],
-                                                                             ["levels", "6"])}
-        assert all(torch.equal(new[k], v) for k, v in old.items()), v5
 
 
 @pytest.mark.parametrize("shipped", sorted(p.name for p in (ROOT / "models").glob("*.pt")))

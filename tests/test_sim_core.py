@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from ltr2_gtsam.se3 import from_xyz_rpy, interpolate, invert, transform_points
+from ltr2_core.se3 import from_xyz_rpy, interpolate, invert, transform_points
 from ltr2_sim.config import load_sim_config
 from ltr2_sim.lidar import LidarModel
 from ltr2_sim.radar import RadarModel

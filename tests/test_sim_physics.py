@@ -12,13 +12,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ltr2_gtsam.se3 import from_quaternion_xyzw
+from ltr2_core.se3 import from_quaternion_xyzw
 from ltr2_sim.config import load_sim_config
 from ltr2_sim.record import record
 from ltr2_sim.scenarios import build_world
 from ltr2_sim.types import RadarScan
 
 rosbag = pytest.importorskip("rosbag")
+#: every test here checks a recorded bag
+pytestmark = pytest.mark.integration
 
 LENGTH = 40.0
 CFG = load_sim_config()
@@ -247,7 +249,7 @@ def test_wheel_odometry_drifts_like_a_skid_steer(bags):
     p_odom = np.array([[m.pose.pose.position.x, m.pose.pose.position.y] for m in odom])
     T0, _, _ = rec.gt_at(odom[0].header.stamp.to_sec())
     T1, _, _ = rec.gt_at(odom[-1].header.stamp.to_sec())
-    from ltr2_gtsam.se3 import invert
+    from ltr2_core.se3 import invert
 
     gt_end_in_start = (invert(T0) @ T1)[:2, 3]
     error = np.linalg.norm(p_odom[-1] - gt_end_in_start)

@@ -16,6 +16,9 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+#: every test here teaches from a recorded bag
+pytestmark = pytest.mark.integration
+
 LTR2 = [sys.executable, "-m", "ltr2_ros.cli"]
 
 
@@ -48,7 +51,7 @@ def node_truth(route_path: Path, bag: Path) -> tuple[np.ndarray, np.ndarray]:
 def node_tilt_errors_deg(route_path: Path, bag: Path) -> np.ndarray:
     """Roll/pitch error (the larger, deg) of each node's pose relative to the previous node,
     against the ground truth of the bag."""
-    from ltr2_gtsam.se3 import invert
+    from ltr2_core.se3 import invert
 
     poses, truth = node_truth(route_path, bag)
     out = []
@@ -78,7 +81,7 @@ def test_wheel_odometry_route_gets_the_terrain_attitude(ramp_bag, tmp_path):
     assert at["status"] == "applied" and at["planar_odometry"] is True
     assert at["registrations_used"] >= at["keyframes"] - 2
     # heights in the route frame (the first pose's, pitched by the ramp): the truth's, not 0
-    from ltr2_gtsam.se3 import invert
+    from ltr2_core.se3 import invert
 
     poses, truth = node_truth(fitted, ramp_bag)
     z_true = (invert(truth[0]) @ truth)[:, 2, 3]

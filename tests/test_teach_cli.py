@@ -65,6 +65,7 @@ def _lidar_frames(summary) -> int:
 # ----------------------------------------------------------------------------- teach, fixed
 
 
+@pytest.mark.integration
 def test_teach_fixed_selection_writes_a_complete_route(tiny_bag, fixed_route):
     from ltr2_gtsam.route_db import Route
 
@@ -96,6 +97,7 @@ def test_teach_fixed_selection_writes_a_complete_route(tiny_bag, fixed_route):
     assert all(s is not None and s.n_points > 1000 for s in scans)
 
 
+@pytest.mark.integration
 def test_route_info_text(tiny_bag, fixed_route):
     route_path, _ = fixed_route
     out = run("route", "info", str(route_path))
@@ -109,6 +111,7 @@ def test_route_info_text(tiny_bag, fixed_route):
     assert "stage 1" not in text  # only adaptive routes have stages
 
 
+@pytest.mark.integration
 def test_route_info_json(tiny_bag, fixed_route):
     from ltr2_gtsam.route_db import Route
 
@@ -130,6 +133,7 @@ def test_route_info_json(tiny_bag, fixed_route):
     assert {"schema_version", "created_utc", "metadata_keys", "mb_per_km"} <= set(info)
 
 
+@pytest.mark.integration
 def test_teach_wheel_odometry_is_rescaled_to_the_doppler(tiny_bag, tmp_path):
     """The simulated Scout's wheels slip 1 % (ltr2_sim robot.linear_slip_fraction): its
     odometry is 1 % long, and the teach radar's Doppler brings the route back to the
@@ -156,6 +160,7 @@ def test_teach_wheel_odometry_is_rescaled_to_the_doppler(tiny_bag, tmp_path):
     assert "Doppler scale 0.99" in text
 
 
+@pytest.mark.integration
 def test_route_export_g2o_and_png(fixed_route, tmp_path):
     route_path, _ = fixed_route
     g2o, png = tmp_path / "out" / "route.g2o", tmp_path / "route.png"
@@ -188,6 +193,7 @@ def _bag_without_lidar(src: Path, out: Path) -> Path:
     return out
 
 
+@pytest.mark.integration
 def test_teach_errors_are_one_line(tiny_bag, tmp_path):
     bag, _ = tiny_bag
     route = tmp_path / "r.db"
@@ -214,6 +220,7 @@ def test_route_info_errors_are_one_line(tmp_path):
     one_line_error(run("route", "info", str(tmp_path / "none.db")), "not found")
 
 
+@pytest.mark.integration
 def test_route_killed_half_way_reads_as_incomplete(tiny_bag, tmp_path):
     """A build killed between transactions (SIGKILL, WAL not folded in) leaves its partial
     route readable at the staging path (complete False) and the destination free, so the
@@ -259,8 +266,10 @@ def test_route_killed_half_way_reads_as_incomplete(tiny_bag, tmp_path):
 # ----------------------------------------------------------------------------- teach, adaptive
 
 
+@pytest.mark.integration
 @pytest.mark.slow
 def test_teach_adaptive_selection_with_the_shipped_cmr(tiny_bag, tmp_path):
+    from ltr2_cmr.registration import DEFAULT_CHECKPOINT
     from ltr2_gtsam.route_db import Route
 
     bag, summary = tiny_bag
@@ -289,7 +298,7 @@ def test_teach_adaptive_selection_with_the_shipped_cmr(tiny_bag, tmp_path):
     assert frames[0] == 0 and frames[-1] == n - 1
     assert meta["selection_method"] == "adaptive"
     assert meta["registration_method"] == "cmr" and meta["checkpoint_hash"]
-    assert Path(meta["checkpoint"]).name == "cmr_small_v4.pt"
+    assert Path(meta["checkpoint"]).name == DEFAULT_CHECKPOINT.name
     assert meta["parameters"]["teach"]["node_selection"]["stage1_stride"] == 4
     print(f"adaptive: {info['nodes']} nodes, {rep['stage1_registrations']} registrations, {rep['stage1_s']} s")
 
@@ -297,6 +306,7 @@ def test_teach_adaptive_selection_with_the_shipped_cmr(tiny_bag, tmp_path):
 # ----------------------------------------------------------------------------- repeat closed loop
 
 
+@pytest.mark.integration
 def test_repeat_closed_loop_on_the_tiny_route_reaches_the_end(fixed_route, tmp_path):
     """``ltr2 repeat``: the simulator's repeat world driven by our controller, radar only,
     localized by the shipped CMR against the route; the robot must reach the end near the
@@ -340,6 +350,7 @@ def clear_route(tmp_path_factory) -> Path:
     return d / "route.db"
 
 
+@pytest.mark.integration
 def test_lidar_baseline_reaches_the_end_in_clear_air_and_is_lost_in_smoke(clear_route, fixed_route, tmp_path):
     """``--method lidar-gicp`` (LiDAR-teach LiDAR-repeat, the paper's LiDAR baseline): in clear
     air it tracks the route to its end; inside the smoke cloud (the smoke route lies wholly in
@@ -359,6 +370,7 @@ def test_lidar_baseline_reaches_the_end_in_clear_air_and_is_lost_in_smoke(clear_
     assert smoke["registration_accept_rate"] < 0.2
 
 
+@pytest.mark.integration
 def test_repeat_closed_loop_fails_a_run_that_stops_short_of_the_end(fixed_route, tmp_path):
     """Success needs the robot (ground truth) near the route's end, not only the estimate's
     belief that it arrived: with no tolerance at all the same good run fails, and says why."""
@@ -370,6 +382,7 @@ def test_repeat_closed_loop_fails_a_run_that_stops_short_of_the_end(fixed_route,
     assert r["max_run_distance_m"] >= 0.9 * r["route_length_m"]  # it drove the route: only the end check failed
 
 
+@pytest.mark.integration
 def test_bench_nodes_with_closed_loop_rows(tiny_bag, tmp_path):
     """``ltr2 bench nodes --closed-loop`` repeats every route closed loop and reports it."""
     from ltr2_ros.bench_nodes import NodeBenchConfig, run_node_benchmark
@@ -395,6 +408,7 @@ def test_bench_nodes_with_closed_loop_rows(tiny_bag, tmp_path):
     assert (tmp_path / "out" / "storage.png").exists()
 
 
+@pytest.mark.integration
 def test_repeat_closed_loop_stops_at_its_wall_clock_budget(fixed_route, tmp_path):
     """``ClosedLoopConfig.max_wall_s``: a run that would take too long in wall time (lockstep
     waits for the pipeline) ends with a failure that says so, and still writes its results."""

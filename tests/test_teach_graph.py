@@ -6,6 +6,7 @@ import gtsam
 import numpy as np
 import pytest
 
+from ltr2_core.se3 import from_xyz_yaw, invert
 from ltr2_gtsam.noise import (
     add_floors,
     covariance_from_sigmas,
@@ -16,7 +17,6 @@ from ltr2_gtsam.noise import (
     robust,
     ros_to_gtsam_covariance,
 )
-from ltr2_gtsam.se3 import from_xyz_yaw, invert
 from ltr2_gtsam.teach_graph import (
     TeachGraph,
     TeachGraphConfig,

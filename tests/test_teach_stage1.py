@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from ltr2_cmr import bagio
-from ltr2_gtsam.se3 import from_xyz_yaw
+from ltr2_core.se3 import from_xyz_yaw
 from ltr2_ros.teach import Stage1Context, TeachConfig
 
 

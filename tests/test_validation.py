@@ -17,6 +17,7 @@ from pathlib import Path
 
 import pytest
 
+from ltr2_cmr.registration import DEFAULT_CHECKPOINT
 from ltr2_core.validate import (
     ConfigError,
     OneLineParser,
@@ -28,7 +29,7 @@ from ltr2_core.validate import (
 )
 
 REPO = Path(__file__).resolve().parents[1]
-SHIPPED = REPO / "models" / "cmr_small_v4.pt"
+SHIPPED = DEFAULT_CHECKPOINT
 
 
 def ltr2(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str]:
@@ -130,16 +131,16 @@ def test_a_file_that_is_not_a_checkpoint_is_refused_before_any_recording(capsys,
 
 
 def test_checkpoint_loader_errors_are_one_safe_line(bad_checkpoints):
-    from ltr2_cmr.cmr.train import TrainError, check_checkpoint, load_checkpoint
+    from ltr2_cmr.cmr.checkpoint import CheckpointError, check_checkpoint, load_checkpoint
 
     for path in bad_checkpoints.values():
-        with pytest.raises(TrainError) as exc:
+        with pytest.raises(CheckpointError) as exc:
             load_checkpoint(path) if path.stem != "tensors" else check_checkpoint(path)
         msg = str(exc.value)
         assert "\n" not in msg and "weights_only" not in msg and msg.startswith(f"{path}: not a CMR checkpoint")
     summary = check_checkpoint(SHIPPED)
     assert summary["use_intensity"] is True and len(summary["config_hash"]) == 64
-    with pytest.raises(TrainError, match="without them"):  # the no-intensity method wants the other network
+    with pytest.raises(CheckpointError, match="without them"):  # the no-intensity method wants the other network
         check_checkpoint(SHIPPED, use_intensity=False)
 
 

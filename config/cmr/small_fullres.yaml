@@ -1,5 +1,5 @@
 # The small network with its refinement levels on the full-resolution LiDAR pixels
-# (model.full_resolution_levels, beyond the paper), fine-tuned from the shipped v2 small
+# (model.full_resolution_levels, beyond the paper), fine-tuned from the v2 small
 # checkpoint (train.init_from; every tensor has small.yaml's shapes) with half of the training
 # priors tracking-sized (train.augment.tracking_fraction). See docs/cmr.md.
 # Only what differs from small.yaml is written here (base:).
@@ -11,7 +11,7 @@ model:
 train:
   epochs: 6
   lr: 1.0e-4                  # Adam (0.9, 0.999); a fine-tune: 5e-4 wrecked the warm start
-  init_from: models/cmr_small.pt   # fine-tune the shipped small network (v2)
+  init_from: runs/train/cmr_small.pt   # fine-tune the small network (v2; scripts/train_shipped.sh)
   max_train_pairs: 1200       # ~150 steps an epoch
   augment:
     tracking_fraction: 0.5    # half the priors the size of the closed loop's prediction

@@ -6,4 +6,4 @@ base: small_fullres
 model:
   use_intensity: false
 train:
-  init_from: models/cmr_small_no_intensity.pt
+  init_from: runs/train/cmr_small_no_intensity.pt

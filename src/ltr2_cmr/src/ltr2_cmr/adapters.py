@@ -19,7 +19,7 @@ Driver layouts (DESIGN.md §4):
   receding); every field / channel other than x y z Doppler Power goes, as published, to
   ``RadarFrame.extras`` (float64).
 
-Config: the ``LidarConfig`` / ``RadarConfig`` pydantic models of :mod:`ltr2_sim.config`,
+Config: the ``LidarConfig`` / ``RadarConfig`` pydantic models of :mod:`ltr2_core.sensors`,
 or any object (or mapping) with those attribute names; missing ones take the defaults
 of those models.
 
@@ -70,7 +70,7 @@ from typing import Any
 
 import numpy as np
 
-from ltr2_sim.layouts import channels_to_structured, cloud_to_structured
+from ltr2_core.layouts import channels_to_structured, cloud_to_structured
 
 from .frames import FrameError, LidarFrame, RadarFrame
 
@@ -190,7 +190,7 @@ def _field_names_of(msg: Any) -> list[str]:
 def structured_from_pointcloud2(msg: Any, what: str = "PointCloud2") -> np.ndarray:
     """Flat numpy structured array of a PointCloud2 message (any field list).
 
-    Wraps :func:`ltr2_sim.layouts.cloud_to_structured`; raises :class:`FrameError` for
+    Wraps :func:`ltr2_core.layouts.cloud_to_structured`; raises :class:`FrameError` for
     a bad field list, point_step, row_step or data length.
     """
     try:

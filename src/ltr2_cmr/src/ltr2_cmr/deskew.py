@@ -14,7 +14,7 @@ from collections.abc import Callable
 import numpy as np
 
 from ltr2_cmr.frames import FrameError, LidarFrame
-from ltr2_gtsam.se3 import invert
+from ltr2_core.se3 import invert
 
 
 def deskew(frame: LidarFrame, pose_at: Callable[[np.ndarray], np.ndarray], t_ref: float | None = None,

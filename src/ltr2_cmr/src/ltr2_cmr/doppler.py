@@ -24,7 +24,7 @@ from typing import Any, NamedTuple
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from ltr2_sim.config import read_section  # shared config I/O
+from ltr2_core.config import read_section
 
 STATUSES = ("ok", "zero_velocity", "too_few_points", "ill_conditioned", "no_consensus")
 VALID_STATUSES = ("ok", "zero_velocity")

@@ -35,7 +35,7 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from ltr2_gtsam.se3 import interpolate, invert
+from ltr2_core.se3 import interpolate, invert
 
 __all__ = ["LidarAttitudeConfig", "is_planar", "keyframe_indices", "register_pair", "propagate_corrections",
            "fuse_lidar_attitude", "TeachAttitude"]

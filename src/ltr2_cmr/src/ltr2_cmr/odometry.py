@@ -40,7 +40,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 
 from ltr2_cmr.frames import FrameError, LidarFrame
 from ltr2_cmr.lidar_attitude import LidarAttitudeConfig
-from ltr2_gtsam.se3 import invert
+from ltr2_core.se3 import invert
 
 __all__ = ["OdometryError", "TeachOdometryConfig", "KissOdometry", "OdometryTrack", "odometry_from_topic",
            "doppler_scale_correction", "odometry_forward_speed", "base_increments", "odometry_plausibility",

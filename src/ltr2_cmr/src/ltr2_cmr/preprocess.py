@@ -53,7 +53,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from ltr2_cmr.frames import LidarFrame, RadarFrame
-from ltr2_sim.config import apply_overrides, default_config_dir, read_section  # shared config I/O
+from ltr2_core.config import apply_overrides, default_config_dir, read_section
 
 __all__ = [
     "NormalizationConfig",

@@ -1,1 +1,2 @@
-"""LTR2's ground floor: pure-Python helpers (atomic outputs, checks at the door) under every other package."""
+"""LTR2's ground floor under every other package: atomic outputs, checks at the door, config I/O, the sensor
+description, SE(3) helpers, the drivers' byte layouts and the accuracy metrics (no ROS, no simulator)."""

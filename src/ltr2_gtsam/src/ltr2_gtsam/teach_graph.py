@@ -28,6 +28,7 @@ import gtsam
 import numpy as np
 from pydantic import BaseModel, ConfigDict, PositiveFloat, PositiveInt
 
+from ltr2_core.se3 import invert
 from ltr2_gtsam.noise import (
     RobustKind,
     covariance_from_sigmas,
@@ -37,7 +38,6 @@ from ltr2_gtsam.noise import (
     gtsam_to_ros_covariance,
     robust,
 )
-from ltr2_gtsam.se3 import invert
 
 
 class TeachGraphConfig(BaseModel):

@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from ltr2_core.atomic import atomic_path, write_json
-from ltr2_gtsam.se3 import from_xyz_yaw, invert
+from ltr2_core.se3 import from_xyz_yaw, invert
 
 
 @dataclass
@@ -100,13 +100,13 @@ def run_node_benchmark(cfg: NodeBenchConfig, out: Path, progress: bool = True) -
 
     from ltr2_cmr import bagio
     from ltr2_cmr.registration import build_registration, load_registration_config
-    from ltr2_gtsam.metrics import relative_pose_error
+    from ltr2_core.metrics import relative_pose_error
+    from ltr2_core.provenance import git_revision
     from ltr2_gtsam.node_selection import ewa
     from ltr2_gtsam.route_db import Route
     from ltr2_ros.repeat import RouteTargets
     from ltr2_ros.teach import _deskewed, build_route, load_teach_config, teach_odometry
     from ltr2_sim.config import load_sim_config
-    from ltr2_sim.record import git_revision
 
     out.mkdir(parents=True, exist_ok=True)
     bag_dir = Path(cfg.bag_dir) if cfg.bag_dir else out / "bags"
@@ -253,7 +253,7 @@ def plot_storage(path: Path, rows: list[dict], route_plots: dict) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from ltr2_ros.cli_route import node_density_per_10m
+    from ltr2_ros.route_report import node_density_per_10m
 
     n = len(rows)
     cols = min(4, n)

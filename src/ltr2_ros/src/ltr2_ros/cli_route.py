@@ -18,6 +18,7 @@ from ltr2_ros.cli_tools import (
     registration_methods,
     selection_spec,
 )
+from ltr2_ros.route_report import plot_route
 
 TEACH_DESCRIPTION = """Build a route database from a teach bag (LiDAR + radar + /tf_static).
 
@@ -38,13 +39,14 @@ def add_route_parsers(sub: argparse._SubParsersAction) -> None:
                        formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--bag", type=Path, required=True, help="teach bag (LiDAR, radar, /tf_static)")
     p.add_argument("--out", type=Path, required=True, help="route database to write (.db)")
-    p.add_argument("--odometry", type=odometry_source, default=None, help="kiss-icp (default) or topic:/odom_topic")
+    p.add_argument("--odometry", type=odometry_source, default=None,
+                   help="kiss-icp or topic:/odom_topic (default: teach.odometry.source, topic:/odom)")
     p.add_argument("--selection", type=selection_spec, default=None,
                    help="adaptive (default) or fixed:DIST_M,YAW_DEG (DIST_M > 0, 0 < YAW_DEG <= 180)")
     p.add_argument("--method", default=None, choices=registration_methods(), metavar="METHOD",
                    help=f"registration method of stage 1 (default cmr; {', '.join(registration_methods())})")
     p.add_argument("--checkpoint", type=existing_file, default=None,
-                   help="CMR checkpoint (default models/cmr_small_v4.pt)")
+                   help="CMR checkpoint (default: the shipped one)")
     p.add_argument("--config", type=config_path, default=None, help="config file (default config/ltr2.yaml)")
     p.add_argument("--set", dest="overrides", type=parse_set, action="append", default=[], metavar="teach.KEY=VALUE",
                    help="override a teach setting, e.g. --set node_selection.stage1_stride=4")
@@ -190,38 +192,3 @@ def cmd_route_export(args: argparse.Namespace) -> int:
         print(f"wrote {args.png}")
     return 0
 
-
-def node_density_per_10m(poses: np.ndarray) -> np.ndarray:
-    """Nodes within ±5 m of path distance of each node (the storage figure's colour)."""
-    p = poses[:, :2, 3]
-    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))])
-    lo = np.searchsorted(s, s - 5.0, side="left")
-    hi = np.searchsorted(s, s + 5.0, side="right")
-    return (hi - lo).astype(float)
-
-
-def plot_route(path: Path, poses: np.ndarray, odometry: np.ndarray | None, title: str = "", ax=None) -> None:
-    """The teach path with its nodes coloured by node density (like the paper's storage figure)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    own = ax is None
-    if own:
-        fig, ax = plt.subplots(figsize=(8, 6))
-    if odometry is not None and len(odometry):
-        ax.plot(odometry[:, 0, 3], odometry[:, 1, 3], "-", color="0.7", lw=1.0, label="teach odometry")
-    dens = node_density_per_10m(poses)
-    sc = ax.scatter(poses[:, 0, 3], poses[:, 1, 3], c=dens, s=10, cmap="viridis", zorder=3, label="nodes")
-    plt.colorbar(sc, ax=ax, label="nodes per 10 m")
-    ax.set_aspect("equal", adjustable="datalim")
-    ax.set_xlabel("x (m, route frame)")
-    ax.set_ylabel("y (m)")
-    ax.set_title(title, fontsize=9)
-    ax.legend(loc="best", fontsize=8)
-    if own:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fig.tight_layout()
-        fig.savefig(path, dpi=120)
-        plt.close(fig)

@@ -138,7 +138,7 @@ def check_checkpoint_arg(path: str | Path | None, method: str, flag: str = "--ch
 
     if method not in LEARNED_METHODS:
         return
-    from ltr2_cmr.cmr.train import TrainError, check_checkpoint
+    from ltr2_cmr.cmr.checkpoint import CheckpointError, check_checkpoint
     from ltr2_cmr.registration.cmr import SHIPPED_CHECKPOINT
 
     target = Path(path) if path else SHIPPED_CHECKPOINT.with_name(LEARNED_METHODS[method])
@@ -147,7 +147,7 @@ def check_checkpoint_arg(path: str | Path | None, method: str, flag: str = "--ch
         raise ToolError(f"{what}: no such file")
     try:
         check_checkpoint(target, use_intensity=False if method == "cmr-no-intensity" else None)
-    except TrainError as exc:
+    except CheckpointError as exc:
         msg = str(exc)
         raise ToolError(f"{flag} {msg}" if path else f"{method}'s shipped checkpoint {msg}") from None
 
@@ -184,9 +184,9 @@ def add_bench_parser(sub: argparse._SubParsersAction) -> None:
                     help="comma-separated registration methods (icp, gicp, ndt, gicp_sg, vgicp, adpgicp, cmr, "
                          "cmr-no-intensity, cmr-gicp)")
     ol.add_argument("--checkpoint", type=existing_file, default=None,
-                    help="checkpoint of the cmr method (default: the shipped models/cmr_small_v4.pt)")
+                    help="checkpoint of the cmr method (default: the shipped one)")
     ol.add_argument("--checkpoint-no-intensity", type=existing_file, default=None,
-                    help="checkpoint of cmr-no-intensity (default: models/cmr_small_v4_no_intensity.pt)")
+                    help="checkpoint of cmr-no-intensity (default: the shipped one)")
     ol.add_argument("--yaw-noise-deg", type=_floats, default=[0.0, 5.0, 15.0, 30.0],
                     help="extra prior yaw noise levels, degrees (default 0,5,15,30)")
     ol.add_argument("--prior-sigma-t", type=number(float, ge=0.0, le=10.0), default=0.25,
@@ -311,10 +311,10 @@ def add_viz_parser(sub: argparse._SubParsersAction) -> None:
 def cmd_viz_frame(args: argparse.Namespace) -> int:
     from ltr2_cmr import bagio
     from ltr2_cmr.viz import render_frame_figure
-    from ltr2_gtsam.se3 import invert
-    from ltr2_sim.config import load_sim_config
+    from ltr2_core.se3 import invert
+    from ltr2_core.sensors import load_sensor_config
 
-    sensors = load_sim_config()
+    sensors = load_sensor_config()
     with bagio.Bag(args.bag) as bag:
         index = bagio.bag_index(bag)
         for topic in (sensors.lidar.topic, sensors.radar.topic):

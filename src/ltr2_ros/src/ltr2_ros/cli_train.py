@@ -72,8 +72,9 @@ def check_train_args(args: argparse.Namespace) -> None:
     whole (one line naming the override), and ``train.init_from``'s checkpoint loaded once, all
     before any data is read or any output written. A model config that does not load is left to
     :func:`ltr2_cmr.cmr.train.train`, which says why."""
+    from ltr2_cmr.cmr.checkpoint import check_checkpoint
     from ltr2_cmr.cmr.config import load_cmr_config
-    from ltr2_cmr.cmr.train import TrainConfig, TrainError, apply_overrides, check_checkpoint
+    from ltr2_cmr.cmr.train import TrainConfig, TrainError, apply_overrides
 
     for flag, paths in (("--data", args.data), ("--val", args.val or [])):
         missing = [str(p) for p in paths if not Path(p).exists()]

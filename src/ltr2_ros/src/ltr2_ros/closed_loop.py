@@ -34,14 +34,13 @@ from typing import Any
 
 import numpy as np
 
+from ltr2_cmr.finetune.checkpoints import ROUTE_CHECKPOINT_METHODS
 from ltr2_cmr.frames import LidarFrame, RadarFrame
 from ltr2_core.atomic import atomic_path, write_json
-from ltr2_gtsam.se3 import invert
+from ltr2_core.se3 import invert
 
 LIDAR_METHODS = {"lidar-gicp": "gicp"}
 RADAR_TEACH_METHODS = {"radar-gicp": "gicp", "radar-ndt": "ndt"}
-#: methods that run the default network, and so the route's fine-tuned one when it has one
-ROUTE_CHECKPOINT_METHODS = ("cmr", "cmr-gicp")
 
 
 class ClosedLoopError(RuntimeError):
@@ -218,10 +217,10 @@ def run_closed_loop(cfg: ClosedLoopConfig, out: Path, progress: bool = True) -> 
     from ltr2_cmr.doppler import load_doppler_config
     from ltr2_cmr.finetune.checkpoints import CheckpointChoice, resolve_checkpoint
     from ltr2_cmr.registration import build_registration, load_registration_config
+    from ltr2_core.provenance import git_revision
     from ltr2_gtsam.route_db import Route, RunRecorder, prepare_run_tables
     from ltr2_ros.repeat import RepeatPipeline, check_route_sensors, load_repeat_config
     from ltr2_ros.run_recording import record_frame, run_metadata
-    from ltr2_sim.record import git_revision
     from ltr2_sim.simulator import Simulator
     from ltr2_sim.types import LidarScan, OdomSample, RadarScan
 

@@ -106,14 +106,14 @@ class CmrServerParams:
             return
         from pathlib import Path
 
-        from ltr2_cmr.cmr.train import TrainError, check_checkpoint
+        from ltr2_cmr.cmr.checkpoint import CheckpointError, check_checkpoint
 
         if not Path(self.checkpoint).is_file():
             raise ValueError(f"~checkpoint {self.checkpoint}: no such file")
         if (self.method or "cmr") in LEARNED_METHODS:
             try:
                 check_checkpoint(self.checkpoint, use_intensity=False if self.method == "cmr-no-intensity" else None)
-            except TrainError as exc:
+            except CheckpointError as exc:
                 raise ValueError(f"~checkpoint {exc}") from None
 
     @classmethod

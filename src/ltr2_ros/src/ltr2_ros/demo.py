@@ -12,11 +12,12 @@ all summarised in ``report.md``. Fine-tuning joins when it is built.
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 
 import numpy as np
+
+from ltr2_core.atomic import atomic_path, write_json, write_text
 
 DEMO_METHODS = ["icp", "gicp", "adpgicp"]  #: plus "cmr" when the shipped checkpoint is there
 
@@ -30,11 +31,12 @@ def run_demo(out: Path, scenario: str = "smoke", seed: int = 0, length: float | 
 
     from ltr2_cmr import bagio
     from ltr2_cmr.viz import render_frame_figure
-    from ltr2_gtsam.se3 import invert
+    from ltr2_core.provenance import git_revision
+    from ltr2_core.se3 import invert
     from ltr2_ros.openloop import OpenLoopConfig, bag_paths, run_openloop
     from ltr2_sim.config import load_sim_config
     from ltr2_sim.plots import draw_lidar_bev, draw_radar_bev, draw_world
-    from ltr2_sim.record import git_revision, record
+    from ltr2_sim.record import record
     from ltr2_sim.scenarios import PHASES, build_world, validate
     from ltr2_sim.types import GroundTruthSample, LidarScan, RadarScan
 
@@ -82,7 +84,8 @@ def run_demo(out: Path, scenario: str = "smoke", seed: int = 0, length: float | 
     radar_r = keep["repeat"]["frames"]["radar"][1]
     draw_radar_bev(axes[1, 1], radar_r, title=f"repeat radar mid-route, in smoke ({len(radar_r)} points)")
     fig.tight_layout()
-    fig.savefig(out / "demo_overview.png", dpi=110)
+    with atomic_path(out / "demo_overview.png", overwrite=True) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
     plt.close(fig)
 
     # The paper's preprocessing figure: a mid-route teach LiDAR frame with its radar frame.
@@ -105,7 +108,7 @@ def run_demo(out: Path, scenario: str = "smoke", seed: int = 0, length: float | 
                              log=print)
     print(f"route: {route_path} ({route_info['nodes']} nodes, {route_info['storage_mb']:.1f} MB)")
     from ltr2_gtsam.route_db import Route
-    from ltr2_ros.cli_route import plot_route
+    from ltr2_ros.route_report import plot_route
 
     with Route.open(route_path) as route:
         plot_route(out / "route.png", route.poses, route.odometry()[1],
@@ -160,11 +163,11 @@ def run_demo(out: Path, scenario: str = "smoke", seed: int = 0, length: float | 
               (out / "openloop" / "tables.md").read_text().split("\n", 2)[2], "",
               "![errors](openloop/errors.png)", ""]
     report = out / "report.md"
-    report.write_text("\n".join(lines))
-    (out / "demo.json").write_text(json.dumps({"scenario": scenario, "seed": seed, "recordings": results,
-                                               "openloop": {k: v for k, v in ol.items() if not k.startswith("_")},
-                                               "route": route_info, "repeat": repeats,
-                                               "sim_config": cfg.model_dump(mode="json")}, indent=1))
+    write_text(report, "\n".join(lines))
+    write_json(out / "demo.json", {"scenario": scenario, "seed": seed, "recordings": results,
+                                   "openloop": {k: v for k, v in ol.items() if not k.startswith("_")},
+                                   "route": route_info, "repeat": repeats,
+                                   "sim_config": cfg.model_dump(mode="json")}, indent=1)
     print(f"report: {report}")
     return report
 

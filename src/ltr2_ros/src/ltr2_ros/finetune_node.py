@@ -82,7 +82,7 @@ class FinetuneNodeParams:
     wait_for_route_s: float = 0.0
 
     def __post_init__(self) -> None:
-        from ltr2_sim.config import flatten_overrides
+        from ltr2_core.config import flatten_overrides
 
         if not self.route:
             raise ValueError("~route is not set (the route database the repeat recorded its run into)")

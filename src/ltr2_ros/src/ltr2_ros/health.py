@@ -480,7 +480,7 @@ class HealthMonitor:
         gap = max(now - ref, 0.0)
         if gap > cfg.stale_sensor_s:
             none_yet = " (none received yet)" if self._last_received is None else ""
-            self._stop_kind, self._stop_reason = _STALE, f"stale radar: no frame for {gap:.2f} s{none_yet}"
+            self._stop_kind, self._stop_reason = _STALE, f"stale radar: no accepted frame for {gap:.2f} s{none_yet}"
         return self._sync(now)
 
     def relocalized(self, success: bool, stamp: float | None = None) -> HealthStatus:

@@ -1,7 +1,7 @@
 """Open-loop registration benchmark (``ltr2 bench openloop``).
 
 Records (or reuses) a teach and a repeat bag of a scenario, pairs each repeat radar frame
-with the teach LiDAR frame nearest *ahead* of it within 3 m (ground truth), gives every
+with the teach LiDAR frame nearest *ahead* of it within 3 m (ground truth, ``ltr2_cmr.pairing``), gives every
 method the same prior — the true ``T_l_r`` perturbed by σ_t per horizontal axis and σ_yaw,
 plus an extra yaw noise level — and measures RTE, RYE, success rate and time per frame.
 It also measures the Doppler ego-speed error of every evaluated radar frame and, with
@@ -23,9 +23,9 @@ from typing import Any
 
 import numpy as np
 
+from ltr2_cmr.pairing import pair_ahead, pair_at_offsets, perturb_prior
 from ltr2_core.atomic import atomic_path, write_json, write_text
-from ltr2_gtsam.metrics import percentile_summary, relative_pose_error, signed_translation_error, summarize_errors
-from ltr2_gtsam.se3 import from_xyz_yaw
+from ltr2_core.metrics import percentile_summary, relative_pose_error, signed_translation_error, summarize_errors
 
 DEFAULT_METHODS = ("icp", "gicp", "ndt", "vgicp", "adpgicp")  #: classical; add cmr, cmr-no-intensity
 
@@ -61,73 +61,6 @@ class Pair:
     radar_index: int  #: index among the evaluated repeat radar frames
     lidar_index: int  #: index of the teach LiDAR message
     T_true: np.ndarray  #: true T_l_r
-
-
-def perturb_prior(T_true: np.ndarray, rng: np.random.Generator, sigma_t: float, sigma_yaw_deg: float,
-                  extra_yaw_deg: float) -> np.ndarray:
-    """The prior: the radar pose moved in its own (level) frame by N(0, σ_t) in x and y and
-    rotated about itself by N(0, σ_yaw) (+ N(0, extra)) in yaw: ``T_true @ Δ``, so the prior's
-    error is exactly the drawn perturbation, whatever the radar's distance from the LiDAR."""
-    dx, dy = rng.normal(0.0, sigma_t, 2)
-    dyaw_deg = rng.normal(0.0, sigma_yaw_deg) + (rng.normal(0.0, extra_yaw_deg) if extra_yaw_deg > 0 else 0.0)
-    dyaw = np.deg2rad(dyaw_deg)
-    return T_true @ from_xyz_yaw(dx, dy, 0.0, dyaw)
-
-
-def pair_ahead(radar_poses: np.ndarray, lidar_poses: np.ndarray, max_distance: float) -> list[tuple[int, int]]:
-    """(radar i, lidar j): the LiDAR pose nearest ahead of each radar pose within max_distance.
-
-    "Ahead" is along the radar's heading; poses facing the other way (a route passing
-    itself in the opposite direction) are ignored.
-    """
-    from scipy.spatial import cKDTree
-
-    tree = cKDTree(lidar_poses[:, :2, 3])
-    heading_l = lidar_poses[:, :2, 0]
-    out = []
-    for i, T in enumerate(radar_poses):
-        cand = tree.query_ball_point(T[:2, 3], max_distance)
-        if not cand:
-            continue
-        cand = np.asarray(cand)
-        d = lidar_poses[cand, :2, 3] - T[:2, 3]
-        ahead = (d @ T[:2, 0] > 0) & (heading_l[cand] @ T[:2, 0] > 0)
-        if not np.any(ahead):
-            continue
-        c, dd = cand[ahead], np.linalg.norm(d[ahead], axis=1)
-        out.append((i, int(c[np.argmin(dd)])))
-    return out
-
-
-def pair_at_offsets(radar_poses: np.ndarray, lidar_poses: np.ndarray, ahead_m: tuple[float, float], seed: int = 0,
-                    max_lateral_m: float = 1.5, tolerance_m: float = 0.3) -> list[tuple[int, int]]:
-    """(radar i, lidar j) with LiDAR j about d ahead of radar i along its heading, d ~ U(ahead_m).
-
-    Facing the same way (cos > 0.7), within ``max_lateral_m`` of the radar's line of travel
-    and within ``tolerance_m`` of the drawn distance; radar frames without such a frame are
-    skipped."""
-    from scipy.spatial import cKDTree
-
-    rng = np.random.default_rng(seed)
-    lo, hi = float(ahead_m[0]), float(ahead_m[1])
-    tree = cKDTree(lidar_poses[:, :2, 3])
-    out = []
-    for i, T in enumerate(radar_poses):
-        d = rng.uniform(lo, hi)
-        heading = T[:2, 0] / max(np.linalg.norm(T[:2, 0]), 1e-9)
-        cand = tree.query_ball_point(T[:2, 3] + d * heading, max_lateral_m + tolerance_m)
-        if not cand:
-            continue
-        cand = np.asarray(cand)
-        rel = lidar_poses[cand, :2, 3] - T[:2, 3]
-        fwd = rel @ heading
-        lat = np.abs(rel @ np.array([-heading[1], heading[0]]))
-        same = lidar_poses[cand, :2, 0] @ heading > 0.7
-        ok = same & (lat <= max_lateral_m) & (np.abs(fwd - d) <= tolerance_m)
-        if ok.any():
-            k = np.flatnonzero(ok)[np.argmin(np.abs(fwd[ok] - d))]
-            out.append((i, int(cand[k])))
-    return out
 
 
 def write_outputs(out: Path, result: dict) -> None:
@@ -329,8 +262,8 @@ def run_openloop(cfg: OpenLoopConfig, out: Path, progress: bool = True) -> dict:
     from ltr2_cmr.deskew import deskew
     from ltr2_cmr.doppler import estimate_ego_velocity, load_doppler_config
     from ltr2_cmr.registration import build_registration, load_registration_config
+    from ltr2_core.provenance import git_revision
     from ltr2_sim.config import load_sim_config
-    from ltr2_sim.record import git_revision
     from ltr2_sim.scenarios import validate
 
     _, length = validate(cfg.scenario, cfg.length_m, "teach")

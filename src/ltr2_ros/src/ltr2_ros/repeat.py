@@ -55,9 +55,9 @@ from ltr2_cmr.degeneracy import Degeneracy, DegeneracyConfig, analyse_scan, regi
 from ltr2_cmr.doppler import DopplerConfig
 from ltr2_cmr.frames import LidarFrame, RadarFrame
 from ltr2_cmr.registration.base import pose_delta
+from ltr2_core.se3 import invert, yaw_of
 from ltr2_gtsam.noise import covariance_from_sigmas
 from ltr2_gtsam.repeat_graph import RepeatGraph, RepeatGraphConfig
-from ltr2_gtsam.se3 import invert, yaw_of
 from ltr2_ros.health import HealthConfig, HealthMonitor, HealthState, HealthStatus
 from ltr2_ros.tracking import Command, PurePursuit, TeachPath, TrackingConfig
 
@@ -174,7 +174,7 @@ class RepeatConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     method: str = "cmr"  #: registration method (cmr, cmr-gicp, cmr-no-intensity, icp, gicp, ndt, adpgicp, ...)
-    checkpoint: str | None = None  #: CMR checkpoint (default models/cmr_small_v4.pt)
+    checkpoint: str | None = None  #: CMR checkpoint (default: the method's shipped one, ltr2_cmr.registration)
     switch_delta_m: float = Field(0.12, ge=0.0)  #: δ (paper Tab. param), between base poses
     switch_when_behind: bool = True  #: also switch once the node lies behind the robot
     max_switch_per_frame: int = Field(2, ge=1)  #: nodes the target may advance per radar frame
@@ -245,7 +245,7 @@ class RepeatConfig(BaseModel):
 
 
 def load_repeat_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> RepeatConfig:
-    from ltr2_sim.config import apply_overrides, read_section
+    from ltr2_core.config import apply_overrides, read_section
 
     # overrides apply to the full tree (defaults included): a key the YAML leaves out is settable too
     tree = RepeatConfig(**read_section(path, "repeat")).model_dump()

@@ -113,6 +113,7 @@ from typing import Any
 
 import numpy as np
 
+from ltr2_core.se3 import quaternion_xyzw
 from ltr2_core.validate import as_bool, param_number
 
 TF_MODES = ("base_to_route", "route_to_odom", "route_to_base", "none")
@@ -125,8 +126,8 @@ RADAR_FORMS = ("pcl", "pcl2")
 
 
 def flatten_overrides(value: Any, prefix: str = "") -> dict[str, Any]:
-    """``~overrides`` as dotted keys (one implementation: ``ltr2_sim.config.flatten_overrides``)."""
-    from ltr2_sim.config import flatten_overrides as flatten
+    """``~overrides`` as dotted keys (one implementation: ``ltr2_core.config.flatten_overrides``)."""
+    from ltr2_core.config import flatten_overrides as flatten
 
     return flatten(value, prefix, what="repeat.* keys")
 
@@ -376,11 +377,10 @@ def choose_checkpoint(route: Any, method: str, explicit: str = "", configured: s
     ``configured`` > shipped. None for the other methods (they keep their own checkpoint).
     Raises :class:`ltr2_cmr.finetune.FinetuneError` when the route's active file is missing
     or changed."""
-    from ltr2_ros.closed_loop import ROUTE_CHECKPOINT_METHODS
+    from ltr2_cmr.finetune.checkpoints import ROUTE_CHECKPOINT_METHODS, resolve_checkpoint
 
     if method not in ROUTE_CHECKPOINT_METHODS:
         return None
-    from ltr2_cmr.finetune.checkpoints import resolve_checkpoint
 
     return resolve_checkpoint(route, explicit or None, configured or None)
 
@@ -595,8 +595,6 @@ def odometry_msg(T_route_base: np.ndarray, stamp: Any, frame_id: str, child_fram
     from nav_msgs.msg import Odometry
     from std_msgs.msg import Header
 
-    from ltr2_sim.ros_messages import pose_msg
-
     msg = Odometry(header=Header(stamp=stamp, frame_id=frame_id), child_frame_id=child_frame_id)
     msg.pose.pose = pose_msg(T_route_base)
     if covariance is not None:
@@ -613,8 +611,7 @@ def tf_message(mode: str, T_route_base: np.ndarray, stamp: Any, route_frame: str
     from std_msgs.msg import Header
     from tf2_msgs.msg import TFMessage
 
-    from ltr2_gtsam.se3 import invert
-    from ltr2_sim.ros_messages import quaternion_from_matrix
+    from ltr2_core.se3 import invert
 
     T_route_base = np.asarray(T_route_base, dtype=np.float64)
     if mode == "base_to_route":
@@ -627,19 +624,36 @@ def tf_message(mode: str, T_route_base: np.ndarray, stamp: Any, route_frame: str
         parent, child, T = route_frame, odom_frame, T_route_base @ invert(np.asarray(T_odom_base, float))
     else:
         return None
-    x, y, z, w = quaternion_from_matrix(T)
+    x, y, z, w = (float(v) for v in quaternion_xyzw(T))
     tr = Transform(translation=Vector3(x=float(T[0, 3]), y=float(T[1, 3]), z=float(T[2, 3])),
                    rotation=Quaternion(x=x, y=y, z=z, w=w))
     return TFMessage(transforms=[TransformStamped(header=Header(stamp=stamp, frame_id=parent),
                                                   child_frame_id=child, transform=tr)])
 
 
-def teach_path_msg(T_route_base: np.ndarray, frame_id: str) -> Any:
-    """``nav_msgs/Path`` of the teach base poses (stamp 0: rviz uses the latest transform)."""
-    from ltr2_sim.ros_messages import path_msg
+def pose_msg(T: np.ndarray) -> Any:
+    """``geometry_msgs/Pose`` of a 4x4 ``T_parent_child``."""
+    from geometry_msgs.msg import Pose
 
-    xyz = np.asarray(T_route_base, dtype=np.float64).reshape(-1, 4, 4)[:, :3, 3]
-    return path_msg(xyz, 0.0, epoch=0.0, frame_id=frame_id)
+    T = np.asarray(T, dtype=np.float64)
+    p = Pose()
+    p.position.x, p.position.y, p.position.z = (float(v) for v in T[:3, 3])
+    p.orientation.x, p.orientation.y, p.orientation.z, p.orientation.w = (float(v) for v in quaternion_xyzw(T))
+    return p
+
+
+def teach_path_msg(T_route_base: np.ndarray, frame_id: str) -> Any:
+    """``nav_msgs/Path`` of the teach base poses, each with its own orientation (stamp 0: rviz
+    uses the latest transform)."""
+    from geometry_msgs.msg import PoseStamped
+    from nav_msgs.msg import Path
+    from std_msgs.msg import Header
+
+    header = Header(frame_id=frame_id)
+    msg = Path(header=header)
+    msg.poses = [PoseStamped(header=header, pose=pose_msg(T))
+                 for T in np.asarray(T_route_base, dtype=np.float64).reshape(-1, 4, 4)]
+    return msg
 
 
 def graph_markers(T_route_nodes: np.ndarray, frame_id: str, ns: str = "ltr2_route_graph") -> Any:
@@ -761,9 +775,9 @@ class RepeatNode:
 
     def _setup(self) -> None:
         from ltr2_cmr.doppler import load_doppler_config
+        from ltr2_core.se3 import invert
         from ltr2_core.validate import ConfigError, check_config
         from ltr2_gtsam.route_db import Route, RouteError
-        from ltr2_gtsam.se3 import invert
         from ltr2_ros.repeat import RepeatConfig, RepeatPipeline, check_route_sensors, load_repeat_config
 
         p = self.p
@@ -864,9 +878,9 @@ class RepeatNode:
         (every point kept, ``ltr2_cmr.registration.cmr``); said once, at start, naming the layout."""
         import rospy
 
-        from ltr2_sim.config import load_sim_config
+        from ltr2_core.sensors import load_sensor_config
 
-        self._radar_cfg = radar = load_sim_config().radar
+        self._radar_cfg = radar = load_sensor_config().radar
         fields = radar.field_names
         if getattr(fields, "power", None) is not None:
             return
@@ -976,12 +990,12 @@ class RepeatNode:
         import rospy
 
         sensors = (self.route.metadata.get("sensors") or {}) if self.route is not None else {}
-        from ltr2_sim.config import load_sim_config
+        from ltr2_core.sensors import load_sensor_config
 
-        sim = load_sim_config()
-        base = self.p.base_frame or sensors.get("base_frame") or sim.base.base_frame
-        lidar = sensors.get("lidar_frame") or sim.lidar.frame_id
-        radar = sensors.get("radar_frame") or sim.radar.frame_id
+        config = load_sensor_config()
+        base = self.p.base_frame or sensors.get("base_frame") or config.base.base_frame
+        lidar = sensors.get("lidar_frame") or config.lidar.frame_id
+        radar = sensors.get("radar_frame") or config.radar.frame_id
         self._radar_frame_id = radar
         if self.p.extrinsics != "config":
             self._publish_status(self._status("waiting_for_extrinsics", f"waiting for /tf_static {base} -> {lidar}, "
@@ -994,7 +1008,7 @@ class RepeatNode:
                 if self.p.extrinsics == "tf":
                     raise
                 rospy.logwarn("ltr2 repeat: %s; using config/sensors (~extrinsics: tf_or_config)", exc)
-        ext = sim.base.extrinsics
+        ext = config.base.extrinsics
         self._extrinsics_source = "config/sensors"
         return ext.lidar.matrix(), ext.radar.matrix()
 
@@ -1079,10 +1093,10 @@ class RepeatNode:
         """The radar message as a RadarFrame; the points it drops are counted in the pipeline's
         ``dropped_points``. Raises ``FrameError`` (``StampError`` for a stamp that is no time)."""
         from ltr2_cmr.adapters import radar_from_pointcloud, radar_from_pointcloud2
-        from ltr2_sim.config import load_sim_config
+        from ltr2_core.sensors import load_sensor_config
 
         if not hasattr(self, "_radar_cfg"):
-            self._radar_cfg = load_sim_config().radar
+            self._radar_cfg = load_sensor_config().radar
         counts = self.pipeline.dropped_points
         if self.p.radar_form == "pcl":
             return radar_from_pointcloud(msg, self._radar_cfg, topic=self.p.radar_topic, counts=counts)
@@ -1097,7 +1111,7 @@ class RepeatNode:
         prev = self._last_odom_T
         if T_now is None or prev is None:
             return None, T_now
-        from ltr2_gtsam.se3 import invert
+        from ltr2_core.se3 import invert
 
         return (invert(prev) @ T_now, None), T_now  # the pipeline's repeat.wheel_noise model, as ltr2 repeat
 

@@ -37,8 +37,8 @@ def run_metadata(kind: str, route_path: str | Path, checkpoint: dict[str, Any] |
                  extra: dict[str, Any] | None = None) -> dict[str, Any]:
     """The ``runs.meta`` of a repeat: date, checkpoint and its config hash, git revision, settings."""
     from ltr2_cmr.finetune.pipeline import route_digest
+    from ltr2_core.provenance import git_revision
     from ltr2_gtsam.route_db import Route
-    from ltr2_sim.record import git_revision
 
     with Route.open(route_path) as route:
         digest = route_digest(route.metadata)

@@ -36,8 +36,8 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from ltr2_cmr.frames import LidarFrame
 from ltr2_cmr.odometry import OdometryTrack, TeachOdometryConfig
+from ltr2_core.se3 import from_xyz_yaw, invert
 from ltr2_gtsam.node_selection import NodeSelectionConfig
-from ltr2_gtsam.se3 import from_xyz_yaw, invert
 
 __all__ = ["TeachConfig", "TeachError", "OdometryImplausible", "load_teach_config", "parse_selection",
            "build_route", "compact_scan", "scan_to_frame", "teach_odometry", "teach_radar_topic", "doppler_scaled",
@@ -111,7 +111,7 @@ class TeachConfig(BaseModel):
 
 def load_teach_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> TeachConfig:
     """The ``teach`` section of config/ltr2.yaml (or ``path``) with dotted overrides."""
-    from ltr2_sim.config import apply_overrides, read_section
+    from ltr2_core.config import apply_overrides, read_section
 
     # overrides apply to the full tree (defaults included): a key the YAML leaves out is settable too
     tree = TeachConfig(**read_section(path, "teach")).model_dump()
@@ -397,7 +397,7 @@ class Stage1Context:
 
     def _test(self, i: int, j: int) -> bool:
         from ltr2_cmr import bagio
-        from ltr2_gtsam.metrics import relative_pose_error
+        from ltr2_core.metrics import relative_pose_error
 
         if i not in self._targets:
             if len(self._targets) > 8:  # the confirmation looks a few frames ahead and comes back
@@ -466,7 +466,7 @@ def select_nodes(cfg: TeachConfig, track: OdometryTrack, stage1: Stage1Context |
 
 def _git_revision() -> str:
     try:
-        from ltr2_sim.record import git_revision
+        from ltr2_core.provenance import git_revision
 
         return git_revision()
     except Exception:  # noqa: BLE001 - provenance only
@@ -489,9 +489,9 @@ def build_route(bag_path: str | Path, out: str | Path, cfg: TeachConfig | None =
     from ltr2_cmr import bagio
     from ltr2_cmr.preprocess import CylindricalProjector, load_preprocess_config
     from ltr2_cmr.registration import build_registration, load_registration_config
+    from ltr2_core.sensors import load_sensor_config
     from ltr2_gtsam.route_db import Route, RouteError, RouteWriter, check_route_output
     from ltr2_gtsam.teach_graph import TeachGraph
-    from ltr2_sim.config import load_sim_config
 
     cfg = cfg or load_teach_config()
     say = log or (lambda s: None)
@@ -507,7 +507,7 @@ def build_route(bag_path: str | Path, out: str | Path, cfg: TeachConfig | None =
     except RouteError as exc:
         raise TeachError(str(exc)) from None
     kind, _, _ = parse_selection(cfg.selection)
-    sensors = load_sim_config()
+    sensors = load_sensor_config()
     lidar_topic = cfg.lidar_topic or sensors.lidar.topic
     radar_topic = teach_radar_topic(cfg, sensors)
     pre = load_preprocess_config()

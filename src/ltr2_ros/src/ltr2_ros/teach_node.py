@@ -120,8 +120,8 @@ def _topic_list(v: Any) -> list[str]:
 
 
 def flatten_overrides(value: Any, prefix: str = "") -> dict[str, Any]:
-    """``~overrides`` as dotted keys (one implementation: ``ltr2_sim.config.flatten_overrides``)."""
-    from ltr2_sim.config import flatten_overrides as flatten
+    """``~overrides`` as dotted keys (one implementation: ``ltr2_core.config.flatten_overrides``)."""
+    from ltr2_core.config import flatten_overrides as flatten
 
     return flatten(value, prefix, what="teach settings")
 
@@ -139,7 +139,7 @@ def nest_overrides(flat: dict[str, Any]) -> dict[str, Any]:
 
 
 def _is_default_config(path: str) -> bool:
-    from ltr2_sim.config import default_config_dir
+    from ltr2_core.config import default_config_dir
 
     try:
         return Path(path).resolve() == (Path(default_config_dir()) / "ltr2.yaml").resolve()
@@ -299,12 +299,12 @@ def checked_teach_config(params: TeachNodeParams) -> Any:
 
 
 def _check_teach_checkpoint(cfg: Any, name: str) -> None:
-    """A learned stage-1 method's checkpoint must load (``ltr2_cmr.cmr.train.check_checkpoint``)."""
+    """A learned stage-1 method's checkpoint must load (``ltr2_cmr.cmr.checkpoint.check_checkpoint``)."""
     from ltr2_cmr.registration import LEARNED_METHODS
 
     if cfg.registration_method not in LEARNED_METHODS:
         return
-    from ltr2_cmr.cmr.train import TrainError, check_checkpoint
+    from ltr2_cmr.cmr.checkpoint import CheckpointError, check_checkpoint
     from ltr2_cmr.registration.cmr import SHIPPED_CHECKPOINT
 
     path = Path(cfg.checkpoint) if cfg.checkpoint else SHIPPED_CHECKPOINT.with_name(
@@ -313,7 +313,7 @@ def _check_teach_checkpoint(cfg: Any, name: str) -> None:
         raise ValueError(f"{name} {path}: no such file")
     try:
         check_checkpoint(path, use_intensity=False if cfg.registration_method == "cmr-no-intensity" else None)
-    except TrainError as exc:
+    except CheckpointError as exc:
         raise ValueError(f"{name} {exc}") from None
 
 
@@ -430,8 +430,8 @@ class TeachNode:
     """Records while the person drives, then builds the route (see the module docstring)."""
 
     def __init__(self, params: TeachNodeParams) -> None:
+        from ltr2_core.sensors import load_sensor_config
         from ltr2_ros.teach import teach_radar_topic
-        from ltr2_sim.config import load_sim_config
 
         self.p = params
         self.bag = Path(params.bag)
@@ -451,7 +451,7 @@ class TeachNode:
 
         self.cfg = checked_teach_config(params)
         self._check_selection()
-        sensors = load_sim_config()
+        sensors = load_sensor_config()
         self.lidar_topic = self.cfg.lidar_topic or sensors.lidar.topic
         self.radar_topic = teach_radar_topic(self.cfg, sensors)
         self._preflight()

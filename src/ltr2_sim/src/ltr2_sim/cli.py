@@ -26,7 +26,7 @@ def estimated_bag_bytes(cfg: SimConfig, length_m: float, lidar: bool = True) -> 
     layout's point step at its rate) and the radar's two forms (its point budget at its rate).
     Odometry, tf and ground truth add under 1 %. Within 5 % of the measured size (10-20 m of
     campus-long: 13.5 MB a metre with the LiDAR)."""
-    from ltr2_sim.layouts import LIDAR_LAYOUTS
+    from ltr2_core.layouts import LIDAR_LAYOUTS
 
     pilot = cfg.pilot
     seconds = length_m / pilot.cruise_speed_mps

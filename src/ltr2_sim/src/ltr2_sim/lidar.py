@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ltr2_sim.config import LidarConfig
+from ltr2_core.sensors import LidarConfig
 from ltr2_sim.types import LidarScan
 from ltr2_sim.world import LIDAR_DROPOUT, REFLECTIVITY, World
 

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ltr2_sim.config import RadarConfig
+from ltr2_core.sensors import RadarConfig
 from ltr2_sim.types import RadarScan
 from ltr2_sim.world import RADAR_AMPLITUDE, RADAR_SPECULAR, Material, World
 

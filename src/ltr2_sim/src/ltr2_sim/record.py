@@ -16,10 +16,8 @@ finished chunks in it that ``rosbag reindex`` recovers.
 
 from __future__ import annotations
 
-import functools
 import json
 import signal
-import subprocess
 import tempfile
 import threading
 import time
@@ -29,6 +27,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from ltr2_core.atomic import OutputError, check_output, file_digest, partial_path, replace_into_place, write_json
+from ltr2_core.provenance import git_revision
 from ltr2_sim.bagwriter import SimBagWriter, check_bag_output
 from ltr2_sim.config import SimConfig, load_sim_config
 from ltr2_sim.scenarios import validate
@@ -98,25 +97,6 @@ def recorded_bag_problem(bag: Path | str, expect: dict | None = None, *, digest:
         if meta.get(key) != want:
             return f"{meta_file.name} has {key}={meta.get(key)!r}, not {want!r}"
     return None
-
-
-@functools.lru_cache(maxsize=1)
-def git_revision() -> str:
-    """Short git revision of the workspace (``-dirty`` with uncommitted changes to tracked
-    files), or 'unknown' outside a checkout. Cached: the first call names the code a
-    long-running process imported, not what the tree holds when it writes its results."""
-    here = Path(__file__).resolve().parent
-    try:
-        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=here, capture_output=True, text=True,
-                             timeout=5)
-        rev = out.stdout.strip()
-        if not rev:
-            return "unknown"
-        status = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=here,
-                                capture_output=True, text=True, timeout=10)
-        return rev + ("-dirty" if status.stdout.strip() else "")
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
 
 
 def check_writable(out: Path) -> None:

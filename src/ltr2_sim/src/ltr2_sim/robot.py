@@ -13,7 +13,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ltr2_sim.config import BaseConfig, PilotConfig
+from ltr2_core.sensors import BaseConfig
+from ltr2_sim.config import PilotConfig
 from ltr2_sim.world import RoutePath, Terrain
 
 

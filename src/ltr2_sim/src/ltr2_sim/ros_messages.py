@@ -2,8 +2,9 @@
 
 This is the only module of ``ltr2_sim`` besides :mod:`ltr2_sim.sim_node` that imports
 rospy message classes; everything here is a pure function of its arguments, so it is
-testable without a ROS master. Byte layouts come from :mod:`ltr2_sim.layouts`, which the
-bag writer uses too, so a bag and the live node carry identical clouds.
+testable without a ROS master. Byte layouts come from :mod:`ltr2_sim.layouts` (which packs
+records into the drivers' layouts of :mod:`ltr2_core.layouts`), which the bag writer uses
+too, so a bag and the live node carry identical clouds.
 
 Topics (DESIGN.md §4) and what each record becomes:
 
@@ -43,6 +44,8 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import ChannelFloat32, PointCloud, PointCloud2, PointField
 from std_msgs.msg import Header
 from tf2_msgs.msg import TFMessage
+
+from ltr2_core.layouts import Cloud2, Field
 
 from . import layouts
 from .types import (
@@ -169,15 +172,15 @@ def transform_msg(
 # --------------------------------------------------------------------------- clouds
 
 
-def _point_fields(fields: tuple[layouts.Field, ...]) -> list[PointField]:
+def _point_fields(fields: tuple[Field, ...]) -> list[PointField]:
     return [
         PointField(name=name, offset=offset, datatype=datatype, count=count)
         for name, offset, datatype, count in fields
     ]
 
 
-def cloud2_msg(body: layouts.Cloud2, hdr: Header) -> PointCloud2:
-    """A ``sensor_msgs/PointCloud2`` from a :class:`layouts.Cloud2` body and a header."""
+def cloud2_msg(body: Cloud2, hdr: Header) -> PointCloud2:
+    """A ``sensor_msgs/PointCloud2`` from a :class:`~ltr2_core.layouts.Cloud2` body and a header."""
     return PointCloud2(
         header=hdr,
         height=body.height,

@@ -13,7 +13,7 @@ from collections import deque
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
-from ltr2_gtsam.se3 import from_xyz_yaw, invert
+from ltr2_core.se3 import from_xyz_yaw, invert
 from ltr2_sim.config import SimConfig, load_sim_config
 from ltr2_sim.lidar import LidarModel
 from ltr2_sim.radar import RadarModel

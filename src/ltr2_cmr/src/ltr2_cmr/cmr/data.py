@@ -5,7 +5,7 @@ Two kinds of **sources**, each turned into (LiDAR frame, radar frame, ``T_true``
 
 - ``teach_repeat``: a simulator teach/repeat bag pair (``*_teach.bag`` + ``*_repeat.bag``):
   each repeat radar frame with the teach LiDAR frame nearest *ahead* of it within
-  ``max_pair_distance_m`` (ground truth ``ground_truth_topic``, ``ltr2_ros.openloop.pair_ahead``);
+  ``max_pair_distance_m`` (ground truth ``ground_truth_topic``, ``ltr2_cmr.pairing.pair_ahead``);
   teach LiDAR deskewed with the ground truth.
 - ``single``: one bag of a robot: each LiDAR frame with the ``radar_per_lidar`` radar frames
   nearest in time within ``max_dt_s`` (``bagio.pair_by_time``), extrinsics from ``/tf_static``
@@ -49,6 +49,7 @@ import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field
 
+from ltr2_cmr.pairing import pair_ahead, pair_at_offsets, perturb_prior
 from ltr2_cmr.preprocess import (
     CylindricalProjector,
     PreprocessConfig,
@@ -226,9 +227,9 @@ def _file_id(p: Path) -> list[Any]:
 
 
 def _sensor_config(cfg: DataConfig) -> tuple[Any, Any, dict[str, str]]:
-    from ltr2_sim.config import load_sim_config
+    from ltr2_core.sensors import load_sensor_config
 
-    sensors = load_sim_config()
+    sensors = load_sensor_config()
     radar_topic = cfg.radar_topic or (sensors.radar.topic if cfg.radar_form == "pcl" else sensors.radar.topic_pcl2)
     names = {"lidar_topic": cfg.lidar_topic or sensors.lidar.topic, "radar_topic": radar_topic,
              "lidar_frame": cfg.lidar_frame or sensors.lidar.frame_id,
@@ -360,7 +361,6 @@ def _thin(n: int, cap: int | None) -> np.ndarray:
 
 def _plan_teach_repeat(source: Source, cfg: DataConfig, names: dict[str, str]) -> dict[str, Any]:
     from ltr2_cmr import bagio
-    from ltr2_ros.openloop import pair_ahead, pair_at_offsets
 
     teach_path, repeat_path = source.bags
     teach, repeat = bagio.Bag(teach_path), bagio.Bag(repeat_path)
@@ -407,7 +407,7 @@ def _lidar_odometry(bag: Any, cfg: DataConfig, names: dict[str, str], T_bl: np.n
     from ltr2_cmr import adapters
     from ltr2_cmr.frames import FrameError
     from ltr2_cmr.odometry import KissOdometry, TeachOdometryConfig
-    from ltr2_gtsam.se3 import invert
+    from ltr2_core.se3 import invert
 
     lidar_cfg, _, _ = _sensor_config(cfg)
     topic = names["lidar_topic"]
@@ -568,12 +568,11 @@ def build_cache(source: Source, cfg: DataConfig, cache_dir: str | os.PathLike[st
 
 def draw_prior(T_true: np.ndarray, rng: np.random.Generator, aug: AugmentConfig, train: bool = False) -> np.ndarray:
     """``T_true`` perturbed in the radar's own frame: x, y and yaw by
-    ``ltr2_ros.openloop.perturb_prior`` (redrawn beyond ``max_t_m`` / ``max_yaw_deg``), then
+    ``ltr2_cmr.pairing.perturb_prior`` (redrawn beyond ``max_t_m`` / ``max_yaw_deg``), then
     small z, roll and pitch. ``train``: ``aug.tracking_fraction`` of the draws use the
     tracking-sized sigmas."""
-    from ltr2_gtsam.metrics import relative_pose_error
-    from ltr2_gtsam.se3 import from_xyz_rpy
-    from ltr2_ros.openloop import perturb_prior
+    from ltr2_core.metrics import relative_pose_error
+    from ltr2_core.se3 import from_xyz_rpy
 
     sigma_t, sigma_yaw = aug.sigma_t_m, aug.sigma_yaw_deg
     if train and aug.tracking_fraction > 0 and rng.random() < aug.tracking_fraction:

@@ -9,7 +9,7 @@ from typing import Any
 
 import torch
 
-from ltr2_cmr.cmr.train import config_hash, load_checkpoint
+from ltr2_cmr.cmr.checkpoint import config_hash, load_checkpoint
 
 KEEP = ("model", "loss", "config", "config_hash", "history", "best", "epoch", "derived_from")
 

@@ -20,13 +20,11 @@ invalidates the cache.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import TYPE_CHECKING
 
 import torch
 import torch.nn.functional as F
 
-if TYPE_CHECKING:
-    from .model import SparsePlan, SparseStage, SwinEncoder
+from .swin import SparsePlan, SparseStage, SwinEncoder, softmax
 
 __all__ = ["GroupedSparseSwin"]
 
@@ -127,8 +125,6 @@ class GroupedSparseSwin:
     def forward_sparse(self, xs: Sequence[torch.Tensor], plan: SparsePlan) -> list[list[SparseStage]]:
         """Each encoder's ``forward_sparse(xs[g], mask, plan)``, computed together.
         xs[g] (B, C_g, H, W); ``plan`` from ``encoders[0].sparse_plan(mask)``."""
-        from .model import SparseStage, softmax
-
         if len(xs) != len(self.encoders):
             raise ValueError(f"GroupedSparseSwin: {len(xs)} inputs for {len(self.encoders)} encoders")
         W8 = self._weights()

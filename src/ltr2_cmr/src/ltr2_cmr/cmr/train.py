@@ -16,7 +16,8 @@ data is read unless ``resume`` continues it or ``overwrite`` starts it afresh; e
 its checkpoints are replaced only as the new run writes its own. A
 checkpoint holds only tensors, primitives and dicts (``torch.load(weights_only=True)``):
 model, loss, optimiser and scheduler state, epoch, history, the full config and the sha256
-of the canonical JSON of the model config, which :func:`load_checkpoint` checks.
+of the canonical JSON of the model config, which ``ltr2_cmr.cmr.checkpoint.load_checkpoint``
+checks (that module loads checkpoints, so that inference never imports this one).
 
 Runs unchanged on CUDA (``device: auto``) and under ``torchrun --nproc_per_node=N`` (DDP,
 initialised from the env when ``WORLD_SIZE`` > 1: nccl on CUDA, gloo on CPU; ``batch_size``
@@ -26,13 +27,10 @@ is the global batch, split over the ranks; validation metrics are averaged over 
 from __future__ import annotations
 
 import datetime
-import hashlib
 import json
 import math
 import os
-import pickle
 import time
-import zipfile
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -42,6 +40,7 @@ import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field, NonNegativeFloat, ValidationError, field_validator
 
+from ltr2_cmr.cmr.checkpoint import TrainError, config_hash, load_checkpoint, model_config_dict, validation_message
 from ltr2_cmr.cmr.data import (
     AugmentConfig,
     CMRDataset,
@@ -59,13 +58,7 @@ from ltr2_core.atomic import atomic_path, partial_path, replace_into_place, writ
 
 CHECKPOINT_FORMAT = 1
 
-__all__ = ["TrainConfig", "LossConfig", "TrainError", "Backend", "config_hash", "load_checkpoint", "load_model",
-           "check_checkpoint",
-           "train", "apply_overrides"]
-
-
-class TrainError(RuntimeError):
-    """A known failure of training (bad data, config or checkpoint): a one-line message."""
+__all__ = ["TrainConfig", "LossConfig", "TrainError", "Backend", "train", "apply_overrides"]
 
 
 class LossConfig(BaseModel):
@@ -167,32 +160,6 @@ def default_backend() -> Backend:
     return Backend(load_cmr_config, build_model, _real_loss, extra_level_init)
 
 
-def model_config_dict(model_cfg: Any) -> dict[str, Any]:
-    if isinstance(model_cfg, BaseModel):
-        return model_cfg.model_dump(mode="json")
-    if isinstance(model_cfg, dict):
-        return json.loads(json.dumps(model_cfg))
-    raise TypeError(f"unsupported model config type {type(model_cfg).__name__}")
-
-
-#: model options added after checkpoints were shipped: left out of the hash while at their
-#: defaults, so a config that does not use them keeps its older hash
-_HASH_OMITTED_AT_DEFAULT = ("full_resolution_levels", "full_resolution_search_window", "extra_refinements")
-
-
-def config_hash(model_cfg: Any) -> str:
-    """sha256 of the canonical JSON of a model config (pydantic model or dict)."""
-    from ltr2_cmr.cmr.config import CMRModelConfig
-
-    d = model_config_dict(model_cfg)
-    defaults = CMRModelConfig().model_dump(mode="json")
-    for key in _HASH_OMITTED_AT_DEFAULT:
-        if key in d and d[key] == defaults[key]:
-            del d[key]
-    blob = json.dumps(d, sort_keys=True, separators=(",", ":"))
-    return hashlib.sha256(blob.encode()).hexdigest()
-
-
 def apply_overrides(train_dict: dict[str, Any], overrides: dict[str, Any] | None) -> dict[str, Any]:
     """Dotted ``key=value`` overrides of the train section (a leading ``train.`` is dropped);
     unknown keys are rejected later by :class:`TrainConfig`."""
@@ -210,113 +177,6 @@ def apply_overrides(train_dict: dict[str, Any], overrides: dict[str, Any] | None
                 raise TrainError(f"override '{dotted}': train.{k} is not a section")
         node[keys[-1]] = value
     return tree
-
-
-def _validation_message(exc: ValidationError, what: str) -> str:
-    errs = exc.errors()
-    parts = [f"{'.'.join(str(x) for x in e['loc'])}: {e['msg']}" for e in errs[:3]]
-    return f"invalid {what}: " + "; ".join(parts)
-
-
-# ----------------------------------------------------------------------------- checkpoints
-
-
-def load_checkpoint(path: str | os.PathLike[str], expected_model_config: Any = None,
-                    map_location: Any = "cpu") -> dict[str, Any]:
-    """A checkpoint (``weights_only=True``). With ``expected_model_config`` (a model config or
-    its :func:`config_hash`) one trained with another model config is refused."""
-    path = Path(path)
-    if not path.is_file():
-        raise TrainError(f"no checkpoint at {path}")
-    why = _unreadable_archive(path)
-    if why:
-        raise TrainError(f"{path}: not a CMR checkpoint ({why})")
-    try:
-        ck = torch.load(path, map_location=map_location, weights_only=True)
-    except pickle.UnpicklingError:
-        # torch's own message suggests weights_only=False, which would run the file's code: never
-        raise TrainError(f"{path}: not a CMR checkpoint (it holds Python objects other than tensors and "
-                         f"plain data; LTR2 loads tensors only)") from None
-    except Exception as exc:  # noqa: BLE001 - torch raises RuntimeError, EOFError, ValueError... for a bad file
-        first = str(exc).splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise TrainError(f"{path}: not a CMR checkpoint (unreadable: {first[:120]})") from None
-    if not isinstance(ck, dict) or "config_hash" not in ck or "model" not in ck:
-        raise TrainError(f"{path}: not a CMR checkpoint (no model weights and config hash in it)")
-    if expected_model_config is not None:
-        want = expected_model_config if isinstance(expected_model_config, str) else config_hash(expected_model_config)
-        if ck["config_hash"] != want:
-            name = ck.get("config", {}).get("name", "?")
-            raise TrainError(f"checkpoint {path} was trained with another model config ('{name}', hash "
-                             f"{ck['config_hash'][:12]}) than the one given (hash {want[:12]})")
-    return ck
-
-
-def _unreadable_archive(path: Path) -> str:
-    """Why ``path`` cannot be a checkpoint that ``torch.save`` wrote (a zip archive), or "".
-
-    Checked before ``torch.load``, whose messages for a text file or a truncated archive are
-    a bare byte value or a paragraph about miniz."""
-    try:
-        with open(path, "rb") as f:
-            head = f.read(4)
-    except OSError as exc:
-        return f"cannot be read: {exc.strerror or exc}"
-    if head != b"PK\x03\x04":
-        return "not a PyTorch archive: text, or another kind of file" if head else "an empty file"
-    if not zipfile.is_zipfile(path):
-        return "a truncated or damaged PyTorch archive"
-    return ""
-
-
-def load_model(path: str | os.PathLike[str], device: str = "cpu", backend: Backend | None = None
-               ) -> tuple[torch.nn.Module, dict[str, Any]]:
-    """The network of a checkpoint, in eval mode, and the checkpoint."""
-    ck = load_checkpoint(path, map_location=device)
-    model_cfg = ck["config"]["model"]
-    if backend is None:
-        from ltr2_cmr.cmr.config import CMRModelConfig
-
-        backend = default_backend()
-        model_cfg = CMRModelConfig(**model_cfg)
-    model = backend.build_model(model_cfg)
-    model.load_state_dict(ck["model"])
-    return model.to(device).eval(), ck
-
-
-def check_checkpoint(path: str | os.PathLike[str], *, use_intensity: bool | None = None) -> dict[str, Any]:
-    """Refuse, before any work, a file the CMR cannot run: missing, not a ``torch.save``
-    archive, holding more than tensors and plain data, without the model's weights and
-    config, with a model config that does not validate or weights that do not fit it, or
-    (``use_intensity``) a network with or without the intensity branches the method wants.
-
-    Raises :class:`TrainError` with one line (``PATH: not a CMR checkpoint (why)``); returns
-    the checkpoint's summary (``name``, ``config_hash``, ``use_intensity``, ``epoch``). Costs a
-    load of the file and one build of its network on the CPU (a second for the shipped ones).
-    """
-    from ltr2_cmr.cmr.config import CMRModelConfig
-    from ltr2_cmr.cmr.model import build_model
-
-    ck = load_checkpoint(path)
-    config = ck.get("config")
-    model_dict = config.get("model") if isinstance(config, dict) else None
-    if not isinstance(model_dict, dict):
-        raise TrainError(f"{path}: not a CMR checkpoint (no model config in it)")
-    try:
-        model_cfg = CMRModelConfig(**model_dict)
-    except ValidationError as exc:
-        raise TrainError(f"{path}: not a CMR checkpoint ({_validation_message(exc, 'model config')})") from None
-    try:
-        build_model(model_cfg).load_state_dict(ck["model"])
-    except (RuntimeError, TypeError, AttributeError) as exc:
-        first = str(exc).splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise TrainError(f"{path}: not a CMR checkpoint (its weights do not fit its model config: "
-                         f"{first[:120]})") from None
-    if use_intensity is not None and model_cfg.use_intensity != use_intensity:
-        have = "with" if model_cfg.use_intensity else "without"
-        raise TrainError(f"{path}: a network {have} the intensity branches; this method needs one "
-                         f"{'with' if use_intensity else 'without'} them")
-    return {"name": config.get("name", "?"), "config_hash": ck["config_hash"],
-            "use_intensity": model_cfg.use_intensity, "epoch": ck.get("epoch")}
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -456,7 +316,7 @@ class _Schedule:
 
 
 def _pose_errors(T_true: np.ndarray, T_est: np.ndarray) -> tuple[list[float], list[float]]:
-    from ltr2_gtsam.metrics import relative_pose_error
+    from ltr2_core.metrics import relative_pose_error
 
     te, ye = [], []
     for a, b in zip(T_true, T_est, strict=True):
@@ -564,7 +424,7 @@ def train(config_path: str | os.PathLike[str], data: Sequence[str | os.PathLike[
     try:
         name, model_cfg, train_dict = backend.load_config(config_path)
     except ValidationError as exc:
-        raise TrainError(_validation_message(exc, f"model config in {config_path}")) from None
+        raise TrainError(validation_message(exc, f"model config in {config_path}")) from None
     except (FileNotFoundError, ValueError, OSError) as exc:
         raise TrainError(f"cannot load {config_path}: {exc}") from None
     train_dict = apply_overrides(train_dict, overrides)
@@ -575,7 +435,7 @@ def train(config_path: str | os.PathLike[str], data: Sequence[str | os.PathLike[
     try:
         cfg = TrainConfig(**train_dict)
     except ValidationError as exc:
-        raise TrainError(_validation_message(exc, f"train config of {config_path}")) from None
+        raise TrainError(validation_message(exc, f"train config of {config_path}")) from None
     m_hash = config_hash(model_cfg)
     m_dict = model_config_dict(model_cfg)
 

@@ -11,7 +11,6 @@ refused rather than silently used.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 from dataclasses import asdict, dataclass
@@ -19,14 +18,15 @@ from pathlib import Path
 from typing import Any
 
 from ltr2_cmr.finetune import FinetuneError
+from ltr2_core.atomic import file_digest
+
+#: registration methods that run the default network, and so the route's fine-tuned one when it has one
+ROUTE_CHECKPOINT_METHODS = ("cmr", "cmr-gicp")
 
 
 def file_sha256(path: str | os.PathLike) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
+    """SHA-256 of a checkpoint file (hex), what the route's history records."""
+    return file_digest(path)
 
 
 def checkpoint_dir(route_path: str | os.PathLike) -> Path:

@@ -12,7 +12,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from ltr2_sim.config import apply_overrides, read_section  # shared config I/O
+from ltr2_core.config import apply_overrides, read_section
 
 
 class _Model(BaseModel):

@@ -35,7 +35,7 @@ from ltr2_core.atomic import write_json
 
 
 def _git_revision() -> str:
-    from ltr2_sim.record import git_revision
+    from ltr2_core.provenance import git_revision
 
     return git_revision()
 
@@ -267,7 +267,7 @@ class FinetunePipeline:
         """Copy the candidate beside the route and record it; active only when the gate passed."""
         import shutil
 
-        from ltr2_cmr.cmr.train import load_checkpoint
+        from ltr2_cmr.cmr.checkpoint import load_checkpoint
         from ltr2_gtsam.route_db import RouteWriter
 
         folder = checkpoint_dir(self.route_path)

@@ -248,8 +248,8 @@ class Finetuner:
 
     def save(self, path: Path, extra: dict[str, Any]) -> Path:
         """The fine-tuned network as a slim checkpoint (loadable with weights_only=True)."""
+        from ltr2_cmr.cmr.checkpoint import load_checkpoint
         from ltr2_cmr.cmr.export import _save_atomically
-        from ltr2_cmr.cmr.train import load_checkpoint
 
         base = load_checkpoint(self.checkpoint)
         ck = {k: base[k] for k in ("loss", "config", "config_hash", "history", "best", "epoch") if k in base}
@@ -260,8 +260,8 @@ class Finetuner:
 
 
 def translation_errors(T: np.ndarray, T_ref: np.ndarray) -> np.ndarray:
-    """Per-frame translation error (the project's RTE, ``ltr2_gtsam.metrics``) of ``T`` against ``T_ref``."""
-    from ltr2_gtsam.metrics import relative_pose_error
+    """Per-frame translation error (the project's RTE, ``ltr2_core.metrics``) of ``T`` against ``T_ref``."""
+    from ltr2_core.metrics import relative_pose_error
 
     return np.array([relative_pose_error(R, E)[0] for R, E in zip(T_ref, T, strict=True)])
 

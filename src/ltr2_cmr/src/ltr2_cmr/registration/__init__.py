@@ -9,6 +9,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from ltr2_cmr.registration.base import (
     PreparedTarget,
     Registration,
@@ -41,11 +43,16 @@ METHODS: dict[str, type[Registration]] = {
 }
 
 
+#: the repository's models/ folder, where the shipped checkpoints live
+MODELS_DIR: Path = Path(__file__).resolve().parents[5] / "models"
+#: the default CMR checkpoint (v4, trained on simulator data; docs/cmr.md). It is named here
+#: only: every default (config, CLI, launch files, nodes, benchmarks) reads it from here.
+DEFAULT_CHECKPOINT: Path = MODELS_DIR / "cmr_small_v4.pt"
+
 #: learned methods -> the checkpoint shipped for them under models/ (override with ``checkpoint``)
-#: (cmr-no-intensity: v4 without its intensity branches, trained the same way; v2's ablation,
-#: models/cmr_small_no_intensity.pt, compares with v2, models/cmr_small.pt)
-LEARNED_METHODS: dict[str, str] = {"cmr": "cmr_small_v4.pt", "cmr-no-intensity": "cmr_small_v4_no_intensity.pt",
-                                   "cmr-gicp": "cmr_small_v4.pt"}  # cmr-gicp: the CMR's pose refined by GICP
+#: (cmr-no-intensity: v4 without its intensity branches, trained the same way)
+LEARNED_METHODS: dict[str, str] = {"cmr": DEFAULT_CHECKPOINT.name, "cmr-no-intensity": "cmr_small_v4_no_intensity.pt",
+                                   "cmr-gicp": DEFAULT_CHECKPOINT.name}  # cmr-gicp: the CMR's pose refined by GICP
 
 #: every method name build_registration accepts
 ALL_METHODS: tuple[str, ...] = tuple(METHODS) + tuple(LEARNED_METHODS)
@@ -70,8 +77,10 @@ def build_registration(name: str, cfg: RegistrationConfig | None = None, checkpo
 
 __all__ = [
     "ALL_METHODS",
+    "DEFAULT_CHECKPOINT",
     "LEARNED_METHODS",
     "METHODS",
+    "MODELS_DIR",
     "AdpgicpRegistration",
     "GicpRegistration",
     "IcpRegistration",

@@ -45,7 +45,7 @@ from scipy.spatial.transform import Rotation
 from ltr2_cmr.frames import LidarFrame, RadarFrame
 from ltr2_cmr.plane_config import CmrPlaneConfig  # registration.cmr_plane (also train.plane_steps)
 from ltr2_cmr.registration.yaw_search import YawSearchConfig, build_field, yaw_search
-from ltr2_sim.config import apply_overrides, default_config_dir, read_section  # shared config I/O
+from ltr2_core.config import apply_overrides, default_config_dir, read_section
 
 # --------------------------------------------------------------------------- configuration
 

@@ -27,17 +27,18 @@ import numpy as np
 import torch
 
 from ltr2_cmr.frames import LidarFrame, RadarFrame
+from ltr2_cmr.registration import DEFAULT_CHECKPOINT
 from ltr2_cmr.registration.base import PreparedTarget, Registration, RegistrationConfig, pose_delta
 
-#: The default checkpoint shipped in the repository (v4, trained on simulator data; see docs/cmr.md).
-SHIPPED_CHECKPOINT = Path(__file__).resolve().parents[5] / "models" / "cmr_small_v4.pt"
+#: The default checkpoint shipped in the repository (``ltr2_cmr.registration.DEFAULT_CHECKPOINT``).
+SHIPPED_CHECKPOINT: Path = DEFAULT_CHECKPOINT
 
 
 def nominal_T_l_r() -> np.ndarray:
     """The robot's extrinsic radar pose in the LiDAR frame, from config/sensors/scout2.yaml."""
-    from ltr2_sim.config import load_sim_config
+    from ltr2_core.sensors import load_sensor_config
 
-    ext = load_sim_config().base.extrinsics
+    ext = load_sensor_config().base.extrinsics
     return np.linalg.inv(ext.lidar.matrix()) @ ext.radar.matrix()
 
 
@@ -53,8 +54,8 @@ class CMRRegistration(Registration):
                  T_l_r_nominal: np.ndarray | None = None, device: str = "cpu", name: str | None = None,
                  refine: bool = False):
         super().__init__(cfg)
-        from ltr2_cmr.cmr.data import load_data_preprocess_config
-        from ltr2_cmr.cmr.train import TrainConfig, load_model
+        from ltr2_cmr.cmr.checkpoint import load_model
+        from ltr2_cmr.cmr.data import DataConfig, load_data_preprocess_config
         from ltr2_cmr.preprocess import CylindricalProjector
 
         path = Path(checkpoint) if checkpoint else SHIPPED_CHECKPOINT
@@ -65,8 +66,8 @@ class CMRRegistration(Registration):
         self.config_hash = ck.get("config_hash", "")
         if name:
             self.name = name
-        train_cfg = TrainConfig(**ck["config"].get("train", {}))
-        self.pre = load_data_preprocess_config(train_cfg.data)
+        # the preprocessing the network was trained with (``train.data``): its input format
+        self.pre = load_data_preprocess_config(DataConfig(**ck["config"].get("train", {}).get("data", {})))
         self.projector = CylindricalProjector.from_config(self.pre)
         self.T_crop = nominal_T_l_r() if T_l_r_nominal is None else np.asarray(T_l_r_nominal, float)
         self.device = torch.device(device)

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ltr2_gtsam.se3 import invert
+from ltr2_core.se3 import invert
 
 
 def relative_pose_error(T_true: np.ndarray, T_est: np.ndarray) -> tuple[float, float]:
