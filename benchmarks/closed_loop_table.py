@@ -91,8 +91,8 @@ def main() -> None:
             cfg = ClosedLoopConfig(route=str(route), scenario=sc, seed=args.seed,
                                    length_m=None if meta.exists() else length, method=m)
             r = run_closed_loop(cfg, d / m, progress=False)
-            row = {"scenario": sc, "method": m, **{k: r[k] for k in FIELDS}, "failure": r["failure"],
-                   "route_nodes": r["route_nodes"], "wall_seconds": r["wall_seconds"]}
+            row = {"scenario": sc, "method": m, **{k: getattr(r, k) for k in FIELDS}, "failure": r.failure,
+                   "route_nodes": r.route_nodes, "wall_seconds": r.wall_seconds}
             print(json.dumps(row), flush=True)
             # re-read: another invocation may share OUT (one per core, different scenarios)
             runs = json.loads(res_path.read_text())["runs"] if res_path.exists() else []

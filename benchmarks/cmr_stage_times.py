@@ -171,11 +171,11 @@ def main() -> None:
                          registration_overrides=dict(args.overrides))
     result = run_openloop(cfg, args.out, progress=False)
     stages = summarize(timer)
-    r0 = result["results"]["cmr"]["0"]
+    r0 = result.results["cmr"]["0"]
     report = {"benchmark": "cmr_stage_times", "scenario": args.scenario, "seed": args.seed, "length_m": args.length,
-              "frames": timer.frames, "git_revision": result.get("git_revision"), "stages": stages,
+              "frames": timer.frames, "git_revision": result.git_revision, "stages": stages,
               "openloop": {k: r0[k] for k in ("ms_per_frame_median", "ms_per_frame_p95", "rte_m", "rye_deg")},
-              "settings": vars(args) | {"out": str(args.out)}, "openloop_config": result.get("config")}
+              "settings": vars(args) | {"out": str(args.out)}, "openloop_config": result.config}
     (args.out / "stages.json").write_text(json.dumps(report, indent=1, default=str))
     plot(stages, f"cmr per radar frame: {args.scenario} seed {args.seed}, {timer.frames} frames "
                  f"(median {r0['ms_per_frame_median']:.1f} ms)", args.out / "stages.png")

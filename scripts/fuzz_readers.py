@@ -413,7 +413,7 @@ class Fuzzer:
     """The two inputs, what their readers return, and one case at a time."""
 
     def __init__(self, bag: Path, route: Path, scratch: Path, timeout_s: float) -> None:
-        from ltr2_cmr.frames import FrameError
+        from ltr2_core.frames import FrameError
         from ltr2_gtsam.route_db import RouteError
         from ltr2_sim.config import load_sim_config
 

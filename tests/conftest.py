@@ -26,7 +26,7 @@ def campus_sim_frames():
     nominal radar pose in the LiDAR frame: (LidarFrame, RadarFrame, T_l_r)."""
     import numpy as np
 
-    from ltr2_cmr.frames import LidarFrame, RadarFrame
+    from ltr2_core.frames import LidarFrame, RadarFrame
     from ltr2_sim.simulator import Simulator
     from ltr2_sim.types import LidarScan, RadarScan
 

@@ -33,7 +33,7 @@ from ltr2_cmr.adapters import (
     stamp_to_sec,
     vod_T_lidar_radar,
 )
-from ltr2_cmr.frames import FrameError
+from ltr2_core.frames import FrameError
 from ltr2_core.sensors import LidarConfig, RadarConfig
 from ltr2_sim.bagwriter import SimBagWriter
 from ltr2_sim.config import load_sim_config

@@ -116,9 +116,9 @@ def test_plane_steps_through_the_networks_image_neighbours_and_the_registration(
     from ltr2_cmr.cmr.data import load_data_preprocess_config
     from ltr2_cmr.cmr.model import build_model
     from ltr2_cmr.cmr.train import TrainConfig
-    from ltr2_cmr.frames import RadarFrame
     from ltr2_cmr.preprocess import CylindricalProjector
     from ltr2_cmr.registration import build_registration, load_registration_config
+    from ltr2_core.frames import RadarFrame
     from ltr2_core.se3 import from_xyz_yaw
 
     lidar, _, T_nom = campus_sim_frames

@@ -12,8 +12,8 @@ from ltr2_cmr.cmr.checkpoint import config_hash, load_checkpoint
 from ltr2_cmr.cmr.config import CMRModelConfig, load_cmr_config
 from ltr2_cmr.cmr.export import slim_checkpoint
 from ltr2_cmr.cmr.model import build_model
-from ltr2_cmr.frames import LidarFrame, RadarFrame
 from ltr2_cmr.registration import ALL_METHODS, build_registration
+from ltr2_core.frames import LidarFrame, RadarFrame
 from ltr2_core.se3 import from_xyz_yaw
 
 SMALL = Path(__file__).resolve().parents[1] / "config" / "cmr" / "small.yaml"

@@ -14,7 +14,8 @@ from ltr2_cmr.degeneracy import DegeneracyConfig, analyse_scan, registration_cov
 from ltr2_core.se3 import from_xyz_rpy, from_xyz_yaw, invert, make_transform
 from ltr2_gtsam.noise import gaussian_from_covariance
 from ltr2_gtsam.route_db import Route
-from ltr2_ros.repeat import RepeatConfig, RepeatPipeline
+from ltr2_ros.repeat import RepeatPipeline
+from ltr2_ros.repeat_config import RepeatConfig
 
 
 def _wall(x0, y0, x1, y1, z1=2.5, step=0.1):
@@ -173,6 +174,7 @@ def _corridor_route(tmp_path):
     return Route.open(path, require_complete=True), T_route_l
 
 
+@pytest.mark.integration
 @pytest.mark.parametrize("enabled", [True, False])
 def test_corridor_repeat_follows_the_motion_not_a_biased_registration(tmp_path, enabled):
     route, T_route_l = _corridor_route(tmp_path)

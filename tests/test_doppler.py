@@ -23,7 +23,7 @@ from ltr2_cmr.doppler import (
     motion_prior,
     radar_velocity_from_base_twist,
 )
-from ltr2_cmr.frames import RadarFrame
+from ltr2_core.frames import RadarFrame
 
 CFG = DopplerConfig()
 NOISE = 0.03  # m/s, the simulated Oculii's Doppler noise
@@ -67,11 +67,11 @@ def _finite(est: EgoVelocity) -> bool:
 # -- configuration ----------------------------------------------------------------------------
 
 
-def test_config_defaults_are_the_papers_and_the_yaml_agrees():
+def test_config_defaults_are_the_papers_and_the_yaml_keeps_them():
     cfg = load_doppler_config()
     assert (cfg.min_sample, cfg.confidence, cfg.inlier_ratio, cfg.max_iterations) == (3, 0.99, 0.7, 120)
     assert cfg.inlier_threshold_mps == pytest.approx(0.10)
-    assert cfg == DopplerConfig()  # config/ltr2.yaml carries the same values as the schema
+    assert cfg == DopplerConfig()  # config/ltr2.yaml changes none of the schema's defaults
 
 
 def test_config_overrides_env_dir_and_unknown_keys(tmp_path, monkeypatch):

@@ -190,8 +190,8 @@ def sim_route(tmp_path_factory):
     one recorded repeat: the radar frames of a second drive of the same world, their registration
     outputs the truth except between 8 and 16 m of the route, where they are 0.45 m off to the
     side (a static change the network cannot explain)."""
-    from ltr2_cmr.frames import LidarFrame
     from ltr2_cmr.registration.cmr import CMRRegistration
+    from ltr2_core.frames import LidarFrame
     from ltr2_ros.teach import compact_scan, default_projector
     from ltr2_sim.simulator import Simulator
     from ltr2_sim.types import LidarScan, RadarScan

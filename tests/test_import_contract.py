@@ -35,7 +35,7 @@ def test_the_tree_keeps_the_contract():
 
 
 @pytest.mark.parametrize(("module", "line", "contract"), [
-    ("ltr2_gtsam/src/ltr2_gtsam/route_db.py", "import ltr2_cmr.frames", "Floors"),
+    ("ltr2_gtsam/src/ltr2_gtsam/route_db.py", "import ltr2_cmr.adapters", "Floors"),
     ("ltr2_ros/src/ltr2_ros/repeat_node.py", "import ltr2_sim.world", "Nothing a robot runs imports the simulator"),
     ("ltr2_core/src/ltr2_core/se3.py", "import ltr2_core.metrics", "No import circles"),
 ])

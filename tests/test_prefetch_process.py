@@ -13,7 +13,7 @@ import pytest
 from test_repeat_pipeline import _route_poses, _write_route
 
 from ltr2_gtsam.route_db import Route
-from ltr2_ros.repeat import RouteTargets
+from ltr2_ros.route_targets import RouteTargets
 
 
 class ProcessMethod:
@@ -52,6 +52,7 @@ def _wait_cached(targets, n, timeout_s=60.0):
     return False
 
 
+@pytest.mark.integration
 def test_process_prefetch_prepares_the_same_target_in_another_process(tmp_path):
     targets = _targets(tmp_path, ProcessMethod())
     try:
@@ -66,6 +67,7 @@ def test_process_prefetch_prepares_the_same_target_in_another_process(tmp_path):
         targets.close()
 
 
+@pytest.mark.integration
 def test_the_prefetch_process_starts_with_the_targets_not_at_the_first_switch(tmp_path):
     """A pool spawns on its first job; spawning sends the method down a pipe the child reads
     only after its imports, which held the first switch frame for over a second. The targets
@@ -78,6 +80,7 @@ def test_the_prefetch_process_starts_with_the_targets_not_at_the_first_switch(tm
         targets.close()
 
 
+@pytest.mark.integration
 def test_a_prefetch_process_that_dies_hands_over_to_a_thread(tmp_path, caplog):
     targets = _targets(tmp_path, ProcessMethod())
     try:
@@ -96,6 +99,7 @@ def test_a_prefetch_process_that_dies_hands_over_to_a_thread(tmp_path, caplog):
         targets.close()
 
 
+@pytest.mark.integration
 def test_a_target_the_process_has_not_finished_is_prepared_at_once(tmp_path):
     targets = _targets(tmp_path, ProcessMethod(delay_s=3.0))
     try:
@@ -108,6 +112,7 @@ def test_a_target_the_process_has_not_finished_is_prepared_at_once(tmp_path):
         targets.close()
 
 
+@pytest.mark.integration
 def test_a_result_that_cannot_come_back_falls_back_to_a_thread(tmp_path, caplog):
     targets = _targets(tmp_path, ProcessMethod(unpicklable=True))
     try:
@@ -134,11 +139,12 @@ def test_methods_without_the_flag_stay_on_a_thread(tmp_path):
         targets.close()
 
 
+@pytest.mark.integration
 def test_a_finished_prefetch_taken_before_its_callback_gives_the_target_not_the_message(tmp_path):
     """target() may meet a done future whose callback has not filed it yet: it unpacks it."""
     from concurrent.futures import Future
 
-    from ltr2_ros.repeat import _Prefetched
+    from ltr2_ros.route_targets import _Prefetched
 
     targets = _targets(tmp_path, ProcessMethod())
     try:
@@ -155,7 +161,7 @@ def test_a_finished_prefetch_taken_before_its_callback_gives_the_target_not_the_
 
 _ORPHAN_SCRIPT = """
 import multiprocessing as mp, os, sys, time
-from ltr2_ros.repeat import _exit_with_parent
+from ltr2_ros.route_targets import _exit_with_parent
 
 def worker(q):
     _exit_with_parent(os.getppid(), period_s=0.05)  # what the prefetch process's initializer does
@@ -171,6 +177,7 @@ if __name__ == "__main__":
 """
 
 
+@pytest.mark.integration
 def test_the_prefetch_process_ends_when_the_repeat_dies_without_closing_it(tmp_path):
     import subprocess
     import sys

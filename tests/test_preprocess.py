@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 import yaml
 
-from ltr2_cmr.frames import LidarFrame, RadarFrame
 from ltr2_cmr.preprocess import (
     CylindricalProjector,
     NormalizationConfig,
@@ -22,6 +21,7 @@ from ltr2_cmr.preprocess import (
     pseudo_radar_intensity,
     radar_power_db,
 )
+from ltr2_core.frames import LidarFrame, RadarFrame
 
 # Ring elevations of the Helios in ring order (ring 0 = -55°, ring 22 = 0°, ring 31 = +15°).
 HELIOS_ELEV = yaml.safe_load((default_config_dir() / "sensors" / "helios32.yaml").read_text())["ring_elevations_deg"]

@@ -12,7 +12,6 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from ltr2_cmr.frames import LidarFrame, RadarFrame
 from ltr2_cmr.registration import (
     METHODS,
     PreparedTarget,
@@ -23,6 +22,7 @@ from ltr2_cmr.registration import (
     load_registration_config,
     radar_covariances,
 )
+from ltr2_core.frames import LidarFrame, RadarFrame
 from ltr2_core.metrics import relative_pose_error
 
 ALL = sorted(METHODS)

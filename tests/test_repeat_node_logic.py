@@ -19,8 +19,8 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from ltr2_cmr.frames import RadarFrame
 from ltr2_cmr.registration.base import RegistrationResult
+from ltr2_core.frames import RadarFrame
 from ltr2_ros.cmr_server_node import RegistrationServer
 from ltr2_ros.registration_client import NodeRef, NodeRefs, NodeTarget, matrix_from_row_major, matrix_to_row_major
 from ltr2_ros.repeat_node import (

@@ -11,52 +11,17 @@ import numpy as np
 import pytest
 
 from ltr2_cmr.degeneracy import Degeneracy
-from ltr2_cmr.frames import RadarFrame
 from ltr2_cmr.registration.base import RegistrationResult
+from ltr2_core.frames import RadarFrame
 from ltr2_core.se3 import from_xyz_rpy, from_xyz_yaw, invert
 from ltr2_gtsam.route_db import CompactScan, Route, RouteWriter
 from ltr2_ros.health import HealthState
-from ltr2_ros.repeat import (
-    RepeatConfig,
-    RepeatError,
-    RepeatPipeline,
-    WheelNoiseConfig,
-    check_route_sensors,
-    prior_after_switch,
-    prior_same_node,
-)
+from ltr2_ros.repeat import RepeatPipeline, check_route_sensors
+from ltr2_ros.repeat_config import RepeatConfig, RepeatError, WheelNoiseConfig
 
 T_BL = from_xyz_yaw(0.05, 0.0, 0.62, 0.0)  # LiDAR on the base (as config/sensors/scout2.yaml)
 T_BR = from_xyz_yaw(0.32, 0.0, 0.30, 0.0)  # radar ahead of and below the LiDAR
 RATE = 14.0
-
-
-# ----------------------------------------------------------------------------- priors
-
-
-def test_eq12_prior_is_last_pose_composed_with_the_frame_motion():
-    T_ln_rm = from_xyz_rpy([-1.2, 0.3, -0.3], [0.01, -0.02, 0.2])
-    motion = from_xyz_yaw(0.085, 0.002, 0.0, 0.01)  # T_rm_r(m+1)
-    # hand-composed: radar m+1 in the node frame = (radar m in node) then (m+1 in m)
-    expected = np.eye(4)
-    expected[:3, :3] = T_ln_rm[:3, :3] @ motion[:3, :3]
-    expected[:3, 3] = T_ln_rm[:3, :3] @ motion[:3, 3] + T_ln_rm[:3, 3]
-    np.testing.assert_allclose(prior_same_node(T_ln_rm, motion), expected, atol=1e-12)
-    # the paper's form T D^-1 with D = T_r(m+1)_rm
-    D = invert(motion)
-    np.testing.assert_allclose(prior_same_node(T_ln_rm, motion), T_ln_rm @ np.linalg.inv(D), atol=1e-12)
-
-
-def test_eq9_prior_moves_the_estimate_to_the_next_node_through_the_teach_edge():
-    T_route_ln = from_xyz_yaw(10.0, 2.0, 0.1, 0.4)
-    T_route_lnext = from_xyz_yaw(11.8, 2.9, 0.15, 0.55)
-    edge = invert(T_route_ln) @ T_route_lnext  # stored in the teach graph
-    T_ln_rm = from_xyz_yaw(-0.4, 0.1, -0.3, 0.05)
-    motion = from_xyz_yaw(0.08, 0.0, 0.0, 0.02)
-    # hand-composed through the route frame: radar m+1 in route, then into node n+1
-    T_route_rnext = T_route_ln @ T_ln_rm @ motion
-    expected = np.linalg.inv(T_route_lnext) @ T_route_rnext
-    np.testing.assert_allclose(prior_after_switch(edge, T_ln_rm, motion), expected, atol=1e-9)
 
 
 # ----------------------------------------------------------------------------- synthetic route
@@ -179,7 +144,7 @@ def _drive(pipe, world, rng, steps: int, t0: float = 0.0, hook=None, wheel: bool
         step_T = from_xyz_yaw(v * dt * math.cos(w * dt / 2), v * dt * math.sin(w * dt / 2), 0.0, w * dt)
         world.T_route_base = world.T_route_base @ step_T
         world.last_step = step_T
-        if pipe.finished and abs(v) < 1e-3:
+        if pipe.state.finished and abs(v) < 1e-3:
             break
     return results
 
@@ -187,12 +152,75 @@ def _drive(pipe, world, rng, steps: int, t0: float = 0.0, hook=None, wheel: bool
 # ----------------------------------------------------------------------------- switch and closed loop
 
 
+class RecordingRegistration(TruthRegistration):
+    """A true registration that records what it is asked: (node, prior, prior_sigma_m) per call."""
+
+    def __init__(self, T_route_l: np.ndarray, world: SimpleNamespace) -> None:
+        super().__init__(T_route_l, world)
+        self.asked: list[tuple[int, np.ndarray, float | None]] = []
+
+    def register(self, target, radar, prior, prior_sigma_m=None):
+        self.asked.append((target.node, np.array(prior, copy=True), prior_sigma_m))
+        return super().register(target, radar, prior, prior_sigma_m)
+
+
+def test_the_registration_prior_is_eq12_on_the_same_node_and_eq9_after_a_switch(tmp_path):
+    """The prior a tracked frame's registration is handed: the last estimate in its node's frame
+    ``T_ln_rm`` moved by the frame motion ``D⁻¹ = T_rm_r(m+1)`` (eq. 12), and after a target switch
+    taken through the teach edge into the next node, ``T_l(n+1)_ln T_ln_rm D⁻¹`` (eq. 9). The motion
+    is given (the LiDAR-repeat path), so the test knows it exactly; the route is planar, so the
+    teach attitude leaves the prediction alone."""
+    T_route_l = _route_poses()
+    _write_route(tmp_path / "route.db", T_route_l)
+    route = Route.open(tmp_path / "route.db", require_complete=True)
+    world = SimpleNamespace(T_route_base=T_route_l[0] @ invert(T_BL) @ from_xyz_yaw(-0.5, 0.3, 0.0, 0.1))
+    method = RecordingRegistration(T_route_l, world)
+    pipe = RepeatPipeline(route, RepeatConfig(), method, T_BL, T_BR)
+    assert pipe.attitude is None
+    rng = np.random.default_rng(2)
+    v = w = 0.0
+    step_T = np.eye(4)
+    prev = None
+    same_node = after_switch = 0
+    for k in range(400):
+        D = invert(T_BR) @ step_T @ T_BR  # the radar's true motion T_r(m-1)_rm since the last frame
+        asked = len(method.asked)
+        res = pipe.process(_radar_frame(k / RATE, v, w, rng), motion=(D, np.eye(6) * 1e-4))
+        tracked = [a for a in method.asked[asked:] if a[2] == pipe.cfg.tracking_prior_sigma_m]
+        if prev is not None and prev.registration_node >= 0 and not res.relocalized:
+            assert len(tracked) == 1, "one tracked registration a frame"
+            n, prior, _ = tracked[0]
+            assert n == res.registration_node
+            n_prev = prev.registration_node
+            T_ln_rm = invert(T_route_l[n_prev]) @ prev.T_route_radar
+            if n == n_prev:
+                expected = T_ln_rm @ D  # eq. 12
+                same_node += 1
+            else:
+                edge = invert(T_route_l[n_prev]) @ T_route_l[n]  # the teach edge T_ln_l(n+1)
+                expected = invert(edge) @ T_ln_rm @ D  # eq. 9
+                after_switch += 1
+            np.testing.assert_allclose(prior, expected, atol=1e-9)
+            np.testing.assert_array_equal(res.T_node_radar_prior, prior)
+        if res.command is not None:
+            v, w = res.command.v, res.command.omega
+        dt = 1.0 / RATE
+        step_T = from_xyz_yaw(v * dt * math.cos(w * dt / 2), v * dt * math.sin(w * dt / 2), 0.0, w * dt)
+        world.T_route_base = world.T_route_base @ step_T
+        prev = res
+        if pipe.state.finished and abs(v) < 1e-3:
+            break
+    pipe.close()
+    assert same_node > 100 and after_switch >= 10, (same_node, after_switch)
+
+
+@pytest.mark.integration
 def test_closed_loop_with_true_registrations_reaches_the_end_and_switches_in_order(tmp_path):
     pipe, world, _, T_route_l = _pipeline(tmp_path)
     rng = np.random.default_rng(1)
     results = _drive(pipe, world, rng, steps=1400)
     assert results[0].relocalized, "the first frame localizes by place recognition"
-    assert pipe.finished, f"did not reach the end: state {results[-1].status.state} {results[-1].status.reason}"
+    assert pipe.state.finished, f"did not reach the end: state {results[-1].status.state} {results[-1].status.reason}"
     targets = [r.target_node for r in results]
     assert all(b >= a for a, b in zip(targets, targets[1:], strict=False)), "the target node never goes back"
     assert targets[-1] == len(T_route_l) - 1
@@ -203,6 +231,7 @@ def test_closed_loop_with_true_registrations_reaches_the_end_and_switches_in_ord
     assert results[-1].command.v == pytest.approx(0.0, abs=1e-6)
 
 
+@pytest.mark.integration
 def test_tracking_tells_the_registration_its_prediction_error_and_place_recognition_does_not(tmp_path):
     """The yaw search's fine stage weighs the start by the caller's prior error: the tracking
     frames hand over ``tracking_prior_sigma_m``, the place recognition (metres off) nothing,
@@ -216,6 +245,7 @@ def test_tracking_tells_the_registration_its_prediction_error_and_place_recognit
     assert sum(s is None for s in sigmas) >= 1 and sum(s == 0.05 for s in sigmas) >= 40
 
 
+@pytest.mark.integration
 @pytest.mark.parametrize("freeze", [True, False])
 def test_the_first_localization_freezes_the_start_up_objects_out_of_the_collector(tmp_path, freeze):
     """Full collections walk every tracked object (35-120 ms inside a frame with torch and a
@@ -225,7 +255,7 @@ def test_the_first_localization_freezes_the_start_up_objects_out_of_the_collecto
     gc.unfreeze()
     pipe, world, _, _ = _pipeline(tmp_path, RepeatConfig(freeze_gc_at_start=freeze))
     _drive(pipe, world, np.random.default_rng(1), steps=1)
-    assert pipe.initialized
+    assert pipe.state.initialized
     assert (gc.get_freeze_count() > 0) == freeze
 
 
@@ -234,31 +264,32 @@ def test_switch_with_lateral_offset_larger_than_delta_uses_the_behind_rule(tmp_p
     # put the robot 0.5 m to the side of node 3 (offset > δ = 0.12 m: the δ rule alone never fires)
     T_route_base_node3 = T_route_l[3] @ invert(T_BL)
     world.T_route_base = T_route_base_node3 @ from_xyz_yaw(-1.0, 0.5, 0.0, 0.0)
-    pipe.initialized = True
-    pipe.target = 3
-    pipe.last_T_route_s = world.T_route_base @ T_BR
+    pipe.state.initialized = True
+    pipe.state.target = 3
+    pipe.state.last_T_route_s = world.T_route_base @ T_BR
     assert not pipe._switch(), "node 3 is still ahead (1 m) of the robot"
     world.T_route_base = T_route_base_node3 @ from_xyz_yaw(0.05, 0.5, 0.0, 0.0)  # just past it, still 0.5 m aside
-    pipe.last_T_route_s = world.T_route_base @ T_BR
-    assert pipe._switch() and pipe.target == 4
+    pipe.state.last_T_route_s = world.T_route_base @ T_BR
+    assert pipe._switch() and pipe.state.target == 4
     # without the behind rule the paper's δ rule alone stalls at a lateral offset > δ
     pipe2, world2, _, _ = _pipeline(tmp_path / "b", RepeatConfig(switch_when_behind=False))
-    pipe2.initialized, pipe2.target = True, 3
-    pipe2.last_T_route_s = world.T_route_base @ T_BR
-    assert not pipe2._switch() and pipe2.target == 3
+    pipe2.state.initialized, pipe2.state.target = True, 3
+    pipe2.state.last_T_route_s = world.T_route_base @ T_BR
+    assert not pipe2._switch() and pipe2.state.target == 3
 
 
 def test_switch_by_delta_rule_when_on_the_node(tmp_path):
     pipe, world, _, T_route_l = _pipeline(tmp_path, RepeatConfig(switch_when_behind=False))
-    pipe.initialized, pipe.target = True, 5
+    pipe.state.initialized, pipe.state.target = True, 5
     world.T_route_base = T_route_l[5] @ invert(T_BL) @ from_xyz_yaw(-0.05, 0.05, 0.0, 0.0)  # 7 cm from node 5
-    pipe.last_T_route_s = world.T_route_base @ T_BR
-    assert pipe._switch() and pipe.target == 6
+    pipe.state.last_T_route_s = world.T_route_base @ T_BR
+    assert pipe._switch() and pipe.state.target == 6
 
 
 # ----------------------------------------------------------------------------- bad input
 
 
+@pytest.mark.integration
 def test_nan_points_are_dropped_and_the_frame_still_localizes(tmp_path):
     pipe, world, _, _ = _pipeline(tmp_path)
     rng = np.random.default_rng(2)
@@ -274,6 +305,7 @@ def test_nan_points_are_dropped_and_the_frame_still_localizes(tmp_path):
     assert results[-1].command.v > 0.1
 
 
+@pytest.mark.integration
 def test_radar_dropout_goes_lost_and_stops_then_relocalizes(tmp_path):
     pipe, world, method, _ = _pipeline(tmp_path)
     rng = np.random.default_rng(3)
@@ -295,6 +327,7 @@ def _sparse(k, f):  # a ramp's crest: the radar sees 12 points, all of them fini
     return RadarFrame(f.stamp, f.points[:12], f.doppler[:12], f.power_db[:12])
 
 
+@pytest.mark.integration
 def test_a_short_sparse_stretch_is_crossed_on_the_wheels_at_degraded_speed(tmp_path):
     pipe, world, _, _ = _pipeline(tmp_path)
     rng = np.random.default_rng(13)
@@ -306,15 +339,16 @@ def test_a_short_sparse_stretch_is_crossed_on_the_wheels_at_degraded_speed(tmp_p
     assert all(r.status.state == HealthState.DEGRADED for r in blind), [r.status.reason for r in blind]
     assert "blind on the wheels" in blind[-1].status.reason
     assert all(0.0 < r.command.v <= 0.5 * v_ok + 1e-6 for r in blind[1:])
-    assert 0.3 < pipe.blind_m < pipe.cfg.blind_dead_reckoning_m
+    assert 0.3 < pipe.state.blind_m < pipe.cfg.blind_dead_reckoning_m
     # the wheels carried the pose: the estimate is still where the robot is
     est, true = blind[-1].T_route_base, world.T_route_base @ invert(world.last_step)  # at the last frame
     assert np.linalg.norm(est[:2, 3] - true[:2, 3]) < 0.03
     after = _drive(pipe, world, rng, steps=10, t0=78 / RATE, wheel=True, v0=blind[-1].command.v)
-    assert pipe.blind_m == 0.0 and after[-1].status.may_drive and after[-1].command.v > 0.1
+    assert pipe.state.blind_m == 0.0 and after[-1].status.may_drive and after[-1].command.v > 0.1
     assert not any(r.relocalized for r in after), "tracking went on; no relocalization was needed"
 
 
+@pytest.mark.integration
 def test_a_long_sparse_stretch_stops_the_robot_at_the_blind_budget(tmp_path):
     cfg = RepeatConfig()
     cfg.blind_dead_reckoning_m = 0.3
@@ -324,7 +358,7 @@ def test_a_long_sparse_stretch_stops_the_robot_at_the_blind_budget(tmp_path):
     blind = _drive(pipe, world, rng, steps=40, t0=60 / RATE, hook=_sparse, wheel=True, v0=res[-1].command.v)
     assert blind[-1].status.state == HealthState.LOST
     assert blind[-1].command.v == 0.0 and blind[-1].command.omega == 0.0
-    assert pipe.blind_m == pytest.approx(0.3, abs=0.1)  # it stopped counting where the budget ran out
+    assert pipe.state.blind_m == pytest.approx(0.3, abs=0.1)  # it stopped counting where the budget ran out
 
 
 def _corridor_nodes(pipe, degenerate) -> None:
@@ -334,6 +368,7 @@ def _corridor_nodes(pipe, degenerate) -> None:
     pipe.targets.degeneracy = lambda n: deg if degenerate(n) else None
 
 
+@pytest.mark.integration
 def test_dead_reckoning_along_a_corridor_stops_the_robot_at_its_bound(tmp_path):
     cfg = RepeatConfig()
     cfg.health.max_weak_axis_dead_reckoning_m = 6.0
@@ -347,24 +382,26 @@ def test_dead_reckoning_along_a_corridor_stops_the_robot_at_its_bound(tmp_path):
     last = res[-1]
     assert last.status.state == HealthState.LOST and "degenerate" in last.status.reason
     assert last.command.v == 0.0 and last.command.omega == 0.0
-    assert not pipe.finished  # relocalizations against corridor nodes did not let it go on
-    assert pipe.dead_reckoning_m == 0.0  # they were accepted: it is the weak-axis bound that holds it
+    assert not pipe.state.finished  # relocalizations against corridor nodes did not let it go on
+    assert pipe.state.dead_reckoning_m == 0.0  # they were accepted: it is the weak-axis bound that holds it
     travelled = float(np.linalg.norm(world.T_route_base[:2, 3] - start))
-    assert 6.0 <= pipe.weak_axis_m < 7.0 and travelled < 7.5, (pipe.weak_axis_m, travelled)
+    assert 6.0 <= pipe.state.weak_axis_m < 7.0 and travelled < 7.5, (pipe.state.weak_axis_m, travelled)
 
 
+@pytest.mark.integration
 def test_a_registration_that_observes_the_axis_ends_the_corridor_dead_reckoning(tmp_path):
     cfg = RepeatConfig()
     cfg.health.max_weak_axis_dead_reckoning_m = 6.0
     pipe, world, _, T_route_l = _pipeline(tmp_path, cfg)
     _corridor_nodes(pipe, lambda n: n < 3)  # the first 4 m of nodes, then observed structure
     res = _drive(pipe, world, np.random.default_rng(22), steps=1400)
-    assert pipe.finished, res[-1].status.reason
+    assert pipe.state.finished, res[-1].status.reason
     peak = max(r.weak_axis_m for r in res)
     assert 2.0 < peak < 6.0 and res[-1].weak_axis_m == 0.0
     assert not any(r.status.state == HealthState.LOST for r in res[1:])
 
 
+@pytest.mark.integration
 def test_sparse_frames_without_wheels_or_with_nan_points_are_failures(tmp_path):
     pipe, world, _, _ = _pipeline(tmp_path)
     rng = np.random.default_rng(15)
@@ -383,6 +420,7 @@ def test_sparse_frames_without_wheels_or_with_nan_points_are_failures(tmp_path):
     assert bad[-1].status.state == HealthState.LOST and bad[-1].command.v == 0.0
 
 
+@pytest.mark.integration
 def test_a_frame_back_in_time_is_rejected_and_the_next_one_drives_on(tmp_path):
     pipe, world, _, _ = _pipeline(tmp_path)
     rng = np.random.default_rng(4)
@@ -395,6 +433,7 @@ def test_a_frame_back_in_time_is_rejected_and_the_next_one_drives_on(tmp_path):
     assert pipe.rejected == {"out_of_order": 1} and pipe.resets == 0
 
 
+@pytest.mark.integration
 def test_stale_radar_stops(tmp_path):
     pipe, world, _, _ = _pipeline(tmp_path)
     rng = np.random.default_rng(5)
@@ -403,6 +442,7 @@ def test_stale_radar_stops(tmp_path):
     assert status.state == HealthState.STOPPED and "stale" in status.reason and not status.may_drive
 
 
+@pytest.mark.integration
 def test_gross_registration_outlier_does_not_move_the_estimate(tmp_path):
     pipe, world, method, _ = _pipeline(tmp_path)
     rng = np.random.default_rng(6)
@@ -437,6 +477,7 @@ def test_missing_checkpoint_is_a_clear_error(tmp_path):
         build_registration("cmr", None, checkpoint=str(tmp_path / "nope.pt"))
 
 
+@pytest.mark.integration
 def test_local_relocalization_refuses_a_large_rotation(tmp_path):
     """After a loss, a registration that turns the dead-reckoned pose by more than
     max_local_correction_deg is not a fix (a 40-degree "fix" once drove the robot off the path)."""
@@ -453,6 +494,7 @@ def test_local_relocalization_refuses_a_large_rotation(tmp_path):
     assert pipe.relocalize_local(frame, turned) is not None
 
 
+@pytest.mark.integration
 def test_successive_local_relocalizations_share_one_budget(tmp_path):
     """Each relocalization inside max_local_correction_m, but together they may not walk the
     estimate away (parked-cars: five of them moved it 6.5 m down the track); tracking
@@ -464,14 +506,15 @@ def test_successive_local_relocalizations_share_one_budget(tmp_path):
     truth = world.T_route_base @ T_BR
     behind = truth @ from_xyz_yaw(-0.6, 0.0, 0.0, 0.0)  # dead-reckoned 0.6 m short
     assert pipe.relocalize_local(frame, behind) is not None  # a 0.6 m fix: inside 1 m
-    assert pipe.relocalization_used[0] == pytest.approx(0.6, abs=1e-6)
+    assert pipe.state.relocalization_used[0] == pytest.approx(0.6, abs=1e-6)
     assert pipe.relocalize_local(frame, behind) is None  # another 0.6 m: over the 1 m budget
     assert pipe.relocalize_local(frame, truth @ from_xyz_yaw(-0.3, 0.0, 0.0, 0.0)) is not None  # 0.3 m fits
     results = _drive(pipe, world, rng, steps=200, t0=31 / RATE)  # tracking well again
     assert sum(r.registration_ok for r in results) > 150
-    assert pipe.relocalization_used == (0.0, 0.0)
+    assert pipe.state.relocalization_used == (0.0, 0.0)
 
 
+@pytest.mark.integration
 def test_a_stopped_robot_whose_local_relocalizations_fail_gets_its_budget_back(tmp_path):
     """Standing still, the robot neither dead-reckons nor tracks; after
     local_attempts_before_reset failed local attempts the budget is whole again."""
@@ -483,16 +526,16 @@ def test_a_stopped_robot_whose_local_relocalizations_fail_gets_its_budget_back(t
     for k in range(12):
         res = pipe.process(_radar_frame(t + k / RATE, 0.0, 0.0, rng))
     assert res.command.v == 0.0 and pipe.health.status().request_relocalization
-    pipe.relocalization_used = (1.0, 10.0)  # spent: no local fix can be accepted
+    pipe.state.relocalization_used = (1.0, 10.0)  # spent: no local fix can be accepted
     method.fail = False
-    n = pipe.cfg.place_recognition.local_attempts_before_reset - pipe._local_failures  # attempts left
+    n = pipe.cfg.place_recognition.local_attempts_before_reset - pipe.state.local_failures  # attempts left
     assert n > 0
     relocalized = []
     for k in range(12, 12 + n + 3):
         relocalized.append(pipe.process(_radar_frame(t + k / RATE, 0.0, 0.0, rng)).relocalized)
     assert not any(relocalized[:n]), "the spent budget refuses every local fix"
     assert any(relocalized[n:]), "then the whole budget lets the fix in"
-    assert pipe.relocalization_used[0] < 1.0
+    assert pipe.state.relocalization_used[0] < 1.0
 
 
 class _CountingMethod:
@@ -518,7 +561,7 @@ class _CountingMethod:
 
 @pytest.mark.parametrize("background", [False, True])
 def test_route_targets_prefetch_gives_the_same_targets(tmp_path, background):
-    from ltr2_ros.repeat import RouteTargets
+    from ltr2_ros.route_targets import RouteTargets
 
     T_route_l = _route_poses()
     _write_route(tmp_path / "route.db", T_route_l)
@@ -560,7 +603,7 @@ def test_first_localization_in_an_aliased_corridor_takes_the_route_start(tmp_pat
 
 
 def test_repeat_config_overrides_reach_keys_the_yaml_leaves_out(tmp_path):
-    from ltr2_ros.repeat import load_repeat_config
+    from ltr2_ros.repeat_config import load_repeat_config
 
     (tmp_path / "ltr2.yaml").write_text("repeat:\n  switch_delta_m: 0.2\n")
     cfg = load_repeat_config(tmp_path / "ltr2.yaml", {"repeat.doppler_roll_pitch_sigma_deg": 1.5,
@@ -570,6 +613,7 @@ def test_repeat_config_overrides_reach_keys_the_yaml_leaves_out(tmp_path):
         load_repeat_config(tmp_path / "ltr2.yaml", {"nonsense": 1})
 
 
+@pytest.mark.integration
 @pytest.mark.parametrize("drop", [True, False])
 def test_moving_points_are_kept_out_of_the_registration(tmp_path, drop):
     """A walking person's returns (Doppler off the ego-motion's by 1.5 m/s) are the consensus's
@@ -606,6 +650,7 @@ def test_moving_points_are_kept_out_of_the_registration(tmp_path, drop):
     assert results[-1].status.state is HealthState.OK and results[-1].command.v > 0.1
 
 
+@pytest.mark.integration
 @pytest.mark.parametrize("gate", [True, False])
 def test_wheel_velocity_keeps_the_doppler_fit_off_a_crowd(tmp_path, gate):
     """A crowd walking beside the robot outnumbers the static points (250 against 150), so the
@@ -696,7 +741,7 @@ def test_on_a_3d_route_frames_get_the_ground_as_a_prior(tmp_path):
     they were. Off, or on a planar route: no prior."""
     import gtsam
 
-    from ltr2_ros.repeat import TerrainPriorConfig
+    from ltr2_ros.repeat_config import TerrainPriorConfig
 
     _ramp_route(tmp_path / "ramp.db", pitch_deg=-10.0)
     route = Route.open(tmp_path / "ramp.db", require_complete=True)
@@ -742,6 +787,7 @@ def test_wheel_noise_model_sigmas_follow_the_motion():
     assert sig[2] < 0.2 * fixed.fixed_sigmas[2]  # a straight frame: far tighter than the fixed 0.005 rad
 
 
+@pytest.mark.integration
 def test_wheels_hold_the_heading_against_a_drifting_registration(tmp_path):
     """Registrations whose heading drifts 6 deg over 100 frames (~8 m; the small network on
     `riverbank`'s last nodes), true wheel odometry, its covariance left to the pipeline
@@ -787,6 +833,7 @@ class _NodeWithoutTarget(TruthRegistration):
         return super().register(target, radar, prior)
 
 
+@pytest.mark.integration
 @pytest.mark.parametrize("stand_in", [2, 0])
 def test_a_node_without_a_usable_target_is_stood_in_for_by_the_next(tmp_path, stand_in):
     T_route_l = _route_poses()
@@ -799,7 +846,7 @@ def test_a_node_without_a_usable_target_is_stood_in_for_by_the_next(tmp_path, st
     results = _drive(pipe, world, np.random.default_rng(1), steps=1400)
     on_bad = [r for r in results if r.registration_node == method.bad]
     if stand_in:
-        assert pipe.finished
+        assert pipe.state.finished
         assert not on_bad, "no frame registered against the node without a target"
         assert any(r.registration_node == method.bad + 1 for r in results)
         assert all(r.status.state != HealthState.LOST for r in results)

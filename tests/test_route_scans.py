@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ltr2_cmr.frames import LidarFrame
+from ltr2_core.frames import LidarFrame
 from ltr2_gtsam.route_db import CompactScan
 from ltr2_ros.teach import compact_scan, default_projector, scan_to_frame
 

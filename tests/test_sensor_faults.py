@@ -21,11 +21,11 @@ from test_repeat_pipeline import RATE, _drive, _pipeline, _radar_frame
 
 from ltr2_cmr.adapters import StampError, lidar_from_pointcloud2, radar_from_pointcloud
 from ltr2_cmr.deskew import deskew
-from ltr2_cmr.frames import FrameError, LidarFrame, RadarFrame
+from ltr2_core.frames import FrameError, LidarFrame, RadarFrame
 from ltr2_core.se3 import from_xyz_yaw
 from ltr2_core.validate import ConfigError, check_config
 from ltr2_ros.health import REJECT_REASONS, HealthConfig, HealthMonitor, HealthState
-from ltr2_ros.repeat import RepeatConfig, load_repeat_config
+from ltr2_ros.repeat_config import RepeatConfig, load_repeat_config
 from ltr2_ros.repeat_node import ReasonLog, RepeatNodeParams, input_counts, status_dict
 from ltr2_sim.config import load_sim_config
 
@@ -260,6 +260,7 @@ def _drive_clocked(pipe, world, rng, steps: int, t0: float) -> list:
 T_LAST = T0 + 29 / RATE  # the last good frame of the run below
 
 
+@pytest.mark.integration
 @pytest.mark.parametrize("bad_stamp, reason", [
     (math.nan, "invalid_stamp"), (math.inf, "invalid_stamp"), (0.0, "past_stamp"), (T_LAST + 1e6, "future_stamp"),
     (T_LAST - 20.0, "past_stamp"), (T_LAST - 0.5 / RATE, "out_of_order"), (T_LAST, "out_of_order"),
@@ -271,11 +272,12 @@ def test_a_bad_frame_mid_run_is_rejected_counted_and_the_next_frame_drives_on(tm
     assert res[-1].status.may_drive and res[-1].command.v > 0.1
     t_last = T_LAST
     now = t_last + 0.5 / RATE
-    before = (pipe.target, pipe.m, pipe.last_T_route_s.copy())
+    before = (pipe.state.target, pipe.state.m, pipe.state.last_T_route_s.copy())
     bad = pipe.process(_good(bad_stamp, rng), now=now)
     assert bad.rejected == reason and bad.command is None and bad.message
     assert bad.status.may_drive and not bad.status.reset_required and bad.status.state == res[-1].status.state
-    assert (pipe.target, pipe.m) == before[:2] and np.array_equal(pipe.last_T_route_s, before[2])  # untouched
+    st = pipe.state  # untouched:
+    assert (st.target, st.m) == before[:2] and np.array_equal(st.last_T_route_s, before[2])
     assert pipe.rejected == {reason: 1} and pipe.resets == 0
     row = bad.log_row()
     assert row["rejected"] == reason and "pose" not in row
@@ -283,12 +285,13 @@ def test_a_bad_frame_mid_run_is_rejected_counted_and_the_next_frame_drives_on(tm
     assert not good.rejected and good.registration_ok and good.status.may_drive and good.command.v > 0.1
 
 
+@pytest.mark.integration
 def test_a_clock_that_jumps_back_resets_the_repeat_by_itself_and_it_drives_again(tmp_path) -> None:
     pipe, world, _, _ = _pipeline(tmp_path)
     rng = np.random.default_rng(22)
     _drive_clocked(pipe, world, rng, 30, T0)
-    assert pipe.initialized and pipe.m > 0 and pipe.last_run is None
-    target = pipe.target
+    assert pipe.state.initialized and pipe.state.m > 0 and pipe.last_run is None
+    target = pipe.state.target
     again = _drive_clocked(pipe, world, rng, 12, T0 - 100.0)  # rosbag play --loop: ROS time went back
     assert "clock jumped back" in again[0].reset and pipe.resets == 1 and not again[0].rejected
     assert pipe.last_run == {"finished": False, "target_node": target, "localized": True}  # the run before
@@ -298,11 +301,12 @@ def test_a_clock_that_jumps_back_resets_the_repeat_by_itself_and_it_drives_again
     # the stale timer sees it first: the same reset, then the frames go on
     t = T0 - 100.0 + 12 / RATE
     st = pipe.check_stale(t - 60.0)
-    assert st.state is HealthState.LOST and pipe.resets == 2 and not pipe.initialized
+    assert st.state is HealthState.LOST and pipe.resets == 2 and not pipe.state.initialized
     res = _drive_clocked(pipe, world, rng, 5, t - 60.0)
     assert res[0].relocalized and res[-1].status.may_drive
 
 
+@pytest.mark.integration
 def test_without_a_clock_the_pipeline_checks_against_the_last_frame(tmp_path) -> None:
     pipe, world, _, _ = _pipeline(tmp_path)
     rng = np.random.default_rng(23)
@@ -315,6 +319,7 @@ def test_without_a_clock_the_pipeline_checks_against_the_last_frame(tmp_path) ->
     assert pipe.rejected == {"future_stamp": 1, "out_of_order": 1}
 
 
+@pytest.mark.integration
 def test_nan_powers_are_dropped_and_a_frame_without_power_is_processed(tmp_path) -> None:
     pipe, world, _, _ = _pipeline(tmp_path)
     rng = np.random.default_rng(24)

@@ -360,14 +360,14 @@ def test_lidar_baseline_reaches_the_end_in_clear_air_and_is_lost_in_smoke(clear_
 
     clear = run_closed_loop(ClosedLoopConfig(route=str(clear_route), method="lidar-gicp"), tmp_path / "clear",
                             progress=False)
-    assert clear["mode"] == "lidar" and clear["success"], clear["failure"]
-    assert clear["end_distance_m"] < 1.0 and clear["localization_error_m"] < 0.3
-    assert clear["registration_accept_rate"] > 0.9
+    assert clear.mode == "lidar" and clear.success, clear.failure
+    assert clear.end_distance_m < 1.0 and clear.localization_error_m < 0.3
+    assert clear.registration_accept_rate > 0.9
     smoke = run_closed_loop(ClosedLoopConfig(route=str(fixed_route[0]), method="lidar-gicp", max_stop_s=3.0),
                             tmp_path / "smoke", progress=False)
-    assert not smoke["success"] and smoke["failure"].startswith("stopped for 3 s ("), smoke["failure"]
-    assert smoke["max_run_distance_m"] < 0.2 * smoke["route_length_m"]
-    assert smoke["registration_accept_rate"] < 0.2
+    assert not smoke.success and smoke.failure.startswith("stopped for 3 s ("), smoke.failure
+    assert smoke.max_run_distance_m < 0.2 * smoke.route_length_m
+    assert smoke.registration_accept_rate < 0.2
 
 
 @pytest.mark.integration
@@ -378,8 +378,8 @@ def test_repeat_closed_loop_fails_a_run_that_stops_short_of_the_end(fixed_route,
 
     r = run_closed_loop(ClosedLoopConfig(route=str(fixed_route[0]), max_end_distance_m=0.0), tmp_path / "end",
                         progress=False)
-    assert not r["success"] and r["failure"].startswith(f"stopped {r['end_distance_m']:.2f} m from the route's end")
-    assert r["max_run_distance_m"] >= 0.9 * r["route_length_m"]  # it drove the route: only the end check failed
+    assert not r.success and r.failure.startswith(f"stopped {r.end_distance_m:.2f} m from the route's end")
+    assert r.max_run_distance_m >= 0.9 * r.route_length_m  # it drove the route: only the end check failed
 
 
 @pytest.mark.integration
@@ -426,10 +426,10 @@ def test_repeat_closed_loop_stops_at_its_wall_clock_budget(fixed_route, tmp_path
         assert torch.get_num_threads() == 1
     finally:
         torch.set_num_threads(before)
-    assert not r["success"] and r["failure"].startswith("wall-clock budget of 1 s spent at ")
-    assert r["max_run_distance_m"] < 0.9 * r["route_length_m"]
+    assert not r.success and r.failure.startswith("wall-clock budget of 1 s spent at ")
+    assert r.max_run_distance_m < 0.9 * r.route_length_m
     saved = json.loads((out / "results.json").read_text())
-    assert saved["failure"] == r["failure"] and saved["closed_loop"]["torch_threads"] == 1
+    assert saved["failure"] == r.failure and saved["closed_loop"]["torch_threads"] == 1
 
 
 def test_repeat_set_overrides_split_between_the_repeat_and_the_registration():
@@ -437,7 +437,7 @@ def test_repeat_set_overrides_split_between_the_repeat_and_the_registration():
     and a key neither knows is refused."""
     from ltr2_cmr.registration import load_registration_config
     from ltr2_ros.closed_loop import split_overrides
-    from ltr2_ros.repeat import load_repeat_config
+    from ltr2_ros.repeat_config import load_repeat_config
 
     rep, reg = split_overrides({"registration.cmr_plane.iterations": 0, "registration.yaw_search.enabled": False,
                                 "tracking.speed_mps": 0.4})

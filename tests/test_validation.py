@@ -264,7 +264,7 @@ def _schema_loaders():
     from ltr2_gtsam.node_selection import NodeSelectionConfig
     from ltr2_gtsam.repeat_graph import RepeatGraphConfig
     from ltr2_gtsam.teach_graph import TeachGraphConfig
-    from ltr2_ros.repeat import load_repeat_config
+    from ltr2_ros.repeat_config import load_repeat_config
     from ltr2_ros.teach import load_teach_config
     from ltr2_ros.tracking import TrackingConfig
     from ltr2_sim.config import load_sim_config

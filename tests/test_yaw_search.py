@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from ltr2_cmr.frames import LidarFrame, RadarFrame
 from ltr2_cmr.registration import build_registration, load_registration_config
 from ltr2_cmr.registration.yaw_search import YawSearchConfig, build_field, yaw_search
+from ltr2_core.frames import LidarFrame, RadarFrame
 
 GROUND_Z = -1.0  # the LiDAR 1 m above the ground
 

@@ -1,4 +1,4 @@
-"""Driver messages and dataset files -> :class:`~ltr2_cmr.frames.LidarFrame` / ``RadarFrame``.
+"""Driver messages and dataset files -> :class:`~ltr2_core.frames.LidarFrame` / ``RadarFrame``.
 
 No ROS imports: messages are duck-typed objects with the standard ``sensor_msgs`` field
 names, so rospy messages and rosbags-deserialised ones both work (``data`` as ``bytes``
@@ -43,7 +43,7 @@ Dataset files (no header: ``stamp`` and ``frame_id`` are arguments):
   ``mapToCamera``, ``UTMToCamera`` (16 numbers, row-major). The devkit reads
   ``odomToCamera`` as ``T_odom_camera`` (maps camera points into odom), likewise the others.
 
-Every failure raises :class:`~ltr2_cmr.frames.FrameError` with a one-line message;
+Every failure raises :class:`~ltr2_core.frames.FrameError` with a one-line message;
 empty or all-NaN clouds are not failures: they give 0-point frames.
 
 Faulty values. A header stamp that is no time (missing, not finite, negative) raises
@@ -70,9 +70,8 @@ from typing import Any
 
 import numpy as np
 
+from ltr2_core.frames import FrameError, LidarFrame, RadarFrame
 from ltr2_core.layouts import channels_to_structured, cloud_to_structured
-
-from .frames import FrameError, LidarFrame, RadarFrame
 
 #: LiDAR layouts: required logical fields and the driver's point_step (None: any).
 LIDAR_LAYOUTS: dict[str, tuple[tuple[str, ...], int | None]] = {

@@ -12,7 +12,7 @@ record time (``start <= t < stop``). "Record" stamps are the times the recorder 
 not a full deserialisation). The simulator writes both equal; on a real robot they differ
 by the transport latency — pair frames by header stamps.
 
-Failures raise :class:`BagError` (a :class:`~ltr2_cmr.frames.FrameError`), damaged bags
+Failures raise :class:`BagError` (a :class:`~ltr2_core.frames.FrameError`), damaged bags
 included: whatever ``rosbags`` raises while it opens or reads one (``ReaderError``, its
 internal asserts, a ``KeyError`` for a connection id that a flipped byte invented) becomes
 a one-line ``BagError``. A ROS bag stores no checksums, so a changed byte inside a
@@ -43,8 +43,9 @@ from rosbags.rosbag1 import Reader
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from scipy.spatial.transform import Rotation, Slerp
 
+from ltr2_core.frames import FrameError, LidarFrame, RadarFrame
+
 from .adapters import _cfg, lidar_from_pointcloud2, radar_from_pointcloud, radar_from_pointcloud2, stamp_to_sec
-from .frames import FrameError, LidarFrame, RadarFrame
 
 TF_MESSAGE_MSG = "geometry_msgs/TransformStamped[] transforms\n"
 TF_MESSAGE_TYPE = "tf2_msgs/msg/TFMessage"

@@ -13,7 +13,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from ltr2_cmr.frames import FrameError, LidarFrame
+from ltr2_core.frames import FrameError, LidarFrame
 from ltr2_core.se3 import invert
 
 
@@ -25,7 +25,7 @@ def deskew(frame: LidarFrame, pose_at: Callable[[np.ndarray], np.ndarray], t_ref
     ``time_bins`` bins of firing time (a column group) so only K poses are evaluated.
     Points whose time is not finite cannot be placed in time and are left out of the
     result (the driver adapter drops them already, counted); a reference time that is not
-    finite raises :class:`~ltr2_cmr.frames.FrameError`, before any pose is asked for.
+    finite raises :class:`~ltr2_core.frames.FrameError`, before any pose is asked for.
     """
     if frame.timestamps is None or len(frame) == 0:
         return frame

@@ -24,7 +24,7 @@ from typing import Any, NamedTuple
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from ltr2_core.config import read_section
+from ltr2_core.config import build_model, load_section
 
 STATUSES = ("ok", "zero_velocity", "too_few_points", "ill_conditioned", "no_consensus")
 VALID_STATUSES = ("ok", "zero_velocity")
@@ -64,17 +64,13 @@ class DopplerConfig(BaseModel):
     def from_yaml_dict(cls, data: dict[str, Any] | None, overrides: dict[str, Any] | None = None) -> DopplerConfig:
         """From the ``doppler`` section, or from a whole ``ltr2.yaml`` mapping holding one.
 
-        ``overrides`` keys are field names, optionally prefixed ``doppler.``.
+        ``overrides`` keys are field names, optionally prefixed ``doppler.``
+        (:func:`ltr2_core.config.build_model`).
         """
         data = dict(data or {})
         if isinstance(data.get("doppler"), dict):
             data = dict(data["doppler"])
-        for key, value in (overrides or {}).items():
-            name = key[len("doppler."):] if key.startswith("doppler.") else key
-            if name not in cls.model_fields:
-                raise KeyError(f"unknown config key 'doppler.{name}'")
-            data[name] = value
-        return cls(**data)
+        return build_model(cls, data, overrides, prefix="doppler")
 
 
 def load_doppler_config(path: Path | str | None = None, overrides: dict[str, Any] | None = None) -> DopplerConfig:
@@ -83,8 +79,7 @@ def load_doppler_config(path: Path | str | None = None, overrides: dict[str, Any
     Default: ``ltr2.yaml`` in :func:`default_config_dir`. A missing section gives the
     paper's defaults; unknown keys are an error (``extra="forbid"``).
     """
-    section = read_section(path, "doppler")
-    return DopplerConfig.from_yaml_dict(section, overrides)
+    return load_section("doppler", DopplerConfig, path, overrides)
 
 
 @dataclass
@@ -229,7 +224,7 @@ def estimate_ego_velocity(frame_or_arrays: Any, cfg: DopplerConfig | None = None
                           rng: np.random.Generator | int | None = None, prior=None) -> EgoVelocity:
     """RANSAC ego-velocity of the radar from one frame's Doppler (paper eq. 10-11).
 
-    ``frame_or_arrays``: a :class:`~ltr2_cmr.frames.RadarFrame`, anything with
+    ``frame_or_arrays``: a :class:`~ltr2_core.frames.RadarFrame`, anything with
     ``points`` (or ``xyz``) and ``doppler`` (the simulator's RadarScan), or a pair
     ``(points (N,3), doppler (N,))``; Doppler in the project's sign (positive receding).
 

@@ -59,7 +59,8 @@ class LidarAttitudeConfig(BaseModel):
     voxel_m: list[float] = Field(default_factory=lambda: [0.6, 0.3])
     max_correspondence_m: list[float] = Field(default_factory=lambda: [1.5, 0.6])
     max_iterations: int = Field(30, ge=1)
-    #: a registration matching a smaller fraction of the key frame's points is dropped
+    #: a registration matching a smaller fraction of the key frame's points is dropped (a crest
+    #: hides most of the next scan: 0.10-0.20 seen with a right match)
     min_fitness: float = Field(0.08, ge=0.0, le=1.0)
     #: ... and one that moves this far from the odometry increment in x/y or yaw
     max_horizontal_deviation_m: float = Field(0.5, gt=0.0)

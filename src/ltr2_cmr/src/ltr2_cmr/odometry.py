@@ -38,8 +38,8 @@ from dataclasses import dataclass
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from ltr2_cmr.frames import FrameError, LidarFrame
 from ltr2_cmr.lidar_attitude import LidarAttitudeConfig
+from ltr2_core.frames import FrameError, LidarFrame
 from ltr2_core.se3 import invert
 
 __all__ = ["OdometryError", "TeachOdometryConfig", "KissOdometry", "OdometryTrack", "odometry_from_topic",
@@ -72,7 +72,9 @@ class TeachOdometryConfig(BaseModel):
     min_height_m: float | None = None
     max_frame_translation_m: float = Field(1.0, gt=0.0)  #: a larger jump between 10 Hz frames is a lost track
     max_gap_s: float = Field(0.5, gt=0.0)  #: a larger gap between LiDAR frames is a dropped sensor
-    #: rescale the odometry's translations to the teach radar's Doppler forward speed
+    #: rescale the odometry's translations to the teach radar's Doppler forward speed (beyond the
+    #: paper; :func:`doppler_scale_correction`): wheel slip makes the Scout's odometry long (the
+    #: simulator's 1 %), and a featureless corridor leaves nothing else to fix it
     doppler_scale: bool = True
     doppler_scale_window_m: float = Field(40.0, gt=0.0)  #: path length over which one scale is fitted
     doppler_scale_min_speed_mps: float = Field(0.3, ge=0.0)  #: slower samples carry no scale
@@ -98,7 +100,9 @@ class TeachOdometryConfig(BaseModel):
     plausibility_max_length_error: float = Field(0.1, gt=0.0, lt=1.0, allow_inf_nan=False)
     #: fewer valid radar frames (or a drive shorter than 1 m by both): no verdict, the route is built
     plausibility_min_samples: int = Field(20, ge=1)
-    #: roll, pitch and z of a planar (wheel) odometry from LiDAR key-frame registrations
+    #: roll, pitch and z of a planar (wheel) odometry from LiDAR key-frame registrations (beyond
+    #: the paper; ltr2_cmr.lidar_attitude): without them a route over ramps has flat nodes whose
+    #: scans are pitched by the terrain (median 4 deg, up to 23 deg between nodes on slopes)
     lidar_attitude: LidarAttitudeConfig = Field(default_factory=LidarAttitudeConfig)
 
     @field_validator("source")

@@ -24,11 +24,14 @@ class CmrPlaneConfig(BaseModel):
     sigma_residual_m: float = Field(0.05, gt=0.0)  #: one point's residual noise, against the prior below
     prior_sigma_t_m: float = Field(0.1, gt=0.0)  #: per horizontal axis: how far the steps may leave the network
     prior_sigma_yaw_deg: float = Field(1.5, gt=0.0)
-    window: tuple[int, int] = (5, 15)  #: full-resolution LiDAR pixels searched (rows, cols), odd
+    #: full-resolution LiDAR pixels searched around each radar point (rows, cols), odd
+    window: tuple[int, int] = (5, 15)
     k: int = Field(8, ge=3)  #: nearest LiDAR pixels per radar point, for its plane
     min_neighbours: int = Field(5, ge=3)
     max_planarity: float = Field(0.1, gt=0.0, le=1.0)  #: smallest / middle eigenvalue above: not a plane
-    refit_planes: bool = True  #: new neighbours and planes every step (false: the first step's planes)
+    #: new neighbours and planes every step; false: the first step's planes (3.5 ms less a
+    #: frame, validation RTE 0.144 against 0.136 m)
+    refit_planes: bool = True
 
     @field_validator("window")
     @classmethod

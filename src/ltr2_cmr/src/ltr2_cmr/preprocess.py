@@ -52,8 +52,8 @@ import numpy as np
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from ltr2_cmr.frames import LidarFrame, RadarFrame
-from ltr2_core.config import apply_overrides, default_config_dir, read_section
+from ltr2_core.config import default_config_dir, load_section
+from ltr2_core.frames import LidarFrame, RadarFrame
 
 __all__ = [
     "NormalizationConfig",
@@ -85,11 +85,14 @@ class _Model(BaseModel):
 class NormalizationConfig(_Model):
     """How each modality's intensity is brought to [0, 1] (separately, per frame)."""
 
+    #: robust_max (x / p_high, keeps eq. 9's proportionality) | log_minmax | fixed
     method: Literal["robust_max", "log_minmax", "fixed"] = "robust_max"
     percentile_low: float = Field(1.0, ge=0.0, le=100.0)  #: log_minmax only
     percentile_high: float = Field(99.0, ge=0.0, le=100.0)  #: robust_max and log_minmax
-    lidar_fixed_scale: float = Field(255.0, gt=0.0)  #: fixed: LiDAR driver units (rslidar 0..255)
-    radar_fixed_scale: float = Field(500.0, gt=0.0)  #: fixed: pseudo radar units, sqrt(linear SNR)
+    #: fixed: x / scale (per-dataset statistics); LiDAR driver units (rslidar 0..255)
+    lidar_fixed_scale: float = Field(255.0, gt=0.0)
+    #: fixed: pseudo radar units, sqrt(linear SNR): 500 is a 54 dB return (about p99 in the simulator)
+    radar_fixed_scale: float = Field(500.0, gt=0.0)
 
     @model_validator(mode="after")
     def _check_percentiles(self) -> NormalizationConfig:
@@ -101,20 +104,22 @@ class NormalizationConfig(_Model):
 class PreprocessConfig(_Model):
     """``preprocess:`` section of ``config/ltr2.yaml`` (paper Sec. IV-A, Tab. param)."""
 
-    theta_mask_deg: float = Field(135.0, gt=0.0, le=360.0)  #: full azimuth width of the LiDAR mask
+    #: full azimuth width of the LiDAR mask around the prior (the radar's FOV widened)
+    theta_mask_deg: float = Field(135.0, gt=0.0, le=360.0)
     elevation_mask_deg: tuple[float, float] = (-30.0, 30.0)  #: widened elevation band, radar frame
     min_range_m: float = Field(0.0, ge=0.0)  #: from the prior radar pose (both modalities)
     max_range_m: float = Field(80.0, gt=0.0)  #: from the prior radar pose (both modalities)
-    atmospheric_alpha_per_km: float = Field(0.03, ge=0.0)  #: alpha of eq. 8
-    image_rows: int = Field(32, gt=0)
-    image_cols: int = Field(675, gt=0)
-    rows_by_ring: bool = True  #: a point's ring index picks its row where it has one
+    atmospheric_alpha_per_km: float = Field(0.03, ge=0.0)  #: alpha of eq. 8 (the pseudo radar intensity)
+    image_rows: int = Field(32, gt=0)  #: the Helios-32's rings
+    image_cols: int = Field(675, gt=0)  #: 360 deg / 675 columns
+    #: non-uniform beams: a point's ring index picks its row (one row per ring) where it has one
+    rows_by_ring: bool = True
     lidar_config: str = "sensors/helios32.yaml"  #: ring elevations come from here (config dir)
     ring_elevations_deg: list[float] | None = None  #: explicit ring table, overrides lidar_config
     fov_up_deg: float = 15.0  #: uniform rows when there is no ring table
     fov_down_deg: float = -55.0
     row_margin_deg: float = Field(2.0, ge=0.0)  #: beyond the outermost rings: not projected
-    normalization: NormalizationConfig = NormalizationConfig()
+    normalization: NormalizationConfig = NormalizationConfig()  #: each modality separately, per frame, to [0, 1]
 
     @model_validator(mode="after")
     def _check(self) -> PreprocessConfig:
@@ -138,9 +143,7 @@ def load_preprocess_config(path: str | Path | None = None, overrides: dict[str, 
     ``overrides`` are dotted keys relative to the section (``{"normalization.method":
     "fixed"}``; a leading ``preprocess.`` is accepted); an unknown key raises KeyError.
     """
-    tree = PreprocessConfig(**read_section(path, "preprocess")).model_dump()
-    apply_overrides(tree, overrides, prefix="preprocess")
-    return PreprocessConfig(**tree)
+    return load_section("preprocess", PreprocessConfig, path, overrides)
 
 
 # -- transforms and FOV crop -----------------------------------------------------------

@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from ltr2_cmr.frames import LidarFrame
+from ltr2_core.frames import LidarFrame
 
 _PROJECTOR: Any = None
 

@@ -39,7 +39,6 @@ import numpy as np  # noqa: E402
 from matplotlib.colors import PowerNorm  # noqa: E402
 from scipy.stats import wasserstein_distance  # noqa: E402
 
-from ltr2_cmr.frames import LidarFrame, RadarFrame  # noqa: E402
 from ltr2_cmr.preprocess import (  # noqa: E402
     CylindricalProjector,
     PreprocessConfig,
@@ -52,6 +51,7 @@ from ltr2_cmr.preprocess import (  # noqa: E402
     pseudo_radar_intensity,
     radar_power_db,
 )
+from ltr2_core.frames import LidarFrame, RadarFrame  # noqa: E402
 
 RawKind = Literal["linear", "db"]
 KINDS = ("raw_radar", "pseudo_radar", "lidar")

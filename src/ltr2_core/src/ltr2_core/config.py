@@ -2,17 +2,30 @@
 sections, and dotted-key overrides (``{"radar.fading_sigma_db": 6}``) from the CLI or launch
 arguments.
 
-Each package keeps its own pydantic schema; this module only finds, reads and patches the
-trees those schemas are built from, so every config is read and overridden the same way.
+Each package keeps its own pydantic schema, and the schema holds every default (with the
+doc comment that explains it): ``config/ltr2.yaml`` keeps only what differs from them.
+:func:`load_section` is the one way a section becomes its model (``ltr2 config show`` prints
+the result), so every config is read and overridden the same way.
+
+Override semantics (one for every loader): a dotted key (``"adpgicp.range_sigma_m"``,
+optionally with the section's name in front) names a field of the section's full tree, its
+defaults included, so a key the YAML leaves out is settable too; an unknown key raises
+``KeyError`` (never silently adds a key); the value replaces the field's whole value and is
+then validated by the model. Values are used as given: the CLI's ``--set KEY=VALUE`` parses
+its text as a YAML scalar first (:func:`ltr2_core.validate.override`), a ROS ``~overrides``
+parameter as a YAML mapping (:func:`flatten_overrides`).
 """
 
 from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import yaml
+from pydantic import BaseModel
+
+M = TypeVar("M", bound=BaseModel)
 
 
 def default_config_dir() -> Path:
@@ -88,3 +101,26 @@ def apply_overrides(tree: dict[str, Any], overrides: dict[str, Any] | None, pref
         if keys[-1] not in node:
             raise KeyError(f"unknown config key '{name}'")
         node[keys[-1]] = value
+
+
+def build_model(model: type[M], tree: dict[str, Any], overrides: dict[str, Any] | None = None,
+                prefix: str | None = None) -> M:
+    """``model`` from a raw config tree with dotted overrides (the module's semantics): the
+    tree is validated with its defaults filled in, the overrides set on that full tree
+    (:func:`apply_overrides`), and the result validated again."""
+    full = model(**tree).model_dump()
+    apply_overrides(full, overrides, prefix=prefix)
+    return model(**full)
+
+
+def load_section(name: str, model: type[M], path: Path | str | None = None,
+                 overrides: dict[str, Any] | None = None) -> M:
+    """Section ``name`` of ``config/ltr2.yaml`` (or of ``path``: a YAML file or a directory
+    holding ``ltr2.yaml``) as ``model``, with dotted ``overrides`` relative to the section or
+    prefixed with ``name.`` (``{"voxel_m": 0.2}`` or ``{"registration.voxel_m": 0.2}``).
+
+    A missing section gives the model's defaults. An unknown override key raises
+    ``KeyError``; a value the model refuses (from the file or an override) raises pydantic's
+    ``ValidationError``, which :func:`ltr2_core.validate.check_config` turns into one line.
+    """
+    return build_model(model, read_section(path, name), overrides, prefix=name)

@@ -16,7 +16,7 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from ltr2_core.config import apply_overrides, default_config_dir, read_yaml
+from ltr2_core.config import build_model, default_config_dir, read_yaml
 from ltr2_core.se3 import from_xyz_rpy
 
 #: sensor -> (the key of ``sim.yaml`` naming its file, the file without that key), config dir relative
@@ -203,7 +203,4 @@ def load_sensor_config(
     """The sensor files ``sim.yaml`` names (default: the repository's config dir); apply dotted
     overrides (``"radar.doppler_sign"``)."""
     root = Path(config_dir) if config_dir else default_config_dir()
-    tree = read_sensor_files(root, read_yaml(root / "sim.yaml"))
-    defaults = SensorConfig(**tree).model_dump()
-    apply_overrides(defaults, overrides)
-    return SensorConfig(**defaults)
+    return build_model(SensorConfig, read_sensor_files(root, read_yaml(root / "sim.yaml")), overrides)

@@ -104,7 +104,7 @@ def run_node_benchmark(cfg: NodeBenchConfig, out: Path, progress: bool = True) -
     from ltr2_core.provenance import git_revision
     from ltr2_gtsam.node_selection import ewa
     from ltr2_gtsam.route_db import Route
-    from ltr2_ros.repeat import RouteTargets
+    from ltr2_ros.route_targets import RouteTargets
     from ltr2_ros.teach import _deskewed, build_route, load_teach_config, teach_odometry
     from ltr2_sim.config import load_sim_config
 
@@ -117,7 +117,7 @@ def run_node_benchmark(cfg: NodeBenchConfig, out: Path, progress: bool = True) -
     if cfg.checkpoint:
         base_over["checkpoint"] = cfg.checkpoint
     teach_cfg = load_teach_config(None, base_over)
-    from ltr2_ros.repeat import load_repeat_config
+    from ltr2_ros.repeat_config import load_repeat_config
 
     delta = load_repeat_config().switch_delta_m
     method = build_registration("cmr", load_registration_config(), checkpoint=cfg.checkpoint)
@@ -238,12 +238,12 @@ def _closed_loop_row(cfg: NodeBenchConfig, route_path: Path, teach_bag: Path, ou
     teach_ground_truth(route_path, teach_bag)
     r = run_closed_loop(ClosedLoopConfig(route=str(route_path), scenario=cfg.scenario, seed=cfg.seed,
                                          method="cmr", checkpoint=cfg.checkpoint), out, progress=progress)
-    ok = r["ate_m"] is not None and r["yae_deg"] is not None
-    return {"cl_success": r["success"], "cl_failure": r["failure"], "cl_ate_m": r["ate_m"],
-            "cl_yae_deg": r["yae_deg"], "cl_max_run_distance_m": r["max_run_distance_m"],
-            "cl_localization_error_m": r["localization_error_m"],
-            "cl_ewa_ate": round(ewa(r["ate_m"], nodes, 1.0), 3) if ok else None,
-            "cl_ewa_yae": round(ewa(r["yae_deg"], nodes, 1.0), 3) if ok else None}
+    ok = r.ate_m is not None and r.yae_deg is not None
+    return {"cl_success": r.success, "cl_failure": r.failure, "cl_ate_m": r.ate_m,
+            "cl_yae_deg": r.yae_deg, "cl_max_run_distance_m": r.max_run_distance_m,
+            "cl_localization_error_m": r.localization_error_m,
+            "cl_ewa_ate": round(ewa(r.ate_m, nodes, 1.0), 3) if ok else None,
+            "cl_ewa_yae": round(ewa(r.yae_deg, nodes, 1.0), 3) if ok else None}
 
 
 def plot_storage(path: Path, rows: list[dict], route_plots: dict) -> None:

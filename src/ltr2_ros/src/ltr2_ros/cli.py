@@ -15,8 +15,9 @@ from __future__ import annotations
 import argparse
 import sys
 
-from ltr2_cmr.frames import FrameError
+from ltr2_core.frames import FrameError
 from ltr2_core.validate import OneLineParser
+from ltr2_ros.cli_config import add_config_parser
 from ltr2_ros.cli_finetune import add_finetune_parser
 from ltr2_ros.cli_repeat import add_repeat_parser
 from ltr2_ros.cli_route import add_route_parsers
@@ -38,6 +39,7 @@ Subcommands:
   repeat          closed-loop radar-only repeat of a route on the simulator
   viz frame       the paper's preprocessing figure for one LiDAR frame of a bag
   demo            the main job on the simulated campus, with a report under runs/
+  config show     the effective config (model defaults, config/ltr2.yaml, --set) as YAML
 """
 
 
@@ -52,6 +54,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_finetune_parser(sub)
     add_viz_parser(sub)
     add_demo_parser(sub)
+    add_config_parser(sub)
     return parser
 
 

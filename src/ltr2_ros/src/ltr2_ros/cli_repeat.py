@@ -77,7 +77,7 @@ def cmd_repeat(args: argparse.Namespace) -> int:
     from ltr2_cmr.finetune import FinetuneError
     from ltr2_gtsam.route_db import RouteError
     from ltr2_ros.closed_loop import ClosedLoopConfig, ClosedLoopError, run_closed_loop
-    from ltr2_ros.repeat import RepeatError
+    from ltr2_ros.repeat_config import RepeatError
 
     check_repeat_args(args)
     cfg = ClosedLoopConfig(route=str(args.route), scenario=args.scenario, seed=args.seed, length_m=args.length,
@@ -95,16 +95,16 @@ def cmd_repeat(args: argparse.Namespace) -> int:
             "route_length_m", "max_run_distance_m", "ate_m", "ate_std_m", "yae_deg",
             "yae_std_deg", "localization_error_m", "registration_hz", "latency_ms_median", "latency_ms_p95",
             "latency_ms_max")
-    print(json.dumps({k: res[k] for k in keys}, indent=1))
+    print(json.dumps({k: getattr(res, k) for k in keys}, indent=1))
     print(f"wrote {args.out}/results.json, frames.jsonl, repeat.png")
-    return 0 if res["success"] else 3
+    return 0 if res.success else 3
 
 
 def check_repeat_args(args: argparse.Namespace) -> None:
     """What argparse cannot check alone, before the route is opened: the ``--set`` values with
     the whole repeat and registration configs, and a ``--checkpoint`` the method can load."""
     from ltr2_ros.closed_loop import split_overrides
-    from ltr2_ros.repeat import RepeatConfig, load_repeat_config
+    from ltr2_ros.repeat_config import RepeatConfig, load_repeat_config
 
     repeat_overrides, reg_overrides = split_overrides(dict(args.overrides))
     by_key = {o[0]: o for o in args.overrides}  # keep each override's text for the message

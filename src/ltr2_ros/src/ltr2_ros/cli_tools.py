@@ -290,7 +290,7 @@ def cmd_bench_openloop(args: argparse.Namespace) -> int:
                          torch_threads=args.torch_threads)
     result = run_openloop(cfg, args.out, progress=not args.quiet)
     print((args.out / "tables.md").read_text())
-    print(f"wrote {args.out / 'results.json'} ({result['pairs']} pairs, {result['wall_seconds']} s)")
+    print(f"wrote {args.out / 'results.json'} ({result.pairs} pairs, {result.wall_seconds} s)")
     return 0
 
 

@@ -28,15 +28,15 @@ import json
 import math
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from ltr2_cmr.finetune.checkpoints import ROUTE_CHECKPOINT_METHODS
-from ltr2_cmr.frames import LidarFrame, RadarFrame
 from ltr2_core.atomic import atomic_path, write_json
+from ltr2_core.frames import LidarFrame, RadarFrame
 from ltr2_core.se3 import invert
 
 LIDAR_METHODS = {"lidar-gicp": "gicp"}
@@ -82,6 +82,60 @@ class ClosedLoopConfig:
     #: robot) while the localization runs and records; its commands are not used, so a lost
     #: localization cannot end the run and the recording covers the whole route
     supervised: bool = False
+
+
+@dataclass(kw_only=True)
+class ClosedLoopResult:
+    """One closed-loop repeat's outcome: what the CLI, the demo and the benchmarks read.
+
+    The fields are ``results.json``'s keys in the file's order; :meth:`to_json` gives its content.
+    """
+
+    benchmark: str = "closed_loop_repeat"
+    scenario: str
+    seed: int
+    length_m: float | None
+    method: str
+    mode: str  #: "radar", "lidar" or "radar-teach"
+    route: str
+    route_nodes: int
+    success: bool
+    failure: str  #: why the run failed, "" on success
+    route_length_m: float
+    max_run_distance_m: float
+    end_distance_m: float
+    ate_m: float | None
+    ate_std_m: float | None
+    yae_deg: float | None
+    yae_std_deg: float | None
+    ate_max_m: float | None
+    localization_error_m: float | None
+    registration_hz: float | None
+    registration_accept_rate: float | None
+    #: the longest stretch dead-reckoned along degenerate nodes' weak direction (a corridor)
+    max_weak_axis_m: float
+    latency_ms_median: float | None
+    latency_ms_p95: float | None
+    #: one long stall (a command held for a second) does not show in the p95
+    latency_ms_max: float | None
+    frames: int
+    sim_seconds: float
+    wall_seconds: float
+    states: dict[str, int]  #: frames per health state
+    #: input faults: frames rejected unprocessed and points dropped, by reason; automatic resets
+    rejected_frames: dict[str, int]
+    dropped_points: dict[str, int]
+    resets: int
+    checkpoint: dict[str, Any] | None
+    recorded_run: int | None  #: the run's id in the route, when recorded
+    config: dict[str, Any]  #: the repeat config
+    registration: dict[str, Any]  #: the registration config
+    closed_loop: dict[str, Any]  #: the :class:`ClosedLoopConfig`
+    git_revision: str
+
+    def to_json(self) -> dict[str, Any]:
+        """``results.json``'s content: every field by name, in declaration order (values as held)."""
+        return {f.name: getattr(self, f.name) for f in fields(self)}
 
 
 def _meta_of_bag(bag: Path) -> dict:
@@ -209,7 +263,7 @@ def split_overrides(overrides: dict[str, Any]) -> tuple[dict[str, Any], dict[str
     return {k: v for k, v in overrides.items() if k not in reg}, reg
 
 
-def run_closed_loop(cfg: ClosedLoopConfig, out: Path, progress: bool = True) -> dict:
+def run_closed_loop(cfg: ClosedLoopConfig, out: Path, progress: bool = True) -> ClosedLoopResult:
     """One closed-loop repeat; writes results.json, frames.jsonl, repeat.png under ``out``."""
     from scipy.spatial import cKDTree
     from tqdm import tqdm
@@ -219,7 +273,8 @@ def run_closed_loop(cfg: ClosedLoopConfig, out: Path, progress: bool = True) -> 
     from ltr2_cmr.registration import build_registration, load_registration_config
     from ltr2_core.provenance import git_revision
     from ltr2_gtsam.route_db import Route, RunRecorder, prepare_run_tables
-    from ltr2_ros.repeat import RepeatPipeline, check_route_sensors, load_repeat_config
+    from ltr2_ros.repeat import RepeatPipeline, check_route_sensors
+    from ltr2_ros.repeat_config import load_repeat_config
     from ltr2_ros.run_recording import record_frame, run_metadata
     from ltr2_sim.simulator import Simulator
     from ltr2_sim.types import LidarScan, OdomSample, RadarScan
@@ -403,45 +458,43 @@ def run_closed_loop(cfg: ClosedLoopConfig, out: Path, progress: bool = True) -> 
     lat_tracking = [r["times_ms"]["total"] for r in rows
                     if "total" in r["times_ms"] and "place_recognition" not in r["times_ms"]]
     reg_ms = np.asarray([r["times_ms"].get("registration", np.nan) for r in rows], float)
-    result = {
-        "benchmark": "closed_loop_repeat",
-        "scenario": scenario, "seed": int(seed), "length_m": length, "method": cfg.method, "mode": mode,
-        "route": str(route_path), "route_nodes": len(route.node_ids),
-        "success": not failure, "failure": failure,
-        "route_length_m": round(teach_len, 2),
-        "max_run_distance_m": round(distance, 2),
-        "end_distance_m": round(end_gap, 3),
-        "ate_m": _stat(ate, np.mean), "ate_std_m": _stat(ate, np.std),
-        "yae_deg": _stat(yae, np.mean), "yae_std_deg": _stat(yae, np.std),
-        "ate_max_m": _stat(ate, np.max),
-        "localization_error_m": _stat(loc_err, np.mean),
-        "registration_hz": round(1e3 / float(np.nanmean(reg_ms)), 2) if np.isfinite(reg_ms).any() else None,
-        "registration_accept_rate": round(float(np.mean([r["registration_ok"] for r in rows])), 4) if rows else None,
-        #: the longest stretch dead-reckoned along degenerate nodes' weak direction (a corridor)
-        "max_weak_axis_m": round(max((r.get("weak_axis_m", 0.0) for r in rows), default=0.0), 2),
-        "latency_ms_median": _stat(lat, np.median), "latency_ms_p95": _stat(lat, lambda a: np.percentile(a, 95)),
-        #: one long stall (a command held for a second) does not show in the p95
-        "latency_ms_max": _stat(lat_tracking, np.max),
-        "frames": frames, "sim_seconds": round(sim.time, 2), "wall_seconds": round(wall, 1),
-        "states": {s: sum(1 for r in rows if r["state"] == s) for s in sorted({r["state"] for r in rows})},
-        #: input faults: frames rejected unprocessed and points dropped, by reason; automatic resets
-        "rejected_frames": dict(pipeline.rejected), "dropped_points": dict(pipeline.dropped_points),
-        "resets": pipeline.resets,
-        "checkpoint": None if choice is None else choice.as_dict(),
-        "recorded_run": None if recorder is None else recorder.run_id,
-        "config": json.loads(rcfg.model_dump_json()), "registration": method.cfg.model_dump(mode="json"),
-        "closed_loop": cfg.__dict__, "git_revision": revision,
-    }
-    write_json(out / "results.json", result, default=str)
+    result = ClosedLoopResult(
+        scenario=scenario, seed=int(seed), length_m=length, method=cfg.method, mode=mode,
+        route=str(route_path), route_nodes=len(route.node_ids),
+        success=not failure, failure=failure,
+        route_length_m=round(teach_len, 2),
+        max_run_distance_m=round(distance, 2),
+        end_distance_m=round(end_gap, 3),
+        ate_m=_stat(ate, np.mean), ate_std_m=_stat(ate, np.std),
+        yae_deg=_stat(yae, np.mean), yae_std_deg=_stat(yae, np.std),
+        ate_max_m=_stat(ate, np.max),
+        localization_error_m=_stat(loc_err, np.mean),
+        registration_hz=round(1e3 / float(np.nanmean(reg_ms)), 2) if np.isfinite(reg_ms).any() else None,
+        registration_accept_rate=round(float(np.mean([r["registration_ok"] for r in rows])), 4) if rows else None,
+        max_weak_axis_m=round(max((r.get("weak_axis_m", 0.0) for r in rows), default=0.0), 2),
+        latency_ms_median=_stat(lat, np.median), latency_ms_p95=_stat(lat, lambda a: np.percentile(a, 95)),
+        latency_ms_max=_stat(lat_tracking, np.max),
+        frames=frames, sim_seconds=round(sim.time, 2), wall_seconds=round(wall, 1),
+        states={s: sum(1 for r in rows if r["state"] == s) for s in sorted({r["state"] for r in rows})},
+        rejected_frames=dict(pipeline.rejected), dropped_points=dict(pipeline.dropped_points),
+        resets=pipeline.resets,
+        checkpoint=None if choice is None else choice.as_dict(),
+        recorded_run=None if recorder is None else recorder.run_id,
+        config=json.loads(rcfg.model_dump_json()), registration=method.cfg.model_dump(mode="json"),
+        closed_loop=cfg.__dict__, git_revision=revision,
+    )
+    write_json(out / "results.json", result.to_json(), default=str)
     with atomic_path(out / "frames.jsonl", overwrite=True) as tmp, open(tmp, "w") as f:
         for r in frame_log:
             f.write(r + "\n")
     plot_repeat(out / "repeat.png", teach_xy, np.asarray(xy_rep).reshape(-1, 2), np.asarray(ate),
                 f"{scenario} seed {seed}, {cfg.method}: {'success' if not failure else failure[:60]}, "
-                f"ATE {result['ate_m']} m, YAE {result['yae_deg']} deg")
+                f"ATE {result.ate_m} m, YAE {result.yae_deg} deg")
     route.close()
     if recorder is not None:  # after the route's reader is closed: the WAL is folded into the file
-        recorder.finish({k: result[k] for k in ("success", "failure", "max_run_distance_m", "ate_m", "yae_deg")})
+        recorder.finish({"success": result.success, "failure": result.failure,
+                         "max_run_distance_m": result.max_run_distance_m, "ate_m": result.ate_m,
+                         "yae_deg": result.yae_deg})
     return result
 
 

@@ -3,7 +3,7 @@
 ``cmr_server_node`` loads a route (``Route.open``, complete routes only) and a registration
 method (the CMR by default), and answers ``ltr2_ros/Register`` requests: the radar frame is
 decoded, the teach node's target is prepared once and kept in an LRU cache
-(:class:`ltr2_ros.repeat.RouteTargets`, the repeat pipeline's own cache), the frame is
+(:class:`ltr2_ros.route_targets.RouteTargets`, the repeat pipeline's own cache), the frame is
 registered from the request's prior and the estimate returned. The repeat node uses it with
 ``~registration: service`` (client: :class:`ltr2_ros.registration_client.ServiceRegistration`),
 so the network can run on another host (a GPU machine) than the robot's controller.
@@ -135,7 +135,7 @@ class RegistrationServer:
 
     def __init__(self, route: Any, method: Any, cache_nodes: int = 12, prefetch_nodes: int = 0,
                  error: str = "", checkpoint: dict[str, Any] | None = None) -> None:
-        from ltr2_ros.repeat import RouteTargets
+        from ltr2_ros.route_targets import RouteTargets
 
         self.route = route
         self.method = method
@@ -184,7 +184,7 @@ class RegistrationServer:
         return resp
 
     def _serve(self, req: Any, resp: Any, prior16: list[float] | None) -> None:
-        from ltr2_cmr.frames import FrameError
+        from ltr2_core.frames import FrameError
         from ltr2_ros.registration_client import radar_frame_from_cloud
 
         if self.error or self.targets is None:
@@ -297,7 +297,7 @@ def load_server(route_path: str, method_name: str = "cmr", checkpoint: str = "",
     from ltr2_cmr.finetune import FinetuneError
     from ltr2_cmr.registration import build_registration, load_registration_config
     from ltr2_gtsam.route_db import Route, prepare_run_tables
-    from ltr2_ros.repeat import load_repeat_config
+    from ltr2_ros.repeat_config import load_repeat_config
     from ltr2_ros.repeat_node import choose_checkpoint
 
     route = None

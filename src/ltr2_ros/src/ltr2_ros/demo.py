@@ -100,7 +100,7 @@ def run_demo(out: Path, scenario: str = "smoke", seed: int = 0, length: float | 
                         out / "preprocessing.png")
 
     # Teach: the route from the teach bag (shipped CMR checkpoint for the node selection).
-    from ltr2_ros.closed_loop import ClosedLoopConfig, run_closed_loop
+    from ltr2_ros.closed_loop import ClosedLoopConfig, ClosedLoopResult, run_closed_loop
     from ltr2_ros.teach import build_route, load_teach_config
 
     route_path = out / "route.db"
@@ -115,7 +115,7 @@ def run_demo(out: Path, scenario: str = "smoke", seed: int = 0, length: float | 
                    title=f"route: {route_info['nodes']} nodes, {route_info['storage_mb']:.1f} MB")
 
     # Repeat: closed loop, radar only, through the smoke; and the LiDAR-only baseline.
-    repeats = {}
+    repeats: dict[str, ClosedLoopResult] = {}
     for method in ("cmr", "lidar-gicp"):
         # the LiDAR baseline crawls through the smoke (early returns, relocalization attempts):
         # a shorter time budget keeps the demo short; its failure is the point. On 2 cores it
@@ -125,7 +125,7 @@ def run_demo(out: Path, scenario: str = "smoke", seed: int = 0, length: float | 
                               **budget)
         repeats[method] = run_closed_loop(cl, out / f"repeat_{method}", progress=progress)
         r = repeats[method]
-        print(f"repeat {method}: success {r['success']} {r['failure']}, ATE {r['ate_m']} m, YAE {r['yae_deg']} deg")
+        print(f"repeat {method}: success {r.success} {r.failure}, ATE {r.ate_m} m, YAE {r.yae_deg} deg")
 
     # Open-loop registration of the repeat radar (through the smoke) against the teach LiDAR.
     ol = run_openloop(ol_cfg, out / "openloop", progress=progress)
@@ -150,9 +150,9 @@ def run_demo(out: Path, scenario: str = "smoke", seed: int = 0, length: float | 
               "| method | success | ATE m | ATE std m | YAE deg | YAE std deg | run m / route m | "
               "latency median / p95 ms |", "|---|---|---|---|---|---|---|---|"]
     for method, r in repeats.items():
-        lines.append(f"| {method} | {'yes' if r['success'] else 'no: ' + r['failure']} | {r['ate_m']} | "
-                     f"{r['ate_std_m']} | {r['yae_deg']} | {r['yae_std_deg']} | {r['max_run_distance_m']} / "
-                     f"{r['route_length_m']} | {r['latency_ms_median']} / {r['latency_ms_p95']} |")
+        lines.append(f"| {method} | {'yes' if r.success else 'no: ' + r.failure} | {r.ate_m} | "
+                     f"{r.ate_std_m} | {r.yae_deg} | {r.yae_std_deg} | {r.max_run_distance_m} / "
+                     f"{r.route_length_m} | {r.latency_ms_median} / {r.latency_ms_p95} |")
     lines += ["", "ATE/YAE: each repeat position (ground truth) to the nearest teach position, with the yaw "
               "difference there. cmr: radar only; lidar-gicp: LiDAR-teach LiDAR-repeat with GICP.", ""]
     lines += [f"![repeat {m}](repeat_{m}/repeat.png)" for m in repeats] + [""]
@@ -165,8 +165,8 @@ def run_demo(out: Path, scenario: str = "smoke", seed: int = 0, length: float | 
     report = out / "report.md"
     write_text(report, "\n".join(lines))
     write_json(out / "demo.json", {"scenario": scenario, "seed": seed, "recordings": results,
-                                   "openloop": {k: v for k, v in ol.items() if not k.startswith("_")},
-                                   "route": route_info, "repeat": repeats,
+                                   "openloop": ol.to_json(),
+                                   "route": route_info, "repeat": {m: r.to_json() for m, r in repeats.items()},
                                    "sim_config": cfg.model_dump(mode="json")}, indent=1)
     print(f"report: {report}")
     return report

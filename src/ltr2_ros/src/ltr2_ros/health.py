@@ -69,6 +69,11 @@ class HealthConfig(BaseModel):
     max_dead_reckoning_m: float = Field(3.0, gt=0.0)  #: distance since the last accepted registration
     #: distance since the last accepted registration whose node observed its weak direction
     #: (``ltr2_cmr.degeneracy``): along a corridor only the motion carries the along-track position
+    #: (the registrations are accepted, the position along it is the Doppler's and the wheels').
+    #: 350 m: where the simulator's measured along-track drift (0.51 m over 300 m of corridor,
+    #: 0.17 %) reaches ``repeat.max_correction_m`` (0.6 m), beyond which the first registration
+    #: out of the corridor would be rejected. Set it from the robot's own odometry drift:
+    #: max_correction_m / drift rate
     max_weak_axis_dead_reckoning_m: float = Field(350.0, gt=0.0)
     stale_sensor_s: float = Field(0.5, gt=0.0)  #: no accepted radar frame for this long → STOPPED
     #: a frame before the last accepted one is rejected (out of order); one more than this before

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -63,7 +63,43 @@ class Pair:
     T_true: np.ndarray  #: true T_l_r
 
 
-def write_outputs(out: Path, result: dict) -> None:
+@dataclass(kw_only=True)
+class OpenLoopResult:
+    """The benchmark's outcome: what the CLI, the demo and the benchmarks read.
+
+    The JSON fields are ``results.json``'s keys in the file's order (``bound`` only with
+    ``OpenLoopConfig.bound``); :meth:`to_json` gives its content. The per-pair arrays behind the
+    summary (``raw``, ``T_true``, ``bound_rows``) go to ``pairs.npz`` and ``errors.png`` only.
+    """
+
+    benchmark: str = "openloop"
+    scenario: str
+    seed: int
+    length_m: float
+    pairs: int
+    teach_lidar_frames_used: int
+    methods: list[str]
+    results: dict[str, dict[str, dict[str, Any]]]  #: method -> yaw noise level -> summary
+    doppler: dict[str, Any]  #: the Doppler ego-speed error over the evaluated radar frames
+    bound: dict[str, Any] | None = None  #: the radar-noise bound's summary, with ``OpenLoopConfig.bound``
+    wall_seconds: float
+    checkpoints: dict[str, dict[str, str]]
+    bags: dict[str, str]
+    git_revision: str
+    config: dict[str, Any]  #: the open-loop, registration and Doppler configs (and the bound's)
+    #: per method and level, every pair's errors, times and priors (and ``_prepare_ms`` per method)
+    raw: dict[str, Any] = field(repr=False, metadata={"json": False})
+    T_true: np.ndarray = field(repr=False, metadata={"json": False})  #: (pairs, 4, 4) true T_l_r
+    #: (pairs, 3): each pair's bound E|e_xy| m, E|e_yaw| deg and points; (0, 3) without the bound
+    bound_rows: np.ndarray = field(repr=False, metadata={"json": False})
+
+    def to_json(self) -> dict[str, Any]:
+        """``results.json``'s content: the JSON fields by name, in declaration order (values as held)."""
+        return {f.name: getattr(self, f.name) for f in fields(self)
+                if f.metadata.get("json", True) and not (f.name == "bound" and self.bound is None)}
+
+
+def write_outputs(out: Path, result: OpenLoopResult) -> None:
     """results.json, tables.md, pairs.npz and errors.png, each written whole or not at all
     (a temporary file renamed into place), so a reader never sees half a result."""
     import matplotlib
@@ -71,11 +107,11 @@ def write_outputs(out: Path, result: dict) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    write_json(out / "results.json", {k: v for k, v in result.items() if not k.startswith("_")}, indent=1)
-    methods = result["methods"]
-    levels = [f"{x:g}" for x in result["config"]["openloop"]["yaw_noise_deg"]]
-    lines = [f"# Open-loop registration: {result['scenario']} (seed {result['seed']}, "
-             f"{result['length_m']:.0f} m, {result['pairs']} pairs)", ""]
+    write_json(out / "results.json", result.to_json(), indent=1)
+    methods = result.methods
+    levels = [f"{x:g}" for x in result.config["openloop"]["yaw_noise_deg"]]
+    lines = [f"# Open-loop registration: {result.scenario} (seed {result.seed}, "
+             f"{result.length_m:.0f} m, {result.pairs} pairs)", ""]
     for metric, unit in [("rte_m", "m"), ("rye_deg", "deg"), ("success_rate", ""), ("ms_per_frame_median", "ms")]:
         lines += [f"## {metric}" + (f" [{unit}]" if unit else ""), "",
                   "| method | " + " | ".join(f"yaw noise {lv}°" for lv in levels) + " |",
@@ -83,7 +119,7 @@ def write_outputs(out: Path, result: dict) -> None:
         for m in methods:
             cells = []
             for lv in levels:
-                r = result["results"][m][lv]
+                r = result.results[m][lv]
                 v = r[metric]
                 if metric in ("rte_m", "rye_deg"):
                     std = r[metric.replace("_m", "_std_m").replace("_deg", "_std_deg")]
@@ -94,8 +130,8 @@ def write_outputs(out: Path, result: dict) -> None:
                     cells.append(f"{v:.1f} (p95 {r['ms_per_frame_p95']:.1f})")
             lines.append(f"| {m} | " + " | ".join(cells) + " |")
         lines.append("")
-    if "bound" in result:
-        b = result["bound"]
+    if result.bound is not None:
+        b = result.bound
         lines += ["## Radar-noise bound (`--bound`)", "",
                   f"An efficient estimator that knew which teach surface each radar point lies on: planar RTE "
                   f"{b['rte_xy_m']:.4f} m (median {b['rte_xy_median_m']:.4f}), RYE {b['rye_deg']:.3f}° "
@@ -104,24 +140,24 @@ def write_outputs(out: Path, result: dict) -> None:
                   "| method | " + " | ".join(f"planar RTE @ {lv}°" for lv in levels) + " |",
                   "|---|" + "---|" * len(levels)]
         for m in methods:
-            cells = " | ".join(f"{result['results'][m][lv]['rte_xy_m']:.4f}" for lv in levels)
+            cells = " | ".join(f"{result.results[m][lv]['rte_xy_m']:.4f}" for lv in levels)
             lines.append(f"| {m} | {cells} |")
         lines.append("")
-    dop = result["doppler"]
+    dop = result.doppler
     lines += ["## Doppler ego-speed error", "",
               f"median {dop['speed_error_median_mps']:.3f} m/s, p95 {dop['speed_error_p95_mps']:.3f} m/s over "
               f"{dop['frames']} frames ({dop['valid_fraction']:.1%} valid estimates)", ""]
     write_text(out / "tables.md", "\n".join(lines))
     # every pair's numbers, for analyses the summary does not hold (errors against the offset)
     per_pair = {f"{m}/{lv}/{k}": np.asarray(v) for m in methods for lv in levels
-                for k, v in result["_raw"][m][lv].items()}
-    if len(result.get("_bound", ())):
-        per_pair |= {"bound/trans_xy": result["_bound"][:, 0], "bound/yaw": result["_bound"][:, 1],
-                     "bound/points": result["_bound"][:, 2]}
+                for k, v in result.raw[m][lv].items()}
+    if len(result.bound_rows):
+        per_pair |= {"bound/trans_xy": result.bound_rows[:, 0], "bound/yaw": result.bound_rows[:, 1],
+                     "bound/points": result.bound_rows[:, 2]}
     with atomic_path(out / "pairs.npz", overwrite=True) as tmp, open(tmp, "wb") as f:
-        np.savez_compressed(f, T_true=result["_T_true"], **per_pair)  # a file object: no ".npz" appended
+        np.savez_compressed(f, T_true=result.T_true, **per_pair)  # a file object: no ".npz" appended
 
-    raw = result["_raw"]
+    raw = result.raw
     fig, axes = plt.subplots(2, len(levels), figsize=(4 * len(levels), 7), squeeze=False)
     for k, lv in enumerate(levels):
         for m in methods:
@@ -133,7 +169,7 @@ def write_outputs(out: Path, result: dict) -> None:
         axes[0, k].set_xlabel("RTE [m] (clipped at 2)")
         axes[1, k].set_xlabel("RYE [deg] (clipped at 20)")
     axes[0, 0].legend(fontsize=7)
-    fig.suptitle(f"{result['scenario']}: error distributions over {result['pairs']} pairs")
+    fig.suptitle(f"{result.scenario}: error distributions over {result.pairs} pairs")
     fig.tight_layout()
     with atomic_path(out / "errors.png", overwrite=True) as tmp:
         fig.savefig(tmp, dpi=100, format="png")
@@ -254,7 +290,7 @@ def ensure_bags(cfg: OpenLoopConfig, bag_dir: Path, length: float, progress: boo
     return paths
 
 
-def run_openloop(cfg: OpenLoopConfig, out: Path, progress: bool = True) -> dict:
+def run_openloop(cfg: OpenLoopConfig, out: Path, progress: bool = True) -> OpenLoopResult:
     """The whole benchmark; writes results.json, tables.md, errors.png under ``out``."""
     from tqdm import tqdm
 
@@ -358,35 +394,34 @@ def run_openloop(cfg: OpenLoopConfig, out: Path, progress: bool = True) -> dict:
         wall = time.perf_counter() - start
         bound_rows = [bound_of[n] for n in range(len(pairs))] if cfg.bound else []
 
-    result = {
-        "benchmark": "openloop",
-        "scenario": cfg.scenario,
-        "seed": cfg.seed,
-        "length_m": length,
-        "pairs": len(pairs),
-        "teach_lidar_frames_used": len(by_lidar),
-        "methods": list(methods),
-        "results": summarize(raw, list(methods), levels),
-        "doppler": {
+    result = OpenLoopResult(
+        scenario=cfg.scenario,
+        seed=cfg.seed,
+        length_m=length,
+        pairs=len(pairs),
+        teach_lidar_frames_used=len(by_lidar),
+        methods=list(methods),
+        results=summarize(raw, list(methods), levels),
+        doppler={
             "frames": len(wanted),
             "valid_fraction": dop_valid / max(len(wanted), 1),
             "speed_error_median_mps": percentile_summary(np.asarray(speed_err), (50,))["p50"],
             "speed_error_p95_mps": percentile_summary(np.asarray(speed_err), (95,))["p95"],
             "velocity_error_median_mps": percentile_summary(np.asarray(vec_err), (50,))["p50"],
         },
-        **({"bound": summarize_bound(bound_rows)} if cfg.bound else {}),
-        "wall_seconds": round(wall, 1),
-        "checkpoints": {name: {"path": str(m.checkpoint), "config_hash": m.config_hash}
-                        for name, m in methods.items() if hasattr(m, "checkpoint")},
-        "bags": {k: str(v) for k, v in bags.items()},
-        "git_revision": git_revision(),
-        "config": {"openloop": asdict(cfg), "registration": reg_cfg.model_dump(mode="json"),
-                   "doppler": dop_cfg.model_dump(mode="json"),
-                   **({"bound": {"radar_noise": noise.model_dump(), "planes": bound_cfg.model_dump()}}
-                      if cfg.bound else {})},
-        "_raw": raw,
-        "_T_true": np.stack([p.T_true for p in pairs]),
-        "_bound": np.asarray(bound_rows, dtype=float).reshape(-1, 3),
-    }
+        bound=summarize_bound(bound_rows) if cfg.bound else None,
+        wall_seconds=round(wall, 1),
+        checkpoints={name: {"path": str(m.checkpoint), "config_hash": m.config_hash}
+                     for name, m in methods.items() if hasattr(m, "checkpoint")},
+        bags={k: str(v) for k, v in bags.items()},
+        git_revision=git_revision(),
+        config={"openloop": asdict(cfg), "registration": reg_cfg.model_dump(mode="json"),
+                "doppler": dop_cfg.model_dump(mode="json"),
+                **({"bound": {"radar_noise": noise.model_dump(), "planes": bound_cfg.model_dump()}}
+                   if cfg.bound else {})},
+        raw=raw,
+        T_true=np.stack([p.T_true for p in pairs]),
+        bound_rows=np.asarray(bound_rows, dtype=float).reshape(-1, 3),
+    )
     write_outputs(out, result)
     return result

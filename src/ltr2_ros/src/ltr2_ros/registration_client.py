@@ -33,8 +33,8 @@ from typing import Any
 
 import numpy as np
 
-from ltr2_cmr.frames import RadarFrame
 from ltr2_cmr.registration.base import RegistrationResult, check_rigid, safe_pose
+from ltr2_core.frames import RadarFrame
 
 #: Fields of the service's radar cloud, all FLOAT32, in this order.
 RADAR_FIELDS: tuple[str, ...] = ("x", "y", "z", "doppler", "power_db")

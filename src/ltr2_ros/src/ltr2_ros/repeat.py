@@ -28,74 +28,37 @@ repeat node, the closed-loop simulator runner (``ltr2 repeat``) and the tests:
 6. Health (``ltr2_ros.health``) and pure pursuit (``ltr2_ros.tracking``) -> the command; the
    robot stops when lost, stale, at the route's end or on a fault.
 
-No rospy here: numpy in, numpy out.
+Each step is one method of :meth:`RepeatPipeline.process`; what the next frame builds on is one
+:class:`RepeatState`. The settings are :mod:`ltr2_ros.repeat_config`, the prepared node targets
+:mod:`ltr2_ros.route_targets`. No rospy here: numpy in, numpy out.
 """
 
 from __future__ import annotations
 
-import gc
 import logging
 import math
-import multiprocessing
-import threading
 import time
-from collections import Counter, OrderedDict
-from collections.abc import Callable
-from concurrent.futures import Future, ProcessPoolExecutor, ThreadPoolExecutor
-from concurrent.futures.process import BrokenProcessPool
+from collections import Counter
 from dataclasses import dataclass, field, replace
-from pathlib import Path
-from typing import Any, Literal, NamedTuple
+from typing import Any
 
 import gtsam
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, PositiveFloat, field_validator
 
-from ltr2_cmr.degeneracy import Degeneracy, DegeneracyConfig, analyse_scan, registration_covariance, remap_translation
+from ltr2_cmr.degeneracy import registration_covariance, remap_translation
 from ltr2_cmr.doppler import DopplerConfig
-from ltr2_cmr.frames import LidarFrame, RadarFrame
 from ltr2_cmr.registration.base import pose_delta
+from ltr2_core.frames import LidarFrame, RadarFrame
 from ltr2_core.se3 import invert, yaw_of
 from ltr2_gtsam.noise import covariance_from_sigmas
-from ltr2_gtsam.repeat_graph import RepeatGraph, RepeatGraphConfig
-from ltr2_ros.health import HealthConfig, HealthMonitor, HealthState, HealthStatus
-from ltr2_ros.tracking import Command, PurePursuit, TeachPath, TrackingConfig
+from ltr2_gtsam.repeat_graph import RepeatGraph
+from ltr2_ros.gc_tuning import freeze_startup_objects
+from ltr2_ros.health import HealthMonitor, HealthState, HealthStatus
+from ltr2_ros.repeat_config import RepeatConfig, RepeatError
+from ltr2_ros.route_targets import RouteTargets
+from ltr2_ros.tracking import Command, PurePursuit, TeachPath
 
-__all__ = ["RepeatConfig", "RepeatError", "RepeatPipeline", "FrameResult", "prior_same_node", "prior_after_switch",
-           "load_repeat_config", "RouteTargets"]
-
-
-class RepeatError(RuntimeError):
-    """The repeat cannot start (route of another sensor setup, missing checkpoint...)."""
-
-
-class PlaceRecognitionConfig(BaseModel):
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
-    node_stride: int = Field(1, ge=1)  #: test every k-th node (1: all, as the paper)
-    #: first localization: try nodes 0..N first (None: the whole route at once)
-    start_window: int | None = Field(8, ge=1)
-    #: in the start window, the first node scoring within this of the best wins: in a corridor
-    #: every node scores alike and the best score put the start 8 m down the route
-    start_score_margin: float = Field(0.1, ge=0.0)
-    local_behind: int = Field(2, ge=0)  #: local relocalization tries these nodes behind the target ...
-    local_ahead: int = Field(3, ge=0)  #: ... and these ahead, from the dead-reckoned pose
-    max_local_correction_m: float = Field(1.0, gt=0.0)  #: a local relocalization may move the estimate this far
-    #: ... and turn it this far (a 40 deg "fix" drove off the path)
-    max_local_correction_deg: float = Field(10.0, gt=0.0)
-    #: successive local relocalizations together may move the estimate this far (and turn it
-    #: this far) until the robot has tracked ``relocalization_memory_m`` again: in parked-cars
-    #: five relocalizations around one node, each inside the 1 m above, walked the estimate
-    #: 6.5 m down the track and the robot off the path
-    relocalization_budget_m: float = Field(1.0, ge=0.0)
-    relocalization_budget_deg: float = Field(10.0, ge=0.0)
-    relocalization_memory_m: float = Field(5.0, ge=0.0)
-    #: after this many failed local attempts in a row (the robot stands still, so neither its
-    #: dead reckoning nor its tracked distance grows) the budget is whole again; a search from
-    #: the "robot at the node" prior instead put smoke's estimate 9.7 m off (measured)
-    local_attempts_before_reset: int = Field(28, ge=1)
-    max_dead_reckoning_m: float = Field(10.0, gt=0.0)  #: beyond this since the last fix: global place recognition
-    min_score: float = Field(0.3, ge=0.0, le=1.0)  #: a candidate needs at least this registration score
-    max_offset_m: float = Field(3.0, gt=0.0)  #: and to land within this distance of the node
+__all__ = ["FrameResult", "RepeatPipeline", "RepeatState", "check_route_sensors"]
 
 
 #: sigmas of the axes a terrain prior leaves free (information ~1e-6 of a metre / radian)
@@ -103,435 +66,7 @@ _FREE_T_M = 1.0e3
 _FREE_ROT_RAD = 1.0e3
 
 
-class TerrainPriorConfig(BaseModel):
-    """The ground as a measurement in the repeat graph (beyond the paper; 3-D routes only).
-
-    With ``teach_attitude`` on a 3-D route, every frame gets a partial prior from the teach
-    track where it is: tight in the base's roll, pitch and height above the ground, free in
-    x, y and yaw. The radar barely observes the first three (a few degrees of elevation
-    resolution), and the small CMR is confidently wrong in them on ramps: on ``slopes`` seed
-    101 its pitch drifted 7 deg from the truth while the prediction held the terrain's.
-    Registrations keep their six axes: taking only their yaw, x and y, or loosening their
-    roll, pitch and z, were both measured worse (a corridor's along-track estimate walked
-    1.25-1.40 m away, and ``slopes`` seed 101 failed at 9.6 m; docs/measured.md).
-    """
-
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
-
-    enabled: bool = True
-    sigma_roll_pitch_deg: float = Field(0.5, gt=0.0)  #: the teach track's tilt error plus a cross slope's
-    sigma_z_m: float = Field(0.05, gt=0.0)
-
-
-class WheelNoiseConfig(BaseModel):
-    """Wheel odometry noise per radar frame, for its between factor (beyond the paper).
-
-    ``fixed``: ``fixed_sigmas`` whatever the motion. ``motion``: from the frame's own motion,
-    as a skid-steer base errs: its heading error grows with the angle it turned (slip; the
-    simulator's Scout turns 4 % +- 2 % less than its wheels say) and slowly with the distance
-    (unequal wheels, bumps), its distance error with the distance. On a straight the fixed
-    0.005 rad a frame is ~8x the motion model's, so the registrations alone steer the heading
-    frame to frame. Used when a caller passes the wheel motion without a covariance
-    (``process(wheel=(T, None))``): the node and ``ltr2 repeat`` do; a caller that knows better
-    (an odometry message's covariance) passes its own.
-
-    ``motion`` (with the graph's wheel floors at 0.01 deg / 0.001 m) was measured against
-    ``fixed`` on the 3-D routes: ``riverbank`` seed 100, which failed 0.3 m before its end
-    after its registrations drifted 8 deg in heading over the last 15 m, succeeds with it;
-    on seed 101 ``slopes`` was lost at 6.5 m (a start that is marginal with either), and
-    ``campus-long`` (ATE 0.079 -> 0.090 m), ``corridor`` (localization error 0.22 -> 0.68 m)
-    and ``riverbank`` (0.230 -> 0.253 m) were worse. So ``fixed`` stays the default (docs/measured.md,
-    Closed-loop repeat).
-    """
-
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
-
-    mode: Literal["fixed", "motion"] = "fixed"
-    #: roll pitch yaw (rad), x y z (m) per frame; roll, pitch and z are also ``motion``'s
-    fixed_sigmas: tuple[PositiveFloat, PositiveFloat, PositiveFloat, PositiveFloat, PositiveFloat, PositiveFloat] = (
-        0.02, 0.02, 0.005, 0.01, 0.01, 0.02)
-    yaw_per_turned: float = Field(0.08, ge=0.0)  #: 1-sigma yaw error per radian turned
-    yaw_deg_per_m: float = Field(0.2, ge=0.0)  #: 1-sigma yaw error per metre driven
-    #: 1-sigma x and y error per metre driven: the 1 % slip the repeat does not calibrate, skids
-    translation_per_m: float = Field(0.1, ge=0.0)
-    floor_deg: float = Field(0.02, gt=0.0)  #: per frame, at rest too
-    floor_m: float = Field(0.002, gt=0.0)
-
-    def covariance(self, T_prev_now: np.ndarray) -> np.ndarray:
-        """Covariance (GTSAM order: roll pitch yaw x y z) of one frame's wheel motion ``T_prev_now``."""
-        sig = np.array(self.fixed_sigmas, dtype=float)
-        if self.mode == "motion":
-            dist = float(np.linalg.norm(T_prev_now[:2, 3]))
-            turned = abs(math.atan2(T_prev_now[1, 0], T_prev_now[0, 0]))
-            sig[2] = math.radians(self.floor_deg + self.yaw_deg_per_m * dist) + self.yaw_per_turned * turned
-            sig[3] = sig[4] = self.floor_m + self.translation_per_m * dist
-        return np.diag(sig**2)
-
-
-class RepeatConfig(BaseModel):
-    """``repeat`` section of config/ltr2.yaml."""
-
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
-
-    method: str = "cmr"  #: registration method (cmr, cmr-gicp, cmr-no-intensity, icp, gicp, ndt, adpgicp, ...)
-    checkpoint: str | None = None  #: CMR checkpoint (default: the method's shipped one, ltr2_cmr.registration)
-    switch_delta_m: float = Field(0.12, ge=0.0)  #: δ (paper Tab. param), between base poses
-    switch_when_behind: bool = True  #: also switch once the node lies behind the robot
-    max_switch_per_frame: int = Field(2, ge=1)  #: nodes the target may advance per radar frame
-    #: a target node whose scan gives the method no target (no LiDAR point in the radar's field of
-    #: view: a ramp's crest) is stood in for by the first usable node up to this many ahead, then
-    #: the one behind; 0: register against the target only
-    stand_in_nodes: int = Field(2, ge=0)
-    radar_rate_hz: float = Field(14.0, gt=0.0)  #: nominal; the motion uses the measured frame interval
-    min_radar_points: int = Field(20, ge=1)  #: fewer finite points: no registration, no Doppler
-    #: a frame with fewer points, all of them finite (a sparse scene: a ramp's crest pitches the
-    #: radar at the sky), is dead-reckoned on the wheel odometry at degraded speed for at most
-    #: this far in a row (beyond the paper; 0: such frames count as failures). Without wheel
-    #: odometry, or with non-finite points (a faulty sensor), they count as failures as before.
-    blind_dead_reckoning_m: float = Field(2.0, ge=0.0)
-    max_frame_gap_s: float = Field(0.5, gt=0.0)  #: a longer gap: the motion prior is not trusted (loose between)
-    doppler_yaw_sigma_floor_deg: float = Field(1.5, gt=0.0)  #: per frame, the Doppler yaw-rate's floor (see _motion)
-    #: per frame, roll and pitch change in the Doppler motion (not observed by the Doppler): the
-    #: registrations carry them. Ramps pitch the robot by ~1 deg a frame at 1.2 m/s.
-    doppler_roll_pitch_sigma_deg: float = Field(0.115, gt=0.0)
-    #: beyond the paper: the motion prediction takes roll, pitch and height from the teach
-    #: track where the robot is (``ltr2_cmr.lidar_attitude.TeachAttitude``), on a route whose
-    #: track has them (not a planar one); the Doppler does not measure them and ramps change them
-    teach_attitude: bool = True
-    terrain_prior: TerrainPriorConfig = Field(default_factory=TerrainPriorConfig)
-    wheel_noise: WheelNoiseConfig = Field(default_factory=WheelNoiseConfig)
-    #: a registration farther than this from the motion prediction is rejected
-    max_correction_m: float = Field(0.6, gt=0.0)
-    max_correction_deg: float = Field(8.0, gt=0.0)
-    #: the tracking prediction's position error per axis, handed to the registration (its yaw
-    #: search's fine stage weighs the start against the scan with it, ``Registration.register``);
-    #: place recognition and relocalisation, whose priors are metres off, leave the search's own
-    #: ``fine_prior_sigma_m``. Smoke closed loop: docs/cmr_trials.md (yaw search settings)
-    tracking_prior_sigma_m: float = Field(0.05, gt=0.0)
-    #: register only the points the Doppler consensus calls static (its outliers are moving
-    #: people and cars, and ghosts). Off: with the shipped network, trained on whole frames, it
-    #: made `pedestrians` fail at 41 m instead of succeeding (measured before the wheel gate; docs/repeat.md)
-    drop_moving_points: bool = False
-    #: gate the Doppler RANSAC by the velocity the wheel odometry implies (``prior_gate_mps`` of
-    #: the Doppler config): people walking beside the robot in a sparse scene outnumber the
-    #: static points and inlier count alone picks them (riverbank: 1.2-2.1 m/s fitted at 0.2-1.1 m/s)
-    doppler_wheel_gate: bool = True
-    target_cache_nodes: int = Field(12, ge=1)  #: prepared node targets kept (LRU); CMR features are ~MB each
-    prefetch_nodes: int = Field(2, ge=0)  #: prepare the next nodes ahead of the switch
-    prefetch_background: bool = True  #: prepare upcoming nodes in the background, outside the frames' latency
-    #: where: "process" for methods whose preparation holds the GIL (the CMR's LiDAR branch: on a
-    #: thread it made the frame's own registration 2.5x slower, measured), a thread for the rest
-    prefetch_worker: Literal["process", "thread"] = "process"
-    #: once the first frame is localized, collect and freeze every object alive (``gc.freeze``):
-    #: the collector then never rescans the start-up's ~300 k objects (torch, the route, the
-    #: simulator). Without it a full collection took 35-120 ms, inside whichever frame ran it (measured).
-    freeze_gc_at_start: bool = True
-    place_recognition: PlaceRecognitionConfig = Field(default_factory=PlaceRecognitionConfig)
-    #: along a direction a node's scan does not constrain (corridors), registrations keep the
-    #: prior's translation and count as no information (``ltr2_cmr.degeneracy``)
-    degeneracy: DegeneracyConfig = Field(default_factory=DegeneracyConfig)
-    graph: RepeatGraphConfig = Field(default_factory=RepeatGraphConfig)
-    health: HealthConfig = Field(default_factory=HealthConfig)
-    tracking: TrackingConfig = Field(default_factory=TrackingConfig)
-
-    @field_validator("method")
-    @classmethod
-    def _check_method(cls, v: str) -> str:
-        from ltr2_cmr.registration import ALL_METHODS
-
-        if v not in ALL_METHODS:
-            raise ValueError(f"unknown registration method {v!r} (known: {', '.join(ALL_METHODS)})")
-        return v
-
-
-def load_repeat_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> RepeatConfig:
-    from ltr2_core.config import apply_overrides, read_section
-
-    # overrides apply to the full tree (defaults included): a key the YAML leaves out is settable too
-    tree = RepeatConfig(**read_section(path, "repeat")).model_dump()
-    apply_overrides(tree, overrides, prefix="repeat")
-    return RepeatConfig(**tree)
-
-
-# ----------------------------------------------------------------------------- priors
-
-
-def prior_same_node(T_ln_rm: np.ndarray, T_rm_rnext: np.ndarray) -> np.ndarray:
-    """Paper eq. 12: ``T'_ln_r(m+1) = T_ln_rm D⁻¹`` with ``D⁻¹ = T_rm_r(m+1)`` (the frame motion)."""
-    return T_ln_rm @ T_rm_rnext
-
-
-def prior_after_switch(T_ln_lnext: np.ndarray, T_ln_rm: np.ndarray, T_rm_rnext: np.ndarray) -> np.ndarray:
-    """Paper eq. 9: ``T'_l(n+1)_r(m+1) = T_l(n+1)_ln T_ln_rm D⁻¹``; ``T_ln_lnext`` is the teach edge."""
-    return invert(T_ln_lnext) @ T_ln_rm @ T_rm_rnext
-
-
-# ----------------------------------------------------------------------------- route targets
-
-
 _LOG = logging.getLogger(__name__)
-_WORKER: dict[str, Any] = {}  # the prefetch process's own RouteTargets
-
-
-def freeze_startup_objects() -> int:
-    """Collect, then move every object alive to the collector's permanent generation.
-
-    Python's full (generation-2) collections walk every tracked object; with torch, a route
-    and a simulator loaded that is ~300 k objects and 35-120 ms, spent inside whichever radar
-    frame triggers it. Frozen objects are still freed by reference counting; only a cycle
-    among them is never collected, so freeze once, when start-up is over. Returns the number
-    frozen.
-    """
-    gc.collect()
-    gc.freeze()
-    return gc.get_freeze_count()
-
-
-def _worker_init(route_path: str, method: Any, node_frames: dict[int, LidarFrame] | None,
-                 degeneracy: DegeneracyConfig | None) -> None:
-    """Prefetch process: open the route and keep the method (one CPU thread and a lower priority:
-    it runs beside the frames, which must not wait for it)."""
-    import os
-
-    import torch
-
-    torch.set_num_threads(1)
-    try:
-        os.nice(5)
-    except OSError:  # not permitted here: run at the normal priority
-        pass
-    _exit_with_parent(os.getppid())
-    from ltr2_gtsam.route_db import Route
-
-    _WORKER["targets"] = RouteTargets(Route.open(route_path, require_complete=True), method,
-                                      node_frames=node_frames, degeneracy=degeneracy)
-
-
-class _Prefetched(NamedTuple):
-    """What the prefetch process sends back for one node."""
-
-    target: Any
-    degeneracy: Degeneracy | None
-    prepare_ms: float
-
-
-def _exit_with_parent(parent: int, period_s: float = 1.0) -> threading.Thread:
-    """End this process once ``parent`` is gone. A repeat killed without its shutdown (SIGKILL,
-    a crash) otherwise leaves the idle prefetch process behind, holding the route's memory
-    (seen: one stayed 25 min after its run was killed with SIGTERM)."""
-    import os
-
-    def watch() -> None:
-        while os.getppid() == parent:
-            time.sleep(period_s)
-        os._exit(0)
-
-    th = threading.Thread(target=watch, name="ltr2-prefetch-parent-watch", daemon=True)
-    th.start()
-    return th
-
-
-def _worker_ready() -> int:
-    """The prefetch process's first job: it exists and has run its initializer."""
-    import os
-
-    return os.getpid()
-
-
-def _worker_prepare(n: int) -> _Prefetched:
-    targets: RouteTargets = _WORKER["targets"]
-    tgt = targets._prepare(n)
-    return _Prefetched(tgt, targets.degeneracy(n), targets.prepare_ms[-1])
-
-
-class RouteTargets:
-    """Teach nodes of a route and their prepared registration targets (LRU cache).
-
-    ``target(n)`` decodes node n's compact scan and runs ``method.prepare_target`` (for the
-    CMR: the LiDAR branch of the network), once per node while it stays in the cache.
-    ``prefetch(n)`` prepares a node ahead of need: on a background thread when
-    ``background`` (a switch frame then finds its target ready instead of paying ~30 ms for
-    the LiDAR branch inside the frame's latency), else at once. ``worker="process"`` prepares in
-    a separate process for a method that says its preparation holds the GIL
-    (``prefetch_in_process``, the CMR): a thread then slows the frame's own registration; a
-    target the process has not finished when it is needed is prepared at once instead of
-    waited for. If the process cannot be used (a method or target that does not pickle, a
-    crash) the thread takes over, with a warning. With a ``degeneracy`` config
-    each prepared node also gets its scan's degeneracy (``degeneracy(n)``), kept for the whole
-    route (a few numbers a node).
-    """
-
-    def __init__(self, route: Any, method: Any, cache_nodes: int = 12,
-                 node_frames: dict[int, LidarFrame] | None = None, background: bool = False,
-                 degeneracy: DegeneracyConfig | None = None, worker: str = "thread") -> None:
-        self.route = route
-        self.method = method
-        self.T_route_l = np.asarray(route.poses)
-        self.node_ids = np.asarray(route.node_ids)
-        self.edges = np.einsum("nij,njk->nik", np.linalg.inv(self.T_route_l[:-1]), self.T_route_l[1:])
-        self.cache_nodes = max(int(cache_nodes), 2)
-        self._cache: OrderedDict[int, Any] = OrderedDict()
-        self._pending: dict[int, Future] = {}
-        self._lock = threading.Lock()  # guards _cache and _pending
-        self._read_lock = threading.Lock()  # one route reader at a time
-        self._node_frames = node_frames  #: override (radar-teach baselines): frames by node index
-        self.prepare_ms: list[float] = []
-        self.degeneracy_cfg = degeneracy if degeneracy is not None and degeneracy.enabled else None
-        self._degeneracy: dict[int, Degeneracy] = {}
-        self._executor: ThreadPoolExecutor | ProcessPoolExecutor | None = None
-        self.worker = "inline"
-        self._ready: Future | None = None  #: the prefetch process's start-up job
-        if background:
-            route_path = getattr(route, "path", None)
-            if worker == "process" and getattr(method, "prefetch_in_process", False) and route_path is not None:
-                self._executor = ProcessPoolExecutor(
-                    1, mp_context=multiprocessing.get_context("spawn"), initializer=_worker_init,
-                    initargs=(str(route_path), method, node_frames, self.degeneracy_cfg))
-                self.worker = "process"
-                # Start the process now, not at the first prefetch: a pool spawns on its first
-                # job, and the spawn writes the method (the network) down a pipe that the child
-                # reads only once it has imported torch. At the first target switch that held
-                # one frame's command for 1.1-2.3 s (docs/measured.md, latency).
-                try:
-                    self._ready = self._executor.submit(_worker_ready)
-                except (BrokenProcessPool, OSError, RuntimeError) as exc:  # the child died at its start
-                    self._fall_back_to_thread(exc)
-            else:
-                self._executor = ThreadPoolExecutor(1, thread_name_prefix="ltr2-prefetch")
-                self.worker = "thread"
-
-    def __len__(self) -> int:
-        return int(self.T_route_l.shape[0])
-
-    def frame(self, n: int) -> LidarFrame:
-        from ltr2_ros.teach import scan_to_frame
-
-        if self._node_frames is not None:
-            return self._node_frames[n]
-        with self._read_lock:
-            scan = self.route.scan(int(self.node_ids[n]))
-        if scan is None:
-            raise RepeatError(f"route node {n} has no stored scan")
-        return scan_to_frame(scan, float(self.route.stamps[n]))
-
-    def _prepare(self, n: int) -> Any:
-        t0 = time.perf_counter()
-        frame = self.frame(n)
-        tgt = self.method.prepare_target(frame)
-        if self.degeneracy_cfg is not None and n not in self._degeneracy:
-            deg = analyse_scan(frame.points, self.degeneracy_cfg)
-            with self._lock:
-                self._degeneracy[n] = deg
-        self.prepare_ms.append((time.perf_counter() - t0) * 1e3)
-        return tgt
-
-    def degeneracy(self, n: int) -> Degeneracy | None:
-        """Node n's scan degeneracy (None when disabled or the node was never prepared)."""
-        with self._lock:
-            return self._degeneracy.get(int(n))
-
-    def _store(self, n: int, tgt: Any) -> None:
-        with self._lock:
-            self._cache[n] = tgt
-            self._cache.move_to_end(n)
-            while len(self._cache) > self.cache_nodes:
-                self._cache.popitem(last=False)
-
-    def cached(self, n: int) -> bool:
-        """Whether node n is prepared or being prepared."""
-        with self._lock:
-            return int(n) in self._cache or int(n) in self._pending
-
-    def target(self, n: int) -> Any:
-        """Node n's prepared target (waits for a prefetch in flight; prepares it otherwise)."""
-        n = int(n)
-        with self._lock:
-            if n in self._cache:
-                self._cache.move_to_end(n)
-                return self._cache[n]
-            fut = self._pending.pop(n, None)
-        if fut is not None and (self.worker == "thread" or fut.done()):
-            try:
-                tgt = fut.result()
-            except Exception as exc:  # noqa: BLE001 - the process failed: prepare here, use a thread from now on
-                self._fall_back_to_thread(exc)
-                tgt = self._prepare(n)
-            if isinstance(tgt, _Prefetched):  # done, its callback not yet run: file it here
-                self._file_degeneracy(n, tgt)
-                tgt = tgt.target
-        else:  # not prefetched, or the process is still on it: waiting could take a whole start-up
-            tgt = self._prepare(n)
-        self._store(n, tgt)
-        return tgt
-
-    def _fall_back_to_thread(self, exc: BaseException) -> None:
-        if self.worker != "process":
-            return
-        _LOG.warning("node prefetch process failed (%s: %s); preparing on a thread from now on",
-                     type(exc).__name__, exc)
-        old, self._executor = self._executor, ThreadPoolExecutor(1, thread_name_prefix="ltr2-prefetch")
-        self.worker = "thread"
-        with self._lock:
-            self._pending.clear()
-        old.shutdown(wait=False, cancel_futures=True)
-
-    def prefetch(self, n: int) -> bool:
-        """Start preparing node n unless it is cached or pending; True when it started."""
-        n = int(n)
-        if not 0 <= n < len(self) or self.cached(n):
-            return False
-        if self._executor is None:
-            self._store(n, self._prepare(n))
-            return True
-
-        if self.worker == "process":
-            def collect(fut: Future) -> None:  # the executor's thread: file the process's result
-                if fut.cancelled() or fut.exception() is not None:
-                    return  # target() falls back when it meets the failed future
-                out = fut.result()
-                self._file_degeneracy(n, out)
-                self._file_prefetched(n, fut, out.target)
-
-            try:
-                fut = self._executor.submit(_worker_prepare, n)
-            except (BrokenProcessPool, RuntimeError) as exc:  # the process died, or its start-up failed
-                self._fall_back_to_thread(exc)
-                return self.prefetch(n)
-            with self._lock:
-                self._pending[n] = fut
-            fut.add_done_callback(collect)
-            return True
-
-        def job() -> Any:
-            tgt = self._prepare(n)
-            self._file_prefetched(n, None, tgt)
-            return tgt
-
-        with self._lock:
-            self._pending[n] = self._executor.submit(job)
-        return True
-
-    def _file_degeneracy(self, n: int, out: _Prefetched) -> None:
-        with self._lock:
-            if out.degeneracy is not None:
-                self._degeneracy.setdefault(n, out.degeneracy)
-            self.prepare_ms.append(out.prepare_ms)
-
-    def _file_prefetched(self, n: int, fut: Future | None, tgt: Any) -> None:
-        """Cache a prefetched target unless target() took node n meanwhile (it popped the pending
-        entry; ``fut``: only if the pending entry is still this future)."""
-        with self._lock:
-            if n not in self._pending or (fut is not None and self._pending[n] is not fut):
-                return
-            del self._pending[n]
-            self._cache[n] = tgt
-            while len(self._cache) > self.cache_nodes:
-                self._cache.popitem(last=False)
-
-    def close(self) -> None:
-        """Stop the prefetch thread (pending preparations finish first)."""
-        if self._executor is not None:
-            self._executor.shutdown(wait=True)
 
 
 # ----------------------------------------------------------------------------- results
@@ -609,6 +144,53 @@ def _r(x: float, nd: int = 4) -> float | None:
 # ----------------------------------------------------------------------------- pipeline
 
 
+@dataclass
+class RepeatState:
+    """One run's state: what the next frame builds on (a clock that jumped back starts it over).
+
+    Paper Sec. III-D: the target node ``n``, the last estimate ``T_route_rm`` (its node-relative
+    ``T_ln_rm`` is what eq. 9 and eq. 12 compose the next prior from) and the last Doppler motion;
+    beyond the paper, the distances dead-reckoned since the estimate was last fixed and the
+    local relocalizations' budget.
+    """
+
+    target: int = 0  #: the target node n
+    m: int = -1  #: the last frame's index in the repeat graph (0: the frame that localized)
+    initialized: bool = False  #: localized at least once since the run started
+    finished: bool = False  #: the route's end was reached
+    last_stamp: float | None = None
+    last_T_route_s: np.ndarray | None = None  #: the last frame's sensor pose in the route frame
+    last_T_ln_s: np.ndarray | None = None  #: the same in the target node's LiDAR frame
+    last_motion: np.ndarray | None = None  #: the last Doppler motion (constant velocity over a gap)
+    switched_last: bool = False
+    dead_reckoning_m: float = 0.0  #: since the last accepted registration
+    #: dead-reckoned since an accepted registration observed its node's weak direction (health bound)
+    weak_axis_m: float = 0.0
+    blind_m: float = 0.0  #: dead-reckoned in a row over frames too sparse to register
+    #: (m, deg) the local relocalizations have moved the estimate since it last tracked well
+    relocalization_used: tuple[float, float] = (0.0, 0.0)
+    tracked_since_relocalization_m: float = 0.0
+    local_failures: int = 0  #: failed local relocalizations in a row
+
+
+@dataclass
+class _FrameContext:
+    """What one frame's steps share (not kept past the frame): its stamp, index, inputs, timings."""
+
+    stamp: float
+    m: int
+    t_in: float  #: ``perf_counter`` at the frame's arrival
+    reset: str  #: the automatic reset this frame caused, else ""
+    dt: float | None  #: since the last frame, None at a run's first
+    wheel: tuple[np.ndarray, np.ndarray] | None
+    times: dict[str, float] = field(default_factory=dict)
+    moving: int = 0  #: Doppler outliers (counted once the Doppler has run)
+    points: int = 0  #: finite points (counted once the frame is cleaned)
+    D: np.ndarray | None = None  #: the frame motion ``T_s(m-1)_sm`` (None: none measured)
+    D_cov: np.ndarray | None = None
+    ego: Any = None  #: the Doppler fit (or the external motion standing in for it)
+
+
 class RepeatPipeline:
     """Localize each radar frame against the route and command the base (see module doc)."""
 
@@ -646,23 +228,7 @@ class RepeatPipeline:
         self.controller = PurePursuit(self.path, cfg.tracking)
         self.health = HealthMonitor(cfg.health)
         self.graph = RepeatGraph(cfg.graph)
-        self.target = 0
-        self.m = -1
-        self.initialized = False
-        self.last_stamp: float | None = None
-        self.last_T_route_s: np.ndarray | None = None
-        self.last_T_ln_s: np.ndarray | None = None
-        self.last_motion: np.ndarray | None = None
-        self.switched_last = False
-        self.dead_reckoning_m = 0.0
-        #: dead-reckoned since an accepted registration observed its node's weak direction (health bound)
-        self.weak_axis_m = 0.0
-        self.blind_m = 0.0  #: dead-reckoned in a row over frames too sparse to register
-        #: (m, deg) the local relocalizations have moved the estimate since it last tracked well
-        self.relocalization_used: tuple[float, float] = (0.0, 0.0)
-        self._tracked_since_relocalization_m = 0.0
-        self._local_failures = 0  #: failed local relocalizations in a row
-        self.finished = False
+        self.state = RepeatState()
         self.latencies_ms: list[float] = []
         #: frames rejected unprocessed, by reason (``ltr2_ros.health.REJECT_REASONS``, and the
         #: reasons a caller adds through :meth:`reject`, e.g. a message that cannot be decoded)
@@ -671,6 +237,26 @@ class RepeatPipeline:
         #: or Doppler; ``nonfinite_power``; the driver adapter adds its own here when given it)
         self.dropped_points: Counter[str] = Counter()
         self.last_run: dict[str, Any] | None = None  #: how far the run before the last automatic reset got
+
+    @property
+    def target(self) -> int:
+        """The target node (``state.target``)."""
+        return self.state.target
+
+    @property
+    def initialized(self) -> bool:
+        """Whether the run has localized (``state.initialized``)."""
+        return self.state.initialized
+
+    @property
+    def finished(self) -> bool:
+        """Whether the run reached the route's end (``state.finished``)."""
+        return self.state.finished
+
+    @property
+    def last_stamp(self) -> float | None:
+        """The last processed frame's stamp (``state.last_stamp``)."""
+        return self.state.last_stamp
 
     @property
     def resets(self) -> int:
@@ -685,23 +271,11 @@ class RepeatPipeline:
         """Start over as at the first frame (after the health monitor's automatic reset): a fresh
         graph, place recognition from the route's start, the route end no longer reached. How far
         the run before it got is kept in ``last_run`` (its summary)."""
-        self.last_run = {"finished": bool(self.finished), "target_node": int(self.target),
-                         "localized": bool(self.initialized)}
+        self.last_run = {"finished": bool(self.state.finished), "target_node": int(self.state.target),
+                         "localized": bool(self.state.initialized)}
         self.graph = RepeatGraph(self.cfg.graph)
-        self.target = 0
-        self.initialized = False
-        self.finished = False
-        self.last_stamp = None
-        self.last_T_route_s = None
-        self.last_T_ln_s = None
-        self.last_motion = None
-        self.switched_last = False
-        self.dead_reckoning_m = 0.0
-        self.weak_axis_m = 0.0
-        self.blind_m = 0.0
-        self.relocalization_used = (0.0, 0.0)
-        self._tracked_since_relocalization_m = 0.0
-        self._local_failures = 0
+        # the frame count goes on until the next localization numbers the new graph's frames from 0
+        self.state = RepeatState(m=self.state.m)
         self.controller.reset(0)
 
     # -- helpers -------------------------------------------------------------------------
@@ -791,10 +365,10 @@ class RepeatPipeline:
         """Count a frame rejected unprocessed (``reason``: the counter's key) and say so in a
         FrameResult: the state unchanged, no command (the frame never happened)."""
         self.rejected[reason] += 1
-        T_rs = self.last_T_route_s
+        T_rs = self.state.last_T_route_s
         return FrameResult(float("nan") if stamp is None else float(stamp), -1, self.health.status(stamp), None,
-                           None if T_rs is None else T_rs @ invert(self.T_bs), T_rs, self.target,
-                           message=detail or reason, weak_axis_m=self.weak_axis_m, rejected=reason)
+                           None if T_rs is None else T_rs @ invert(self.T_bs), T_rs, self.state.target,
+                           message=detail or reason, weak_axis_m=self.state.weak_axis_m, rejected=reason)
 
     # -- place recognition ------------------------------------------------------------------
 
@@ -883,10 +457,10 @@ class RepeatPipeline:
         pr = self.cfg.place_recognition
         K = len(self.targets)
         # what the relocalizations since the robot last tracked well have left of the budget
-        max_m = min(pr.max_local_correction_m, pr.relocalization_budget_m - self.relocalization_used[0])
-        max_deg = min(pr.max_local_correction_deg, pr.relocalization_budget_deg - self.relocalization_used[1])
+        max_m = min(pr.max_local_correction_m, pr.relocalization_budget_m - self.state.relocalization_used[0])
+        max_deg = min(pr.max_local_correction_deg, pr.relocalization_budget_deg - self.state.relocalization_used[1])
         best = None
-        for n in range(max(0, self.target - pr.local_behind), min(K, self.target + pr.local_ahead + 1)):
+        for n in range(max(0, self.state.target - pr.local_behind), min(K, self.state.target + pr.local_ahead + 1)):
             prior = invert(self.targets.T_route_l[n]) @ T_route_pred
             res = self._register(n, frame, prior)
             corr, corr_deg = pose_delta(prior, res.T_l_r)
@@ -898,8 +472,9 @@ class RepeatPipeline:
         if best is None:
             return None
         _, n, res, corr, corr_deg = best
-        self.relocalization_used = (self.relocalization_used[0] + corr, self.relocalization_used[1] + corr_deg)
-        self._tracked_since_relocalization_m = 0.0
+        used_m, used_deg = self.state.relocalization_used
+        self.state.relocalization_used = (used_m + corr, used_deg + corr_deg)
+        self.state.tracked_since_relocalization_m = 0.0
         return n, res
 
     # -- one frame ---------------------------------------------------------------------------
@@ -916,9 +491,49 @@ class RepeatPipeline:
         the stamps are checked against the last accepted frame only (module doc, step 1).
 
         A frame whose stamp fails the input check comes back with ``rejected`` set, no command
-        and the state unchanged (:meth:`reject`).
+        and the state unchanged (:meth:`reject`). The steps follow the paper's Sec. III-D (module
+        doc): screen the input, the motion prior, then place recognition (first frame,
+        relocalization) or the target node, the registration prior (eq. 12 / eq. 9), the
+        registration, the repeat graph, health, and the target switch with the command.
         """
         t_in = time.perf_counter()
+        f = self._screen_stamp(frame, now, wheel, t_in)
+        if isinstance(f, FrameResult):
+            return f
+        frame, sparse = self._screen_points(frame, f)
+        if sparse is not None:
+            return sparse
+        frame = self._motion_prior(frame, f, motion)
+        if not self.state.initialized or self.health.status().request_relocalization:
+            return self._localize(frame, f)
+        n = self._choose_target_node(f)
+        step_motion, T_route_pred, prior = self._registration_prior(n, f)
+        res = self._register(n, frame, prior, self.cfg.tracking_prior_sigma_m)
+        f.times["registration"] = res.time_ms
+        corr_m, corr_deg = pose_delta(prior, res.T_l_r)
+        accepted = bool(res.success and corr_m <= self.cfg.max_correction_m and corr_deg <= self.cfg.max_correction_deg)
+        T_route_s, chi2, accepted, graph_message = self._update_graph(n, res.T_l_r, accepted, T_route_pred, f)
+        self._advance_estimate(n, accepted, step_motion, T_route_s, f)
+        status = self._tracking_health(f, accepted, res.score, corr_m, corr_deg)
+        switched = self._switch()
+        t0 = time.perf_counter()
+        cmd = self._command(status, f.dt)
+        f.times["control"] = (time.perf_counter() - t0) * 1e3
+        return self._done(f, status, cmd, switched=switched, registration_ok=accepted, registration_score=res.score,
+                          correction_m=corr_m, correction_deg=corr_deg, chi2=chi2, doppler_status=f.ego.status,
+                          speed_mps=f.ego.speed, message=graph_message or (res.message if not res.success else ""),
+                          T_node_radar_prior=prior, T_node_radar_registered=res.T_l_r if res.success else None,
+                          T_node_radar_start=res.T_start, registration_node=n,
+                          T_node_radar_output=res.T_l_r if res.T_start is not None else None)
+
+    # -- the steps of one frame ------------------------------------------------------------
+
+    def _screen_stamp(self, frame: RadarFrame, now: float | None, wheel: tuple[np.ndarray, np.ndarray | None] | None,
+                      t_in: float) -> _FrameContext | FrameResult:
+        """Step 1, the stamp (beyond the paper, docs/faults.md): a frame whose stamp fails the
+        health monitor's screen is rejected (a FrameResult, the state unchanged); a clock that
+        jumped back resets the run first. Otherwise the frame's context, with its index and the
+        wheel motion's covariance (``wheel_noise`` where the caller gave none)."""
         try:
             stamp = float(frame.stamp)
         except (TypeError, ValueError):
@@ -933,171 +548,226 @@ class RepeatPipeline:
             return res
         if wheel is not None and wheel[1] is None:
             wheel = (wheel[0], self.cfg.wheel_noise.covariance(wheel[0]))
-        times: dict[str, float] = {}
-        moving = 0  # Doppler outliers in this frame (counted once the Doppler has run)
-        points = 0  # finite points (counted once the frame is cleaned)
-        self.m += 1
-        m = self.m
+        self.state.m += 1
+        dt = None if self.state.last_stamp is None else stamp - self.state.last_stamp
+        return _FrameContext(stamp, self.state.m, t_in, verdict.reset, dt, wheel)
 
-        def done(status: HealthStatus, command: Command | None, **kw: Any) -> FrameResult:
-            times["total"] = (time.perf_counter() - t_in) * 1e3
-            if command is not None:
-                self.latencies_ms.append(times["total"])
-            T_rs = self.last_T_route_s
-            return FrameResult(stamp, m, status, command, None if T_rs is None else T_rs @ invert(self.T_bs), T_rs,
-                               self.target, times_ms=times, moving_points=moving, radar_points=points,
-                               weak_axis_m=self.weak_axis_m, reset=verdict.reset, **kw)
-
-        dt = None if self.last_stamp is None else stamp - self.last_stamp
+    def _screen_points(self, frame: RadarFrame, f: _FrameContext) -> tuple[RadarFrame, FrameResult | None]:
+        """Step 1, the points (beyond the paper): non-finite points dropped (:meth:`_clean`). Too
+        few left: no registration and no Doppler; the frame is dead-reckoned on the wheels when
+        all its points were finite (a sparse scene, :meth:`_blind_frame`), else it counts as a
+        failure. Returns the clean frame and, for such a frame, its result."""
+        st = self.state
         n_raw = len(frame)
         frame = self._clean(frame)
-        points = len(frame)
+        f.points = len(frame)
         if len(frame) < self.cfg.min_radar_points:
-            self.last_stamp = stamp
+            st.last_stamp = f.stamp
             message = f"only {len(frame)} finite points"
-            if len(frame) == n_raw and self._may_dead_reckon_blind(wheel, dt):
-                return self._blind_frame(m, stamp, dt, wheel, message, done)
-            status = self.health.update_frame(stamp, False, None, distance_since_last_accept_m=self.dead_reckoning_m,
-                                              weak_axis_distance_m=self.weak_axis_m)
-            return done(status, self._command(status, dt), message=message)
-        self.blind_m = 0.0
+            if len(frame) == n_raw and self._may_dead_reckon_blind(f.wheel, f.dt):
+                return frame, self._blind_frame(f, message)
+            status = self.health.update_frame(f.stamp, False, None, distance_since_last_accept_m=st.dead_reckoning_m,
+                                              weak_axis_distance_m=st.weak_axis_m)
+            return frame, self._done(f, status, self._command(status, f.dt), message=message)
+        st.blind_m = 0.0
+        return frame, None
 
+    def _motion_prior(self, frame: RadarFrame, f: _FrameContext,
+                      motion: tuple[np.ndarray, np.ndarray | None] | None) -> RadarFrame:
+        """Step 2, the motion prior ``D`` (paper eq. 10-11, :meth:`_motion`): the Doppler ego-velocity
+        (its RANSAC gated by the wheels' velocity, ``doppler_wheel_gate``), or the caller's
+        ``motion`` (the LiDAR-repeat baseline). Fills ``f.D``, ``f.D_cov`` and ``f.ego``; returns the
+        frame without the points the Doppler calls moving (with ``drop_moving_points``)."""
         t0 = time.perf_counter()
         if motion is None:
-            v_wheel = self._wheel_radar_velocity(wheel, dt) if self.cfg.doppler_wheel_gate else None
-            D, D_cov, ego = self._motion(frame, dt, v_wheel)
+            v_wheel = self._wheel_radar_velocity(f.wheel, f.dt) if self.cfg.doppler_wheel_gate else None
+            f.D, f.D_cov, f.ego = self._motion(frame, f.dt, v_wheel)
         else:
-            D, D_cov = motion
-            ego = _ExternalMotion(D, dt)
-        frame, moving = self._static_points(frame, ego)
-        times["doppler"] = (time.perf_counter() - t0) * 1e3
-        self.last_stamp = stamp
+            f.D, f.D_cov = motion
+            f.ego = _ExternalMotion(f.D, f.dt)
+        frame, f.moving = self._static_points(frame, f.ego)
+        f.times["doppler"] = (time.perf_counter() - t0) * 1e3
+        self.state.last_stamp = f.stamp
+        return frame
 
-        # first frame / relocalization: place recognition
-        if not self.initialized or self.health.status().request_relocalization:
-            t0 = time.perf_counter()
-            pr = self.cfg.place_recognition
-            if self.initialized and self.dead_reckoning_m <= pr.max_dead_reckoning_m:
-                # lost a moment ago: the dead-reckoned estimate is still the best prior
-                motion = D if D is not None else np.eye(4)
-                self.last_T_route_s = self._on_terrain(self.last_T_route_s @ motion)
-                step = float(np.linalg.norm(motion[:3, 3]))
-                self.dead_reckoning_m += step
-                self._advance_weak_axis(None, step)
-                if self._local_failures >= pr.local_attempts_before_reset:
-                    self.relocalization_used = (0.0, 0.0)
-                    self._local_failures = 0
-                found = self.relocalize_local(frame, self.last_T_route_s)
-                self._local_failures = 0 if found is not None else self._local_failures + 1
-            else:
-                found = None
-                if not self.initialized and pr.start_window is not None:
-                    # a repeat starts where the teach started (the operator puts the robot there):
-                    # the first nodes first, the whole route only if none of them registers
-                    found = self.place_recognition(frame, 0, window=pr.start_window, prefer_first=True)
-                if found is None:
-                    found = self.place_recognition(frame, None)
-                if found is not None:  # a fresh start: the local budget is whole again
-                    self.relocalization_used = (0.0, 0.0)
-            times["place_recognition"] = (time.perf_counter() - t0) * 1e3
-            if found is None:
-                self.health.relocalized(False, stamp)
-                status = self.health.update_frame(stamp, False, None,
-                                                  distance_since_last_accept_m=self.dead_reckoning_m,
-                                                  weak_axis_distance_m=self.weak_axis_m)
-                return done(status, self.controller.stop("not localized"), message="place recognition failed",
-                            doppler_status=ego.status)
-            n, res = found
-            self.target = n
-            if not self.initialized:
-                self.controller.reset(self._path_hint(n))
-            T_route_s = self.targets.T_route_l[n] @ res.T_l_r
-            self.graph = RepeatGraph(self.cfg.graph)  # a fresh graph: the old estimates are not trusted
-            self.m = m = 0
-            self.graph.add_frame(0, stamp, None, None, self._registration_factor(n, res.T_l_r), T_route_s,
-                                 terrain=self._terrain_prior(T_route_s))
-            if not self.initialized and self.cfg.freeze_gc_at_start:
-                freeze_startup_objects()  # the robot is still at its start: a good moment for a full collection
-            self.initialized = True
-            self.health.relocalized(True, stamp)
-            self.dead_reckoning_m = 0.0
-            self._advance_weak_axis(n, 0.0)
-            self.last_T_route_s = T_route_s
-            self.last_T_ln_s = res.T_l_r
-            status = self.health.update_frame(stamp, True, res.score, 0.0, 0.0, None, 0.0,
-                                              weak_axis_distance_m=self.weak_axis_m)
-            self._switch()
-            return done(status, self._command(status, dt), relocalized=True, registration_ok=True,
-                        registration_score=res.score, doppler_status=ego.status, speed_mps=ego.speed)
-
-        # prior (eq. 12 / eq. 9 through the graph's last estimate) and registration
+    def _localize(self, frame: RadarFrame, f: _FrameContext) -> FrameResult:
+        """Step 3, place recognition (paper Sec. III-D "Localization"), on the first frame and on
+        the health monitor's relocalization request: :meth:`_find_node`, then a fresh repeat
+        graph from its registration (:meth:`_start_tracking`)."""
         t0 = time.perf_counter()
-        n = self._registration_node(self.target)
-        times["prepare"] = (time.perf_counter() - t0) * 1e3
-        if D is not None:
-            motion = D
-        elif wheel is not None:  # no Doppler motion (a gap, a failed fit): the wheels say how far
-            motion = invert(self.T_bs) @ wheel[0] @ self.T_bs
-        elif self.last_motion is not None and dt is not None and dt > 0:  # constant velocity over the gap
-            steps = max(1, min(int(round(dt * self.cfg.radar_rate_hz)), 50))
-            motion = np.linalg.matrix_power(self.last_motion, steps)
+        found = self._find_node(frame, f)
+        f.times["place_recognition"] = (time.perf_counter() - t0) * 1e3
+        if found is None:
+            st = self.state
+            self.health.relocalized(False, f.stamp)
+            status = self.health.update_frame(f.stamp, False, None, distance_since_last_accept_m=st.dead_reckoning_m,
+                                              weak_axis_distance_m=st.weak_axis_m)
+            return self._done(f, status, self.controller.stop("not localized"), message="place recognition failed",
+                              doppler_status=f.ego.status)
+        return self._start_tracking(*found, f)
+
+    def _find_node(self, frame: RadarFrame, f: _FrameContext) -> tuple[int, Any] | None:
+        """The node the frame localizes against, with its registration, or None.
+
+        Lost a moment ago (within ``max_dead_reckoning_m``): the estimate is dead-reckoned on
+        ``D`` and the nodes around the target are tried from it (:meth:`relocalize_local`, beyond
+        the paper). Otherwise the paper's search from the "robot at the node" prior
+        (:meth:`place_recognition`): on the first frame the route's first nodes first.
+        """
+        st = self.state
+        pr = self.cfg.place_recognition
+        if st.initialized and st.dead_reckoning_m <= pr.max_dead_reckoning_m:
+            # lost a moment ago: the dead-reckoned estimate is still the best prior
+            motion = f.D if f.D is not None else np.eye(4)
+            st.last_T_route_s = self._on_terrain(st.last_T_route_s @ motion)
+            step = float(np.linalg.norm(motion[:3, 3]))
+            st.dead_reckoning_m += step
+            self._advance_weak_axis(None, step)
+            if st.local_failures >= pr.local_attempts_before_reset:
+                st.relocalization_used = (0.0, 0.0)
+                st.local_failures = 0
+            found = self.relocalize_local(frame, st.last_T_route_s)
+            st.local_failures = 0 if found is not None else st.local_failures + 1
+            return found
+        found = None
+        if not st.initialized and pr.start_window is not None:
+            # a repeat starts where the teach started (the operator puts the robot there):
+            # the first nodes first, the whole route only if none of them registers
+            found = self.place_recognition(frame, 0, window=pr.start_window, prefer_first=True)
+        if found is None:
+            found = self.place_recognition(frame, None)
+        if found is not None:  # a fresh start: the local budget is whole again
+            st.relocalization_used = (0.0, 0.0)
+        return found
+
+    def _start_tracking(self, n: int, res: Any, f: _FrameContext) -> FrameResult:
+        """Node n becomes the target and its registration the first frame of a fresh repeat graph
+        (paper Sec. III-D: the old estimates are not trusted); the frames are numbered from 0."""
+        st = self.state
+        st.target = n
+        if not st.initialized:
+            self.controller.reset(self._path_hint(n))
+        T_route_s = self.targets.T_route_l[n] @ res.T_l_r
+        self.graph = RepeatGraph(self.cfg.graph)  # a fresh graph: the old estimates are not trusted
+        st.m = f.m = 0
+        self.graph.add_frame(0, f.stamp, None, None, self._registration_factor(n, res.T_l_r), T_route_s,
+                             terrain=self._terrain_prior(T_route_s))
+        if not st.initialized and self.cfg.freeze_gc_at_start:
+            freeze_startup_objects()  # the robot is still at its start: a good moment for a full collection
+        st.initialized = True
+        self.health.relocalized(True, f.stamp)
+        st.dead_reckoning_m = 0.0
+        self._advance_weak_axis(n, 0.0)
+        st.last_T_route_s = T_route_s
+        st.last_T_ln_s = res.T_l_r
+        status = self.health.update_frame(f.stamp, True, res.score, 0.0, 0.0, None, 0.0,
+                                          weak_axis_distance_m=st.weak_axis_m)
+        self._switch()
+        return self._done(f, status, self._command(status, f.dt), relocalized=True, registration_ok=True,
+                          registration_score=res.score, doppler_status=f.ego.status, speed_mps=f.ego.speed)
+
+    def _choose_target_node(self, f: _FrameContext) -> int:
+        """Step 4, the node to register against (paper Sec. III-D): the target node, or its stand-in
+        when the method could make no target of its scan (:meth:`_registration_node`)."""
+        t0 = time.perf_counter()
+        n = self._registration_node(self.state.target)
+        f.times["prepare"] = (time.perf_counter() - t0) * 1e3
+        return n
+
+    def _registration_prior(self, n: int, f: _FrameContext) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Step 5, the registration prior ``T'_ln_r(m+1)`` (paper eq. 12; eq. 9 after a switch).
+
+        The last estimate moved by the frame motion ``D⁻¹ = T_rm_r(m+1)`` (the Doppler; without
+        one the wheels, else the last Doppler motion over the gap, else none), put on the teach
+        track's terrain (``teach_attitude``), in node n's frame: ``T_ln_route T_route_rm D⁻¹``.
+        Through the route frame this is eq. 12 for the same node and eq. 9 after a switch (the
+        teach edge ``T_l(n+1)_ln`` is ``T_l(n+1)_route T_route_ln``). Returns the motion, the
+        prediction ``T_route_r(m+1)`` and the prior.
+        """
+        st = self.state
+        if f.D is not None:
+            motion = f.D
+        elif f.wheel is not None:  # no Doppler motion (a gap, a failed fit): the wheels say how far
+            motion = invert(self.T_bs) @ f.wheel[0] @ self.T_bs
+        elif st.last_motion is not None and f.dt is not None and f.dt > 0:  # constant velocity over the gap
+            steps = max(1, min(int(round(f.dt * self.cfg.radar_rate_hz)), 50))
+            motion = np.linalg.matrix_power(st.last_motion, steps)
         else:
             motion = np.eye(4)
-        T_route_pred = self._on_terrain(self.last_T_route_s @ motion)
+        T_route_pred = self._on_terrain(st.last_T_route_s @ motion)
         prior = invert(self.targets.T_route_l[n]) @ T_route_pred
-        res = self._register(n, frame, prior, self.cfg.tracking_prior_sigma_m)
-        times["registration"] = res.time_ms
-        corr_m, corr_deg = pose_delta(prior, res.T_l_r)
-        accepted = bool(res.success and corr_m <= self.cfg.max_correction_m and corr_deg <= self.cfg.max_correction_deg)
+        return motion, T_route_pred, prior
 
+    def _update_graph(self, n: int, T_l_r: np.ndarray, accepted: bool, T_route_pred: np.ndarray,
+                      f: _FrameContext) -> tuple[np.ndarray, float, bool, str]:
+        """Step 6, the repeat graph (paper Sec. III-D, ``ltr2_gtsam.repeat_graph``): the accepted
+        registration as a robust prior, the Doppler and the wheels as between factors, the terrain
+        prior. A registration the graph calls an outlier is no longer accepted; a singular system
+        restarts the graph from the prediction. Returns the estimate, the registration's chi²,
+        whether it stays accepted and a message ("" unless the graph restarted)."""
         t0 = time.perf_counter()
-        reg = self._registration_factor(n, res.T_l_r) if accepted else None
+        reg = self._registration_factor(n, T_l_r) if accepted else None
         graph_message = ""
         wheel_s = None
-        if wheel is not None:
-            wheel_s = (invert(self.T_bs) @ wheel[0] @ self.T_bs, wheel[1])
+        if f.wheel is not None:
+            wheel_s = (invert(self.T_bs) @ f.wheel[0] @ self.T_bs, f.wheel[1])
         try:
-            T_route_s = self.graph.add_frame(m, stamp, D, D_cov, reg, T_route_pred, wheel=wheel_s,
+            T_route_s = self.graph.add_frame(f.m, f.stamp, f.D, f.D_cov, reg, T_route_pred, wheel=wheel_s,
                                              terrain=self._terrain_prior(T_route_pred))
-            chi2 = float(self.graph.registration_chi2(m)) if accepted else float("nan")
-            if accepted and self.graph.is_registration_outlier(m):
+            chi2 = float(self.graph.registration_chi2(f.m)) if accepted else float("nan")
+            if accepted and self.graph.is_registration_outlier(f.m):
                 accepted = False
         except Exception as exc:  # noqa: BLE001 - a singular system: restart the graph, keep driving safely
             self.graph = RepeatGraph(self.cfg.graph)
-            self.graph.add_frame(m, stamp, None, None, reg, T_route_pred)
+            self.graph.add_frame(f.m, f.stamp, None, None, reg, T_route_pred)
             T_route_s, chi2 = T_route_pred, float("nan")
-            times["graph_error"] = 1.0
+            f.times["graph_error"] = 1.0
             graph_message = f"repeat graph restarted: {type(exc).__name__}: {exc}"
-        times["graph"] = (time.perf_counter() - t0) * 1e3
-        if D is not None:
-            self.last_motion = D
+        f.times["graph"] = (time.perf_counter() - t0) * 1e3
+        return T_route_s, chi2, accepted, graph_message
+
+    def _advance_estimate(self, n: int, accepted: bool, motion: np.ndarray, T_route_s: np.ndarray,
+                          f: _FrameContext) -> None:
+        """The graph's estimate becomes the last one (what the next prior composes from), and the
+        distances dead-reckoned since a fix and since the last relocalization grow or restart."""
+        st = self.state
+        if f.D is not None:
+            st.last_motion = f.D
         step = float(np.linalg.norm(motion[:3, 3]))
-        self.dead_reckoning_m = 0.0 if accepted else self.dead_reckoning_m + step
+        st.dead_reckoning_m = 0.0 if accepted else st.dead_reckoning_m + step
         self._advance_weak_axis(n if accepted else None, step)
         if accepted:
-            self._tracked_since_relocalization_m += step
-            if self._tracked_since_relocalization_m >= self.cfg.place_recognition.relocalization_memory_m:
-                self.relocalization_used = (0.0, 0.0)
-        self.last_T_route_s = T_route_s
-        self.last_T_ln_s = invert(self.targets.T_route_l[n]) @ T_route_s
+            st.tracked_since_relocalization_m += step
+            if st.tracked_since_relocalization_m >= self.cfg.place_recognition.relocalization_memory_m:
+                st.relocalization_used = (0.0, 0.0)
+        st.last_T_route_s = T_route_s
+        st.last_T_ln_s = invert(self.targets.T_route_l[n]) @ T_route_s
+
+    def _tracking_health(self, f: _FrameContext, accepted: bool, score: float, corr_m: float,
+                         corr_deg: float) -> HealthStatus:
+        """Step 7, health (DESIGN.md section 5 "Health", beyond the paper): the registration's
+        score, its correction of the prediction, the graph's position sigma and the dead reckoning."""
         sigma = None
         try:
-            cov = self.graph.covariance(m)
+            cov = self.graph.covariance(f.m)
             sigma = float(np.sqrt(max(cov[3, 3] + cov[4, 4], 0.0)))
         except Exception:  # noqa: BLE001 - marginals are a health input, not essential
             sigma = None
-        status = self.health.update_frame(stamp, accepted, res.score, corr_m, math.radians(corr_deg), sigma,
-                                          self.dead_reckoning_m, weak_axis_distance_m=self.weak_axis_m)
-        switched = self._switch()
-        t0 = time.perf_counter()
-        cmd = self._command(status, dt)
-        times["control"] = (time.perf_counter() - t0) * 1e3
-        return done(status, cmd, switched=switched, registration_ok=accepted, registration_score=res.score,
-                    correction_m=corr_m, correction_deg=corr_deg, chi2=chi2, doppler_status=ego.status,
-                    speed_mps=ego.speed, message=graph_message or (res.message if not res.success else ""),
-                    T_node_radar_prior=prior, T_node_radar_registered=res.T_l_r if res.success else None,
-                    T_node_radar_start=res.T_start, registration_node=n,
-                    T_node_radar_output=res.T_l_r if res.T_start is not None else None)
+        return self.health.update_frame(f.stamp, accepted, score, corr_m, math.radians(corr_deg), sigma,
+                                        self.state.dead_reckoning_m, weak_axis_distance_m=self.state.weak_axis_m)
+
+    def _done(self, f: _FrameContext, status: HealthStatus, command: Command | None, **kw: Any) -> FrameResult:
+        """The frame's result: its total latency (kept when it commanded the base) and the state it left."""
+        f.times["total"] = (time.perf_counter() - f.t_in) * 1e3
+        if command is not None:
+            self.latencies_ms.append(f.times["total"])
+        st = self.state
+        T_rs = st.last_T_route_s
+        return FrameResult(f.stamp, f.m, status, command, None if T_rs is None else T_rs @ invert(self.T_bs), T_rs,
+                           st.target, times_ms=f.times, moving_points=f.moving, radar_points=f.points,
+                           weak_axis_m=st.weak_axis_m, reset=f.reset, **kw)
+
+    # -- helpers of the steps -------------------------------------------------------------------
 
     def _advance_weak_axis(self, node: int | None, step: float) -> None:
         """Count ``step`` as dead reckoning along a weak axis unless an accepted registration
@@ -1111,7 +781,7 @@ class RepeatPipeline:
         """
         deg = None if node is None else self.targets.degeneracy(node)
         observed = node is not None and (deg is None or deg.observed >= self.cfg.degeneracy.min_observed_fix)
-        self.weak_axis_m = 0.0 if observed else self.weak_axis_m + float(step)
+        self.state.weak_axis_m = 0.0 if observed else self.state.weak_axis_m + float(step)
 
     def _on_terrain(self, T_route_s: np.ndarray) -> np.ndarray:
         """A sensor pose with the teach track's roll, pitch and height where it is (``teach_attitude``)."""
@@ -1120,38 +790,38 @@ class RepeatPipeline:
         return self.attitude.on_terrain(T_route_s @ invert(self.T_bs)) @ self.T_bs
 
     def _may_dead_reckon_blind(self, wheel: tuple[np.ndarray, Any] | None, dt: float | None) -> bool:
-        return bool(self.initialized and wheel is not None and dt is not None and 0.0 < dt <= self.cfg.max_frame_gap_s
-                    and not self.health.status().request_relocalization
-                    and self.blind_m < self.cfg.blind_dead_reckoning_m)
+        return bool(self.state.initialized and wheel is not None and dt is not None
+                    and 0.0 < dt <= self.cfg.max_frame_gap_s and not self.health.status().request_relocalization
+                    and self.state.blind_m < self.cfg.blind_dead_reckoning_m)
 
-    def _blind_frame(self, m: int, stamp: float, dt: float, wheel: tuple[np.ndarray, Any], message: str,
-                     done: Callable[..., FrameResult]) -> FrameResult:
+    def _blind_frame(self, f: _FrameContext, message: str) -> FrameResult:
         """A frame too sparse to register (nor to fit a Doppler): the wheels carry the pose.
 
         The frame joins the graph with the wheel motion as its only measurement, so the next
         registration corrects what the wheels got wrong; the distance counts as dead reckoning
         (the health monitor's ``max_dead_reckoning_m`` still applies) and as blind distance.
         """
+        st, wheel = self.state, f.wheel
         motion = invert(self.T_bs) @ wheel[0] @ self.T_bs
-        T_route_pred = self._on_terrain(self.last_T_route_s @ motion)
+        T_route_pred = self._on_terrain(st.last_T_route_s @ motion)
         try:
-            T_route_s = self.graph.add_frame(m, stamp, None, None, None, T_route_pred, wheel=(motion, wheel[1]),
+            T_route_s = self.graph.add_frame(f.m, f.stamp, None, None, None, T_route_pred, wheel=(motion, wheel[1]),
                                              terrain=self._terrain_prior(T_route_pred))
         except Exception:  # noqa: BLE001 - a singular system: restart the graph from the prediction
             self.graph = RepeatGraph(self.cfg.graph)
-            self.graph.add_frame(m, stamp, None, None, None, T_route_pred)
+            self.graph.add_frame(f.m, f.stamp, None, None, None, T_route_pred)
             T_route_s = T_route_pred
         step = float(np.linalg.norm(motion[:3, 3]))
-        self.blind_m += step
-        self.dead_reckoning_m += step
+        st.blind_m += step
+        st.dead_reckoning_m += step
         self._advance_weak_axis(None, step)
-        self.last_T_route_s = T_route_s
-        self.last_T_ln_s = invert(self.targets.T_route_l[self.target]) @ T_route_s
-        reason = f"{message}, {self.blind_m:.2f} of {self.cfg.blind_dead_reckoning_m:.2f} m blind on the wheels"
-        status = self.health.update_frame(stamp, False, None, distance_since_last_accept_m=self.dead_reckoning_m,
-                                          blind=reason, weak_axis_distance_m=self.weak_axis_m)
+        st.last_T_route_s = T_route_s
+        st.last_T_ln_s = invert(self.targets.T_route_l[st.target]) @ T_route_s
+        reason = f"{message}, {st.blind_m:.2f} of {self.cfg.blind_dead_reckoning_m:.2f} m blind on the wheels"
+        status = self.health.update_frame(f.stamp, False, None, distance_since_last_accept_m=st.dead_reckoning_m,
+                                          blind=reason, weak_axis_distance_m=st.weak_axis_m)
         switched = self._switch()
-        return done(status, self._command(status, dt), switched=switched, message=reason)
+        return self._done(f, status, self._command(status, f.dt), switched=switched, message=reason)
 
     def _path_hint(self, n: int) -> int:
         s = self.path.node_s[min(n, len(self.path.node_s) - 1)] if self.path.node_s is not None else 0.0
@@ -1175,39 +845,43 @@ class RepeatPipeline:
         return n
 
     def _switch(self) -> bool:
-        """Advance the target node by the δ rule and the behind rule; prefetch ahead."""
+        """Step 8, the target switch (paper Sec. III-D): advance the target node by the δ rule and the
+        behind rule; prefetch ahead."""
+        st = self.state
         switched = False
         K = len(self.targets)
         steps = 0
         # at most max_switch_per_frame nodes a frame: a wrong heading estimate puts every node
         # "behind" the robot, and an unbounded loop would skip to the end of the route
-        while self.target < K - 1 and self.last_T_route_s is not None and steps < self.cfg.max_switch_per_frame:
-            T_ln_s = invert(self.targets.T_route_l[self.target]) @ self.last_T_route_s
+        while st.target < K - 1 and st.last_T_route_s is not None and steps < self.cfg.max_switch_per_frame:
+            T_ln_s = invert(self.targets.T_route_l[st.target]) @ st.last_T_route_s
             off = self._base_offset(T_ln_s)  # repeat base in the teach node's base frame
             close = float(np.linalg.norm(off[:2, 3])) < self.cfg.switch_delta_m
             behind = self.cfg.switch_when_behind and float(invert(off)[0, 3]) < 0.0  # node behind the robot
             if not (close or behind):
                 break
-            self.target += 1
+            st.target += 1
             steps += 1
             switched = True
-        self.switched_last = switched
+        st.switched_last = switched
         for k in range(1, self.cfg.prefetch_nodes + 1):  # keep the next targets warm
             # in the foreground, one node a frame (the latency of this frame pays for it)
-            if self.targets.prefetch(self.target + k) and not self.cfg.prefetch_background:
+            if self.targets.prefetch(st.target + k) and not self.cfg.prefetch_background:
                 break
         return switched
 
     def _command(self, status: HealthStatus, dt: float | None) -> Command:
-        if self.finished:
+        """Step 8, the command (paper Sec. III-D "Trajectory Tracking", eq. 13): pure pursuit on the
+        estimate, scaled down when degraded; a stop at the route's end or when health forbids driving."""
+        if self.state.finished:
             return self.controller.stop("route end")
-        if not status.may_drive or self.last_T_route_s is None:
+        if not status.may_drive or self.state.last_T_route_s is None:
             return self.controller.stop(status.reason or str(status.state))
-        T_route_base = self.last_T_route_s @ invert(self.T_bs)
+        T_route_base = self.state.last_T_route_s @ invert(self.T_bs)
         cmd = self.controller.command(T_route_base, dt if dt and 0 < dt < 1.0 else 1.0 / self.cfg.radar_rate_hz)
         if cmd.finished:
-            self.finished = True
-            self.health.stop("route end", self.last_stamp)
+            self.state.finished = True
+            self.health.stop("route end", self.state.last_stamp)
         if status.state == HealthState.DEGRADED:
             cmd.v *= status.speed_scale
             cmd.omega *= status.speed_scale

@@ -778,7 +778,8 @@ class RepeatNode:
         from ltr2_core.se3 import invert
         from ltr2_core.validate import ConfigError, check_config
         from ltr2_gtsam.route_db import Route, RouteError
-        from ltr2_ros.repeat import RepeatConfig, RepeatPipeline, check_route_sensors, load_repeat_config
+        from ltr2_ros.repeat import RepeatPipeline, check_route_sensors
+        from ltr2_ros.repeat_config import RepeatConfig, load_repeat_config
 
         p = self.p
         try:
@@ -1118,7 +1119,7 @@ class RepeatNode:
     def _on_radar(self, msg: Any) -> None:
         import rospy
 
-        from ltr2_cmr.frames import FrameError
+        from ltr2_core.frames import FrameError
 
         t_in = time.perf_counter()
         with self._lock:

@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from ltr2_cmr.frames import RadarFrame
+from ltr2_core.frames import RadarFrame
 
 
 def radar_rows(frame: RadarFrame) -> np.ndarray:

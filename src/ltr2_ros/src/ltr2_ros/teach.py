@@ -34,8 +34,8 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from ltr2_cmr.frames import LidarFrame
 from ltr2_cmr.odometry import OdometryTrack, TeachOdometryConfig
+from ltr2_core.frames import LidarFrame
 from ltr2_core.se3 import from_xyz_yaw, invert
 from ltr2_gtsam.node_selection import NodeSelectionConfig
 
@@ -74,19 +74,22 @@ class TeachConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     odometry: TeachOdometryConfig = Field(default_factory=TeachOdometryConfig)
-    selection: str = "adaptive"  #: "adaptive" (Alg. 1) or "fixed:DIST_M,YAW_DEG"
-    registration_method: str = "cmr"  #: what stage 1 asks; any method of ltr2_cmr.registration
-    checkpoint: str | None = None  #: CMR checkpoint (default: the shipped one)
+    #: "adaptive" (two-stage, Alg. 1) or "fixed:DIST_M,YAW_DEG" (e.g. ``fixed:1.0,10``)
+    selection: str = "adaptive"
+    registration_method: str = "cmr"  #: what stage 1 registers with; any method of ltr2_cmr.registration
+    #: CMR checkpoint; None: the method's shipped one (ltr2_cmr.registration.LEARNED_METHODS)
+    checkpoint: str | None = None
     node_selection: NodeSelectionConfig = Field(default_factory=NodeSelectionConfig)
     stage1_prior: Stage1PriorConfig = Field(default_factory=Stage1PriorConfig)
-    stage1_confirm: int = Field(3, ge=1)  #: consecutive failed tests before stage 1 declares (L_i, R_j) failed
+    #: consecutive failed tests before stage 1 declares (L_i, R_j) failed (the CMR's error tail)
+    stage1_confirm: int = Field(3, ge=1)
     #: Beyond the paper: prepare every selected node's scan as the repeat's registration target
     #: and move a node it cannot use (e.g. no LiDAR point inside the radar's field of view on a
     #: ramp's crest) to the nearest usable frame within this many frames, or drop it
     #: (ltr2_gtsam.node_selection.replace_unusable_nodes). 0 leaves the nodes as selected.
     node_target_search_frames: int = Field(10, ge=0)
-    radar_topic_form: Literal["pcl", "pcl2"] = "pcl"
-    lidar_topic: str | None = None  #: default: config/sensors LiDAR topic
+    radar_topic_form: Literal["pcl", "pcl2"] = "pcl"  #: pcl (sensor_msgs/PointCloud) | pcl2 (PointCloud2)
+    lidar_topic: str | None = None  #: None: the topics of config/sensors
     radar_topic: str | None = None
     base_frame: str = "base_link"
 
@@ -110,13 +113,11 @@ class TeachConfig(BaseModel):
 
 
 def load_teach_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> TeachConfig:
-    """The ``teach`` section of config/ltr2.yaml (or ``path``) with dotted overrides."""
-    from ltr2_core.config import apply_overrides, read_section
+    """The ``teach`` section of config/ltr2.yaml (or ``path``) with dotted overrides
+    (:func:`ltr2_core.config.load_section`)."""
+    from ltr2_core.config import load_section
 
-    # overrides apply to the full tree (defaults included): a key the YAML leaves out is settable too
-    tree = TeachConfig(**read_section(path, "teach")).model_dump()
-    apply_overrides(tree, overrides, prefix="teach")
-    return TeachConfig(**tree)
+    return load_section("teach", TeachConfig, path, overrides)
 
 
 def parse_selection(text: str) -> tuple[str, float | None, float | None]:

@@ -648,7 +648,7 @@ class TeachNode:
 
     def _count_lidar(self) -> int:
         from ltr2_cmr import bagio
-        from ltr2_cmr.frames import FrameError
+        from ltr2_core.frames import FrameError
 
         try:
             with bagio.Bag(self.bag) as b:
@@ -704,7 +704,7 @@ class TeachNode:
 
     def run(self) -> int:
         """Record (unless ``~rebuild_only``), build, report; the exit status of the node."""
-        from ltr2_cmr.frames import FrameError
+        from ltr2_core.frames import FrameError
         from ltr2_gtsam.route_db import RouteError
         from ltr2_ros.teach import TeachError
 

@@ -13,7 +13,7 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from ltr2_core.config import apply_overrides, default_config_dir, read_yaml
+from ltr2_core.config import build_model, default_config_dir, read_yaml
 from ltr2_core.sensors import BaseConfig, LidarConfig, RadarConfig, read_sensor_files
 
 #: the shortest and the longest route the simulator drives (``--length``): the scenarios'
@@ -67,16 +67,11 @@ class SimConfig(_Model):
 def load_sim_config(
     config_dir: Path | str | None = None, overrides: dict[str, Any] | None = None
 ) -> SimConfig:
-    """Load ``sim.yaml`` plus the sensor files it names; apply dotted overrides."""
+    """Load ``sim.yaml`` plus the sensor files it names; apply dotted overrides
+    (:func:`ltr2_core.config.build_model`). What ``sim.yaml`` leaves out is the model's default."""
     root = Path(config_dir) if config_dir else default_config_dir()
     raw = read_yaml(root / "sim.yaml")
-    tree: dict[str, Any] = {
-        "physics_dt_s": raw.get("physics_dt_s", 0.01),
-        "ground_truth_rate_hz": raw.get("ground_truth_rate_hz", 50.0),
-        **read_sensor_files(root, raw),
-        "pilot": raw.get("pilot", {}),
-        "world": raw.get("world", {}),
-    }
-    defaults = SimConfig(**tree).model_dump()
-    apply_overrides(defaults, overrides)
-    return SimConfig(**defaults)
+    tree: dict[str, Any] = {key: raw[key] for key in ("physics_dt_s", "ground_truth_rate_hz", "pilot", "world")
+                            if key in raw}
+    tree.update(read_sensor_files(root, raw))
+    return build_model(SimConfig, tree, overrides)

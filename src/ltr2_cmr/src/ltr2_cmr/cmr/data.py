@@ -405,8 +405,8 @@ def _lidar_odometry(bag: Any, cfg: DataConfig, names: dict[str, str], T_bl: np.n
     LiDAR odometry): base poses (stamps (N,), ``T_odom_base`` (N, 4, 4)) at the LiDAR header
     stamps, the form an odometry topic gives. A lost track or a gap is a ``DataError``."""
     from ltr2_cmr import adapters
-    from ltr2_cmr.frames import FrameError
     from ltr2_cmr.odometry import KissOdometry, TeachOdometryConfig
+    from ltr2_core.frames import FrameError
     from ltr2_core.se3 import invert
 
     lidar_cfg, _, _ = _sensor_config(cfg)

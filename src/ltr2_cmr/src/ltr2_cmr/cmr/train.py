@@ -27,7 +27,6 @@ is the global batch, split over the ranks; validation metrics are averaged over 
 from __future__ import annotations
 
 import datetime
-import json
 import math
 import os
 import time
@@ -52,9 +51,9 @@ from ltr2_cmr.cmr.data import (
     split_sources,
 )
 from ltr2_cmr.cmr.geometry import matrix_to_quat
-from ltr2_cmr.frames import FrameError
 from ltr2_cmr.plane_config import CmrPlaneConfig
 from ltr2_core.atomic import atomic_path, partial_path, replace_into_place, write_json
+from ltr2_core.frames import FrameError
 
 CHECKPOINT_FORMAT = 1
 
@@ -161,21 +160,14 @@ def default_backend() -> Backend:
 
 
 def apply_overrides(train_dict: dict[str, Any], overrides: dict[str, Any] | None) -> dict[str, Any]:
-    """Dotted ``key=value`` overrides of the train section (a leading ``train.`` is dropped);
-    unknown keys are rejected later by :class:`TrainConfig`."""
-    tree = json.loads(json.dumps(train_dict))
-    for dotted, value in (overrides or {}).items():
-        keys = dotted.split(".")
-        if keys[0] == "train":
-            keys = keys[1:]
-        if not keys or not all(keys):
-            raise TrainError(f"bad override key '{dotted}'")
-        node = tree
-        for k in keys[:-1]:
-            node = node.setdefault(k, {})
-            if not isinstance(node, dict):
-                raise TrainError(f"override '{dotted}': train.{k} is not a section")
-        node[keys[-1]] = value
+    """The train section's full tree (its defaults filled in) with dotted overrides, relative to
+    it or prefixed ``train.``: every config's semantics (:mod:`ltr2_core.config`), so an unknown
+    key raises ``KeyError`` and a file value :class:`TrainConfig` refuses ``ValidationError``. A
+    section that is ``None`` (``plane_steps``) is set whole: ``train.plane_steps={iterations: 3}``."""
+    from ltr2_core.config import apply_overrides as apply_dotted
+
+    tree = TrainConfig(**train_dict).model_dump()
+    apply_dotted(tree, overrides, prefix="train")
     return tree
 
 
@@ -427,15 +419,17 @@ def train(config_path: str | os.PathLike[str], data: Sequence[str | os.PathLike[
         raise TrainError(validation_message(exc, f"model config in {config_path}")) from None
     except (FileNotFoundError, ValueError, OSError) as exc:
         raise TrainError(f"cannot load {config_path}: {exc}") from None
-    train_dict = apply_overrides(train_dict, overrides)
-    if epochs is not None:
-        train_dict["epochs"] = epochs
-    if device is not None:
-        train_dict["device"] = device
     try:
+        train_dict = apply_overrides(train_dict, overrides)
+        if epochs is not None:
+            train_dict["epochs"] = epochs
+        if device is not None:
+            train_dict["device"] = device
         cfg = TrainConfig(**train_dict)
     except ValidationError as exc:
         raise TrainError(validation_message(exc, f"train config of {config_path}")) from None
+    except KeyError as exc:
+        raise TrainError(f"{exc.args[0] if exc.args else exc} (train config of {config_path})") from None
     m_hash = config_hash(model_cfg)
     m_dict = model_config_dict(model_cfg)
 

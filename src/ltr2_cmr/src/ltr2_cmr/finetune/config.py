@@ -2,7 +2,7 @@
 
 Defaults are the paper's where it gives a value (a = 0.3, b = 0.245, r = 3, tau_mu = 0.25 m,
 L_min = 400 m, 30 epochs at lr 1e-4) and ours where it does not (window length and stride,
-lambda, the anchor term, the gate); config/ltr2.yaml says why each was chosen.
+lambda, the anchor term, the gate); each field's comment says why it was chosen.
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from ltr2_core.config import apply_overrides, read_section
+from ltr2_core.config import load_section
 
 
 class _Model(BaseModel):
@@ -35,7 +35,7 @@ class SsimConfig(_Model):
 class FinetuneTrainConfig(_Model):
     epochs: int = Field(30, ge=1)
     lr: float = Field(1.0e-4, gt=0.0)
-    #: lambda of eq. 17: L = lambda L_SSIM + (1 - lambda) L_geo
+    #: lambda of eq. 17: L = lambda L_SSIM + (1 - lambda) L_geo (the paper gives none)
     ssim_weight: float = Field(0.5, ge=0.0, le=1.0)
     #: beta: the positive samples' anchor to the repeat's accepted poses (keeps the absolute
     #: alignment the two consistency terms cannot see); 0 is the paper's loss alone
@@ -68,8 +68,8 @@ class GateConfig(_Model):
 
 class FinetuneConfig(_Model):
     #: sliding windows along the teach path (arc length of each frame's nearest teach point)
-    window_m: float = Field(10.0, gt=0.0)
-    stride_m: float = Field(5.0, gt=0.0)
+    window_m: float = Field(10.0, gt=0.0)  #: ~8 s of driving, ~110 radar frames at 1.2 m/s and 14 Hz
+    stride_m: float = Field(5.0, gt=0.0)  #: half a window: every frame lies in two windows
     min_window_frames: int = Field(10, ge=2)
     #: 'offset': negative when mu - a sigma - b > 0 (DESIGN.md's reading); 'paper': the printed
     #: a sigma - mu - b > 0
@@ -97,6 +97,4 @@ class FinetuneConfig(_Model):
 def load_finetune_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> FinetuneConfig:
     """``finetune:`` of ``path`` (YAML file or config dir; default the repository's), then dotted
     overrides relative to the section or with the ``finetune.`` prefix."""
-    tree = FinetuneConfig(**read_section(path, "finetune")).model_dump()
-    apply_overrides(tree, overrides, prefix="finetune")
-    return FinetuneConfig(**tree)
+    return load_section("finetune", FinetuneConfig, path, overrides)

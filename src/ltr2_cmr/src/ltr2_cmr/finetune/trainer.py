@@ -34,7 +34,7 @@ from ltr2_cmr.finetune import FinetuneError
 from ltr2_cmr.finetune.config import FinetuneConfig
 from ltr2_cmr.finetune.library import Sample
 from ltr2_cmr.finetune.losses import anchor_loss, geometric_loss, ssim_loss, transform
-from ltr2_cmr.frames import RadarFrame
+from ltr2_core.frames import RadarFrame
 
 
 def radar_frame(sample: Sample) -> RadarFrame:

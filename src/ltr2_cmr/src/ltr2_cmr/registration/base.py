@@ -6,7 +6,7 @@ repeat radar frame) into the LiDAR frame ``l`` of a teach node, starting from a 
 
 Contract of :meth:`Registration.register`:
 
-- it accepts a :class:`~ltr2_cmr.frames.LidarFrame` or the object :meth:`Registration.prepare_target`
+- it accepts a :class:`~ltr2_core.frames.LidarFrame` or the object :meth:`Registration.prepare_target`
   returned for one (teach nodes are registered against many times, so callers cache the LiDAR
   side: downsampled cloud, KD-tree, covariances, voxel map);
 - it never raises on bad data and never returns a non-finite pose: an empty or all-NaN cloud,
@@ -42,10 +42,10 @@ from pydantic import BaseModel, ConfigDict, Field, PositiveFloat
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from ltr2_cmr.frames import LidarFrame, RadarFrame
 from ltr2_cmr.plane_config import CmrPlaneConfig  # registration.cmr_plane (also train.plane_steps)
 from ltr2_cmr.registration.yaw_search import YawSearchConfig, build_field, yaw_search
-from ltr2_core.config import apply_overrides, default_config_dir, read_section
+from ltr2_core.config import default_config_dir, load_section
+from ltr2_core.frames import LidarFrame, RadarFrame
 
 # --------------------------------------------------------------------------- configuration
 
@@ -95,7 +95,10 @@ class VgicpConfig(_Model):
 
 
 class AdpgicpConfig(_Model):
-    """GICP with the radar's measurement uncertainty as source covariances (ADPGICP-like)."""
+    """GICP with the radar's measurement uncertainty as source covariances (ADPGICP-like).
+
+    A detection is uniform within its resolution cell: sigma = resolution / sqrt(12) (0.86 m,
+    0.5 deg, 1.0 deg from ``config/sensors/oculii_eagle.yaml``)."""
 
     range_sigma_m: float = Field(0.248, gt=0.0)
     azimuth_sigma_deg: float = Field(0.144, gt=0.0)
@@ -114,6 +117,7 @@ class CmrRefineConfig(_Model):
 
     max_correspondence_m: float = Field(1.0, gt=0.0)
     max_iterations: int = Field(30, ge=1)
+    #: GICP moving the pose farther is not trusted: the network's pose stands
     max_correction_m: float = Field(0.5, gt=0.0)
     max_correction_deg: float = Field(3.0, gt=0.0)
 
@@ -125,15 +129,17 @@ class RegistrationConfig(_Model):
     max_iterations: int = Field(50, ge=1)
     voxel_m: float = Field(0.3, ge=0.0)  #: LiDAR target downsampling (0: none); the radar never is
     min_radar_points: int = Field(8, ge=3)
-    min_target_points: int = Field(20, ge=3)
+    min_target_points: int = Field(20, ge=3)  #: LiDAR points left after downsampling
     #: CMR: LiDAR pixels of a target inside the radar's widened field of view. A route node's
     #: scan has 3400-6000 there (seven routes, measured); on a ramp's crest or beside parked
     #: cars a sweep can leave that sector empty but for a few dozen (docs/teach.md)
     min_target_pixels_in_view: int = Field(500, ge=1)
-    min_fitness: float = Field(0.3, ge=0.0, le=1.0)
-    max_correction_m: float = Field(2.0, gt=0.0)
+    min_fitness: float = Field(0.3, ge=0.0, le=1.0)  #: success needs this fraction of radar points matched
+    max_correction_m: float = Field(2.0, gt=0.0)  #: larger jumps from the prior count as failures
     max_correction_deg: float = Field(20.0, gt=0.0)
-    score_sigma_m: float = Field(0.3, gt=0.0)  #: width of the residual kernel in the score
+    #: width of the residual kernel in the score: mean exp(-d^2 / 2 sigma^2) over the radar
+    #: points, d <= max_correspondence_m
+    score_sigma_m: float = Field(0.3, gt=0.0)
     rigid_tolerance: float = Field(1e-4, gt=0.0)  #: max |R^T R - I| and |det R - 1| of a rigid prior
     num_threads: int = Field(1, ge=1)  #: small_gicp threads (open3d follows OMP_NUM_THREADS)
     icp: IcpConfig = IcpConfig()
@@ -158,9 +164,7 @@ def load_registration_config(
     ``registration.`` prefix: ``{"adpgicp.range_sigma_m": 0.3, "registration.voxel_m": 0.2}``.
     Unknown keys raise (``KeyError`` for overrides, pydantic's ``ValidationError`` for the file).
     """
-    tree = RegistrationConfig(**read_section(path, "registration")).model_dump()
-    apply_overrides(tree, overrides, prefix="registration")
-    return RegistrationConfig(**tree)
+    return load_section("registration", RegistrationConfig, path, overrides)
 
 
 # --------------------------------------------------------------------------- results

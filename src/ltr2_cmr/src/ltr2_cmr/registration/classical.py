@@ -29,12 +29,12 @@ import open3d as o3d
 import small_gicp
 from scipy.spatial.transform import Rotation
 
-from ltr2_cmr.frames import RadarFrame
 from ltr2_cmr.registration.base import (
     AdpgicpConfig,
     PreparedTarget,
     Registration,
 )
+from ltr2_core.frames import RadarFrame
 
 _reg = o3d.pipelines.registration
 

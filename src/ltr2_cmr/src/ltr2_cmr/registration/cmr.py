@@ -26,9 +26,9 @@ from typing import Any
 import numpy as np
 import torch
 
-from ltr2_cmr.frames import LidarFrame, RadarFrame
 from ltr2_cmr.registration import DEFAULT_CHECKPOINT
 from ltr2_cmr.registration.base import PreparedTarget, Registration, RegistrationConfig, pose_delta
+from ltr2_core.frames import LidarFrame, RadarFrame
 
 #: The default checkpoint shipped in the repository (``ltr2_cmr.registration.DEFAULT_CHECKPOINT``).
 SHIPPED_CHECKPOINT: Path = DEFAULT_CHECKPOINT

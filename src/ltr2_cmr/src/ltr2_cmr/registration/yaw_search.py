@@ -45,7 +45,11 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 
 
 class YawSearchConfig(BaseModel):
-    """``registration.yaw_search``: the correlative search in front of every method."""
+    """``registration.yaw_search``: the correlative search in front of every method (beyond the
+    paper). Headings +-range_deg about the prior, each at its best offset within +-shift_m, are
+    scored in a 2-D likelihood field of the teach scan; the best replaces the prior's heading
+    when it scores min_gain + gain_per_deg * |turn| more (docs/cmr.md, "Correlative yaw
+    search"). About 1.6 ms a frame, 2.5 ms with the fine stage."""
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
@@ -58,7 +62,8 @@ class YawSearchConfig(BaseModel):
     sigma_m: float = Field(0.4, gt=0.0)  #: likelihood-field width
     extent_m: float = Field(40.0, gt=0.0)  #: the field covers +-extent_m about the LiDAR
     band_m: tuple[float, float] = (0.4, 3.0)  #: height band above the ground, LiDAR and radar alike
-    ground_ring_m: tuple[float, float] = (2.0, 12.0)  #: where the ground height is measured
+    #: where the ground height is measured (the median height below the sensor, this far out)
+    ground_ring_m: tuple[float, float] = (2.0, 12.0)
     min_points: int = Field(10, ge=1)  #: fewer radar points in the band: no search
     max_points: int = Field(100, ge=1)  #: more: every n-th of them (the cost is linear in points)
     min_gain: float = Field(0.05, ge=0.0)  #: a heading must beat the prior's by this ...
@@ -66,7 +71,8 @@ class YawSearchConfig(BaseModel):
     #: scores a little above a poor prior in a crowd (pedestrians: two 45° flips)
     gain_per_deg: float = Field(0.005, ge=0.0)
     #: hand the best hypothesis' offset on with its heading (false: the offsets only score the
-    #: headings, each at its best offset, and the start keeps the prior's position)
+    #: headings, each at its best offset, and the start keeps the prior's position; handing the
+    #: 0.4 m-grid offset on was 0.01 m worse at 0 deg)
     apply_shift: bool = False
     #: the fine stage after the heading (``fine_shift_m`` 0: off): offsets within +-fine_shift_m
     #: at fine_step_m and headings within +-fine_yaw_deg at fine_yaw_step_deg about the heading

@@ -1,6 +1,7 @@
 """Sensor-agnostic frame types every LTR² pipeline consumes.
 
-Adapters (``ltr2_cmr.adapters``) turn driver messages and dataset files into these; the
+They live on the ground floor so every package can name them. Adapters
+(``ltr2_cmr.adapters``) turn driver messages and dataset files into these; the
 preprocessing, the Doppler ego-velocity, the registration methods and the CMR network
 take them in. Pure numpy: no ROS types cross this boundary. Units are SI; Doppler is
 the radial velocity of the target relative to the sensor, positive when receding.
