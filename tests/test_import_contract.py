@@ -46,3 +46,18 @@ def test_an_arrow_upward_or_a_circle_breaks_it(tmp_path, module, line, contract)
     out = _lint(src)
     assert out.returncode != 0
     assert f"{contract}" in out.stdout and "BROKEN" in out.stdout
+
+
+@pytest.mark.parametrize("package", PACKAGES)
+def test_each_package_xml_declares_the_workspace_packages_it_imports(package):
+    """catkin installs a package with its exec_depends: every ltr2_* it imports must be one."""
+    import re
+    import xml.etree.ElementTree as ET
+
+    root = ROOT / "src" / package
+    declared = {e.text for e in ET.parse(root / "package.xml").getroot().iter("exec_depend")}
+    used = set()
+    for f in (root / "src").rglob("*.py"):
+        used |= set(re.findall(r"^\s*(?:from|import) (ltr2_[a-z]+)", f.read_text(), re.M))
+    used.discard(package)
+    assert used <= declared, f"{package}/package.xml lacks exec_depend {sorted(used - declared)}"

@@ -204,7 +204,7 @@ def test_bench_cli_rejects_unknown_methods(tmp_path):
 @pytest.mark.integration
 def test_viz_frame_cli_draws_both_figures(short_run, tmp_path):
     out, result = short_run
-    bag = result["bags"]["teach"]
+    bag = result.bags["teach"]
     proc = subprocess.run([sys.executable, "-m", "ltr2_ros.cli", "viz", "frame", "--bag", bag, "--index", "5",
                            "--out", str(tmp_path / "f.png")], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr

@@ -8,5 +8,6 @@
 
   <buildtool_depend>catkin</buildtool_depend>
   <exec_depend>ltr2_core</exec_depend>
+  <exec_depend>ltr2_gtsam</exec_depend>
   <test_depend>rostest</test_depend>
 </package>

@@ -196,11 +196,9 @@ class RepeatConfig(BaseModel):
     @field_validator("method")
     @classmethod
     def _check_method(cls, v: str) -> str:
-        from ltr2_cmr.registration import ALL_METHODS
+        from ltr2_cmr.registration import check_method_name
 
-        if v not in ALL_METHODS:
-            raise ValueError(f"unknown registration method {v!r} (known: {', '.join(ALL_METHODS)})")
-        return v
+        return check_method_name(v)
 
 
 def load_repeat_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> RepeatConfig:

@@ -105,11 +105,9 @@ class TeachConfig(BaseModel):
     @field_validator("registration_method")
     @classmethod
     def _check_method(cls, v: str) -> str:
-        from ltr2_cmr.registration import ALL_METHODS
+        from ltr2_cmr.registration import check_method_name
 
-        if v not in ALL_METHODS:
-            raise ValueError(f"unknown registration method {v!r} (known: {', '.join(ALL_METHODS)})")
-        return v
+        return check_method_name(v)
 
 
 def load_teach_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> TeachConfig:

@@ -58,6 +58,15 @@ LEARNED_METHODS: dict[str, str] = {"cmr": DEFAULT_CHECKPOINT.name, "cmr-no-inten
 ALL_METHODS: tuple[str, ...] = tuple(METHODS) + tuple(LEARNED_METHODS)
 
 
+def check_method_name(name: str) -> str:
+    """``name`` if it is a registration method (``ALL_METHODS``); a ValueError listing them otherwise.
+
+    The validator of every config field that names a method (teach, repeat)."""
+    if name not in ALL_METHODS:
+        raise ValueError(f"unknown registration method {name!r} (known: {', '.join(ALL_METHODS)})")
+    return name
+
+
 def build_registration(name: str, cfg: RegistrationConfig | None = None, checkpoint: str | None = None,
                        device: str = "cpu") -> Registration:
     """The registration method called ``name`` (see ``ALL_METHODS``), configured by ``cfg``
@@ -77,6 +86,7 @@ def build_registration(name: str, cfg: RegistrationConfig | None = None, checkpo
 
 __all__ = [
     "ALL_METHODS",
+    "check_method_name",
     "DEFAULT_CHECKPOINT",
     "LEARNED_METHODS",
     "METHODS",
