@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from cli_assert import one_line_error
 
 from ltr2_core.atomic import partial_path
 
@@ -35,15 +36,6 @@ def run(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
     return subprocess.run([*LTR2, *args], capture_output=True, text=True, timeout=timeout)
 
 
-def one_line_error(out: subprocess.CompletedProcess, *needles: str, code: int = 2) -> str:
-    """A refused command: its exit status and a single ``ltr2: error:`` line holding every needle."""
-    assert out.returncode == code, (out.returncode, out.stdout, out.stderr)
-    lines = out.stderr.strip().splitlines()
-    assert len(lines) == 1, out.stderr
-    assert lines[0].startswith("ltr2: error: "), lines[0]
-    for needle in needles:
-        assert needle in lines[0], lines[0]
-    return lines[0]
 
 
 def sha(path: Path) -> str:

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from cli_assert import one_line_error
 
 LTR2 = [sys.executable, "-m", "ltr2_ros.cli"]
 LIDAR = "/rslidar_points"
@@ -28,15 +29,6 @@ def run(*args: str, timeout: float = 600) -> subprocess.CompletedProcess:
     return subprocess.run([*LTR2, *args], capture_output=True, text=True, timeout=timeout)
 
 
-def one_line_error(out: subprocess.CompletedProcess, *needles: str) -> str:
-    """A known failure: exit status 2 (the CLI's, see ltr2_sim.cli.report_error), one stderr line."""
-    assert out.returncode == 2, (out.returncode, out.stdout, out.stderr)
-    lines = out.stderr.strip().splitlines()
-    assert len(lines) == 1, out.stderr
-    assert lines[0].startswith("ltr2: error: "), lines[0]
-    for needle in needles:
-        assert needle in lines[0], lines[0]
-    return lines[0]
 
 
 @pytest.fixture(scope="module")
