@@ -2,8 +2,8 @@
 # read by one pydantic model (named below), whose fields hold every default with the doc comment
 # that explains it; the defaults are the paper's "Parameters of the LTR2 system" table (Tab.
 # param). Everything not written here is the model's default: `ltr2 config show [--section NAME]`
-# prints the effective config. Override any key with `--set section.key=value` on the CLI or a
-# launch arg.
+# prints the effective config, and config/ltr2_effective.yaml holds it with every parameter
+# listed. Override any key with `--set section.key=value` on the CLI or a launch arg.
 
 doppler: {}            # Sec. III-D, eq. 10-11: RANSAC ego-velocity from radar Doppler; ltr2_cmr.doppler.DopplerConfig
 

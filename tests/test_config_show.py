@@ -132,3 +132,14 @@ def test_show_blames_a_refused_file_value_on_the_file(capsys, tmp_path):
     rc, out, err = show(capsys, "--config", str(bad), "--section", "teach")
     assert rc == 2 and out == ""
     assert err.strip() == f"ltr2: error: config {bad}: teach.stage1_confirm = 0: must be >= 1"
+
+
+def test_the_effective_config_file_is_current(capsys):
+    """config/ltr2_effective.yaml lists every parameter (the paper's included) as `ltr2 config show`
+    prints it, so they are read in config/ without reading the models; a stale copy fails here."""
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "config" / "ltr2_effective.yaml"
+    body = "".join(line for line in path.read_text().splitlines(keepends=True) if not line.startswith("#"))
+    assert main(["config", "show"]) == 0
+    assert body.strip() == capsys.readouterr().out.strip()
